@@ -1,0 +1,156 @@
+"""USD backend: ``<shot>.usdc`` (binary crate) or ``<shot>.usda`` (text), via usd-core.
+
+Layout::
+
+    /<shot>                 Xform, the default prim
+        /<garment>          Mesh: topology once; points, normals, extent time-sampled per frame
+            /pinned         GeomSubset, elementType "point": the pinned vertices
+
+plus ``primvars:st`` (texCoord2f, vertex) when the garment has UVs and ``primvars:pinned``
+(int 0/1 per vertex) so that importers which ignore point subsets (Blender turns primvars into
+attributes) still see the pins. Positions arrive in metres and are written in stage units,
+``p / meters_per_unit``, so that ``metersPerUnit`` metadata and values agree. Time code ``t``
+is frame ``t``; timeCodesPerSecond and framesPerSecond are both the shot's fps, so viewers play
+the cache in real time.
+
+``pxr`` is imported inside the methods: importing this module stays cheap.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from pipeline.exporters.base import FileExporter, FrameData, ShotInfo, vertex_normals
+
+if TYPE_CHECKING:
+    from pxr import Usd, UsdGeom
+
+# A soft palette so that several garments are told apart in usdview (displayColor).
+_COLORS = ((0.80, 0.45, 0.35), (0.35, 0.55, 0.80), (0.45, 0.70, 0.40), (0.85, 0.75, 0.35))
+
+
+def usd_identifier(name: str) -> str:
+    """A valid USD prim name for ``name`` (letters, digits, underscores; not digit-first)."""
+    ident = re.sub(r"[^A-Za-z0-9_]", "_", name)
+    if not ident or ident[0].isdigit():
+        ident = "_" + ident
+    return ident
+
+
+def unique_identifiers(names: list[str]) -> list[str]:
+    """Sanitize ``names`` and make them unique (``a-b`` and ``a_b`` must not share a prim)."""
+    out: list[str] = []
+    seen: set[str] = set()
+    for name in names:
+        base = ident = usd_identifier(name)
+        k = 1
+        while ident in seen:
+            ident = f"{base}_{k}"
+            k += 1
+        seen.add(ident)
+        out.append(ident)
+    return out
+
+
+class UsdExporter(FileExporter):
+    """Writes ``<out_dir>/<shot>.usdc``; see the module docstring for the prim layout."""
+
+    extension = ".usdc"
+
+    def __init__(self, out_dir: Path) -> None:
+        super().__init__(out_dir)
+        self._stage: Usd.Stage | None = None
+        self._meshes: list[UsdGeom.Mesh] = []
+        self._scale = 1.0
+
+    def _outputs(self, info: ShotInfo) -> list[Path]:
+        return [self.out_dir / f"{info.shot}{self.extension}"]
+
+    def _begin(self, info: ShotInfo) -> None:
+        from pxr import Sdf, Usd, UsdGeom, Vt
+
+        # The temporary name keeps the extension: CreateNew picks crate or text from it.
+        stage = Usd.Stage.CreateNew(str(self.temp(self._finals[0])))
+        self._stage = stage
+        stage.SetStartTimeCode(info.frame_start)
+        stage.SetEndTimeCode(info.frame_end)
+        stage.SetTimeCodesPerSecond(info.fps)
+        stage.SetFramesPerSecond(info.fps)
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z if info.up_axis == "Z" else UsdGeom.Tokens.y)
+        UsdGeom.SetStageMetersPerUnit(stage, info.meters_per_unit)
+        root = UsdGeom.Xform.Define(stage, "/" + usd_identifier(info.shot))
+        stage.SetDefaultPrim(root.GetPrim())
+        self._scale = 1.0 / info.meters_per_unit  # metres -> stage units
+        root.GetPrim().SetCustomDataByKey("muslin:shot", info.shot)
+
+        idents = unique_identifiers([g.name for g in info.garments])
+        self._meshes = []
+        for i, (g, ident) in enumerate(zip(info.garments, idents)):
+            mesh = UsdGeom.Mesh.Define(stage, root.GetPath().AppendChild(ident))
+            mesh.GetPrim().SetCustomDataByKey("muslin:garment", g.name)
+            faces = np.asarray(g.faces, np.int32)
+            n = len(g.rest_positions)
+            mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(faces), 3, np.int32)))
+            mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(faces.reshape(-1)))
+            # Cloth is a triangle soup to be shown as is, never Catmull-Clark smoothed.
+            mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+            mesh.CreateDoubleSidedAttr(True)
+            # Rest state as the default (untimed) value: what a reader sees without a time code.
+            rest = (np.asarray(g.rest_positions, np.float64) * self._scale).astype(np.float32)
+            mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(rest))
+            mesh.CreateExtentAttr(Vt.Vec3fArray.FromNumpy(np.stack([rest.min(0), rest.max(0)])))
+            mesh.CreateNormalsAttr()
+            mesh.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
+            mesh.CreateDisplayColorAttr([_COLORS[i % len(_COLORS)]])
+
+            primvars = UsdGeom.PrimvarsAPI(mesh)
+            if g.uvs is not None:
+                st = primvars.CreatePrimvar(
+                    "st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.vertex
+                )
+                st.Set(Vt.Vec2fArray.FromNumpy(np.asarray(g.uvs, np.float32)))
+            pinned = np.asarray(g.pinned, np.int32).reshape(-1)
+            UsdGeom.Subset.CreateGeomSubset(
+                mesh, "pinned", UsdGeom.Tokens.point, Vt.IntArray.FromNumpy(pinned), "pinned"
+            )
+            flags = np.zeros(n, np.int32)
+            flags[pinned] = 1
+            primvars.CreatePrimvar(
+                "pinned", Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.vertex
+            ).Set(Vt.IntArray.FromNumpy(flags))
+            self._meshes.append(mesh)
+
+    def _write(self, data: FrameData) -> None:
+        from pxr import Usd, Vt
+
+        assert self.info is not None
+        t = Usd.TimeCode(data.frame)
+        for g, mesh, p in zip(self.info.garments, self._meshes, data.positions):
+            p32 = (np.asarray(p, np.float64) * self._scale).astype(np.float32)
+            mesh.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(p32), t)
+            # Normals from the stored float32 points so they match what a reader sees.
+            nrm = vertex_normals(p32, np.asarray(g.faces)).astype(np.float32)
+            mesh.GetNormalsAttr().Set(Vt.Vec3fArray.FromNumpy(nrm), t)
+            extent = np.stack([p32.min(axis=0), p32.max(axis=0)])
+            mesh.GetExtentAttr().Set(Vt.Vec3fArray.FromNumpy(extent), t)
+
+    def _finish(self) -> None:
+        assert self._stage is not None
+        self._stage.GetRootLayer().Save()
+        self._release()
+
+    def _release(self) -> None:
+        # Dropping the last reference unloads the layer from the registry, so a later CreateNew
+        # on the same temporary name (same process, same shot) does not find a stale layer.
+        self._meshes = []
+        self._stage = None
+
+
+class UsdaExporter(UsdExporter):
+    """Writes ``<out_dir>/<shot>.usda`` (human-readable; larger and slower than ``.usdc``)."""
+
+    extension = ".usda"

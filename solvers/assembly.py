@@ -1,0 +1,141 @@
+"""Assembly of the implicit system into a sparsity pattern computed once per model.
+
+The full 3n × 3n pattern is the union of every term's block pattern plus the diagonal
+blocks (for the mass). Each step only the values change: one sparse product per derivative
+kind maps the terms' raw 3×3 blocks onto the CSR data array (the scatter matrices are built
+here, once). The reduced system over the free vertices takes its data by a precomputed
+gather, so no sparse structure is rebuilt during a shot.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from .model import ClothModel
+
+_I3 = np.arange(3)
+
+
+def _expand(pattern_rows, pattern_cols):
+    """Scalar (row, col) of the 9 entries of each block, shape (e*9,)."""
+    r = (3 * pattern_rows[:, None, None] + _I3[None, :, None]) * np.ones((1, 1, 3), np.int64)
+    c = (3 * pattern_cols[:, None, None] + _I3[None, None, :]) * np.ones((1, 3, 1), np.int64)
+    return r.ravel(), c.ravel()
+
+
+@dataclass
+class _Channel:
+    """One derivative kind (x or v): which terms contribute and the scatter onto CSR data."""
+
+    terms: list
+    offsets: np.ndarray      # start of each term's raw blocks in the stacked raw array
+    scatter: sp.csr_matrix   # (nnz, 9 * n_raw)
+
+
+class SystemAssembler:
+    """Builds ``K = df/dx`` (definite part) and ``D = df/dv`` into a fixed CSR pattern, and the
+    implicit matrix ``A = M - a D - b K`` restricted to the free degrees of freedom.
+
+    Work counters: ``n_assemblies``.
+    """
+
+    def __init__(self, model: ClothModel):
+        self.model = model
+        n = model.n
+        self.n = n
+        rows, cols = [np.arange(n)], [np.arange(n)]   # diagonal blocks always present
+        for term in model.terms:
+            for p in (term.pattern_x, term.pattern_v):
+                if p is not None:
+                    rows.append(p.rows)
+                    cols.append(p.cols)
+        r, c = _expand(np.concatenate(rows), np.concatenate(cols))
+        key = r * (3 * n) + c
+        ukey = np.unique(key)
+        self.indptr = np.searchsorted(ukey // (3 * n), np.arange(3 * n + 1)).astype(np.int64)
+        self.indices = (ukey % (3 * n)).astype(np.int64)
+        self.nnz = len(ukey)
+
+        def channel(kind):
+            terms, offsets, data_idx, raw_idx, signs = [], [], [], [], []
+            off = 0
+            for term in model.terms:
+                p = term.pattern_x if kind == "x" else term.pattern_v
+                if p is None:
+                    continue
+                n_raw = int(p.src.max()) + 1 if len(p.src) else 0
+                r, c = _expand(p.rows, p.cols)
+                data_idx.append(np.searchsorted(ukey, r * (3 * n) + c))
+                # raw entry (src, a, b) sits at 9*(off+src) + 3a + b
+                rr = (9 * (off + p.src))[:, None] + np.arange(9)[None, :]
+                raw_idx.append(rr.ravel())
+                signs.append(np.repeat(p.sign, 9))
+                terms.append(term)
+                offsets.append(off)
+                off += n_raw
+            if not terms:
+                return None
+            S = sp.csr_matrix((np.concatenate(signs),
+                               (np.concatenate(data_idx), np.concatenate(raw_idx))),
+                              shape=(self.nnz, 9 * off))
+            return _Channel(terms, np.array(offsets), S)
+
+        self._x = channel("x")
+        self._v = channel("v")
+        diag_r = np.repeat(3 * np.arange(n), 3) + np.tile(_I3, n)
+        self._diag = np.searchsorted(ukey, diag_r * (3 * n) + diag_r)
+        self._mass_data = np.zeros(self.nnz)
+        self._mass_data[self._diag] = np.repeat(model.mass, 3)
+
+        # reduced (free) pattern: gather of the full data
+        free_dof = np.repeat(model.free, 3)
+        probe = sp.csr_matrix((np.arange(1, self.nnz + 1, dtype=np.float64),
+                               self.indices, self.indptr), shape=(3 * n, 3 * n))
+        sub = probe[free_dof][:, free_dof].tocsr()
+        sub.sort_indices()
+        self._free_gather = (sub.data - 1).astype(np.int64)
+        self._free_indptr, self._free_indices = sub.indptr, sub.indices
+        self.free_dof = free_dof
+        self.n_free = int(free_dof.sum())
+        self.n_assemblies = 0
+
+    def _values(self, ch: _Channel | None, x, v, t, kind) -> np.ndarray | None:
+        if ch is None:
+            return None
+        raws = []
+        for term in ch.terms:
+            raw = term.jacobian_x(x, v, t) if kind == "x" else term.jacobian_v(x, v, t)
+            raws.append(raw.reshape(-1))
+        return ch.scatter @ np.concatenate(raws)
+
+    def full(self, data: np.ndarray) -> sp.csr_matrix:
+        """A full 3n × 3n CSR matrix on the shared pattern with the given data."""
+        return sp.csr_matrix((data, self.indices, self.indptr), shape=(3 * self.n, 3 * self.n))
+
+    def jacobians(self, x, v, t):
+        """CSR data arrays (K, D) of ``df/dx`` (definite part) and ``df/dv``; either may be
+        None when no term contributes."""
+        self.n_assemblies += 1
+        return self._values(self._x, x, v, t, "x"), self._values(self._v, x, v, t, "v")
+
+    def system(self, K, D, a: float, b: float):
+        """Full data of ``A = M - a D - b K`` (pass the arrays from ``jacobians``)."""
+        A = self._mass_data.copy()
+        if D is not None and a:
+            A -= a * D
+        if K is not None and b:
+            A -= b * K
+        return A
+
+    def reduced(self, A_data: np.ndarray) -> sp.csr_matrix:
+        """The free-free block of the full matrix with data ``A_data``; same pattern every
+        call (solvers may cache symbolic work on ``pattern_id``)."""
+        return sp.csr_matrix((A_data[self._free_gather], self._free_indices, self._free_indptr),
+                             shape=(self.n_free, self.n_free))
+
+    @property
+    def pattern_id(self) -> int:
+        return id(self)

@@ -1,0 +1,368 @@
+"""Time integrators, after SciPy's ``OdeSolver``: one class each, a declared ``order``, work
+counters as attributes, and a registry that config names map to.
+
+``step(state, h) -> State`` owns the bookkeeping (pins set exactly, counters, the divergence
+check); each method implements ``_step_impl``. The model is frozen; integrators keep only
+what they may reuse (an assembler with its sparsity pattern, a linear solver with its
+symbolic analysis, BDF2's previous step).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .assembly import SystemAssembler
+from .linear import LinearSolver, make_linear_solver
+from .model import ClothModel, State
+from .monitor import StabilityMonitor, stiffness_bounds
+
+
+class Integrator:
+    """Base class.
+
+    Parameters
+    ----------
+    model : the frozen cloth model.
+    monitor : a StabilityMonitor run after every step, or None.
+    options : method options (see each class's ``options``); unknown names are errors.
+
+    Work counters: ``n_steps``, ``n_force_evals``; implicit methods add ``n_linear_solves``,
+    ``linear_iterations`` (total), ``n_unconverged`` (solves or Newton loops that missed their
+    tolerance), ``n_newton``; ``last_iterations`` and ``last_residual`` describe the last step.
+    """
+
+    name = "base"
+    order = 0
+    implicit = False
+    options: dict = {}
+
+    def __init__(self, model: ClothModel, monitor: StabilityMonitor | None = None, **options):
+        unknown = set(options) - set(self.options)
+        if unknown:
+            raise TypeError(f"{self.name}: unknown option(s) {sorted(unknown)}; "
+                            f"expected {sorted(self.options)}")
+        self.model = model
+        self.monitor = monitor
+        self.opts = {**self.options, **options}
+        self.n_steps = 0
+        self.n_force_evals = 0
+        self.last_iterations = 0
+        self.last_residual = 0.0
+        self.n_unconverged = 0
+
+    def step(self, state: State, h: float) -> State:
+        """Advance ``state`` by ``h`` seconds; raises DivergenceError from the monitor."""
+        new = self._step_impl(state, float(h))
+        self.model.pins.apply(new.x, new.v, new.t)
+        if self.monitor is not None:
+            self.monitor.check(new, self.n_steps, h, self)
+        self.n_steps += 1
+        return new
+
+    def _step_impl(self, state: State, h: float) -> State:
+        raise NotImplementedError
+
+    def _acc(self, x, v, t):
+        self.n_force_evals += 1
+        return self.model.acceleration(x, v, t)
+
+    # largest stable step as a multiple of 1/ω_max (imaginary-axis extent of the method)
+    stability_extent: float | None = None
+
+    def suggest_step(self, h: float) -> tuple[float | None, str]:
+        """A step that should be stable for this model and method, and a word of advice."""
+        if self.implicit:
+            return h / 4.0, "reduce the step or raise substeps; check pins and material values"
+        w2, gamma = stiffness_bounds(self.model)
+        if w2 <= 0:
+            return h / 4.0, ""
+        if self.stability_extent is None:
+            # explicit Euler: |1 + hλ| < 1 for λ = -γ/2 ± iω needs h < γ/ω²
+            if gamma <= 0:
+                return None, ("explicit_euler is unstable at any step on undamped springs: "
+                              "use symplectic_euler, verlet or an implicit integrator")
+            return 0.9 * gamma / w2, "or use an implicit integrator (backward_euler)"
+        return 0.9 * self.stability_extent / np.sqrt(w2), \
+            "or use an implicit integrator (backward_euler)"
+
+
+class ExplicitEuler(Integrator):
+    """Forward Euler: ``x' = x + h v``, ``v' = v + h a(x, v, t)``."""
+
+    name, order = "explicit_euler", 1
+
+    def _step_impl(self, s, h):
+        a = self._acc(s.x, s.v, s.t)
+        return State(s.x + h * s.v, s.v + h * a, s.t + h)
+
+
+class SymplecticEuler(Integrator):
+    """Semi-implicit (symplectic) Euler: ``v' = v + h a(x, v, t)``, ``x' = x + h v'``."""
+
+    name, order = "symplectic_euler", 1
+    stability_extent = 2.0
+
+    def _step_impl(self, s, h):
+        v = s.v + h * self._acc(s.x, s.v, s.t)
+        return State(s.x + h * v, v, s.t + h)
+
+
+class Verlet(Integrator):
+    """Velocity Verlet. For velocity-dependent forces the closing acceleration is taken at the
+    predicted velocity ``v + h a0`` (error O(h²), so the step stays second order); without
+    damping this is exactly the symplectic, time-reversible velocity Verlet."""
+
+    name, order = "verlet", 2
+    stability_extent = 2.0
+
+    def _step_impl(self, s, h):
+        a0 = self._acc(s.x, s.v, s.t)
+        v_half = s.v + 0.5 * h * a0
+        x = s.x + h * v_half
+        a1 = self._acc(x, s.v + h * a0, s.t + h)
+        return State(x, v_half + 0.5 * h * a1, s.t + h)
+
+
+class RK4(Integrator):
+    """The classical fourth-order Runge–Kutta method on ``(x, v)``."""
+
+    name, order = "rk4", 4
+    stability_extent = 2.0 * np.sqrt(2.0)
+
+    def _step_impl(self, s, h):
+        x, v, t = s.x, s.v, s.t
+        k1x, k1v = v, self._acc(x, v, t)
+        k2x = v + 0.5 * h * k1v
+        k2v = self._acc(x + 0.5 * h * k1x, k2x, t + 0.5 * h)
+        k3x = v + 0.5 * h * k2v
+        k3v = self._acc(x + 0.5 * h * k2x, k3x, t + 0.5 * h)
+        k4x = v + h * k3v
+        k4v = self._acc(x + h * k3x, k4x, t + h)
+        return State(x + h / 6 * (k1x + 2 * k2x + 2 * k3x + k4x),
+                     v + h / 6 * (k1v + 2 * k2v + 2 * k3v + k4v), t + h)
+
+
+_SOLVER_OPTIONS = {"linear_solver": "auto", "tolerance": 1e-6, "max_iterations": 1000}
+
+
+class ImplicitIntegrator(Integrator):
+    """Shared machinery: an assembler (pattern computed once) and a linear solver, created
+    on first use so that a model is only analysed by the methods that need it."""
+
+    implicit = True
+    options = dict(_SOLVER_OPTIONS)
+
+    def __init__(self, model, monitor=None, **options):
+        super().__init__(model, monitor, **options)
+        self.assembler = SystemAssembler(model)
+        self.solver: LinearSolver = make_linear_solver(
+            self.opts["linear_solver"], self.opts["tolerance"], self.opts["max_iterations"])
+        self.n_linear_solves = 0
+        self.linear_iterations = 0
+        self.n_newton = 0
+        self._warm = None
+        self._fdof = self.assembler.free_dof
+        self._pdof = ~self._fdof
+
+    def _pinned_velocity(self, x_base, t_new, scale):
+        """Velocities (k, 3) that land the pins exactly on target: ``x_base + scale v``."""
+        pins = self.model.pins
+        if not len(pins):
+            return np.zeros((0, 3))
+        return (pins.positions(t_new) - x_base[pins.indices]) / scale
+
+    def _solve(self, A_full_data, rhs, dv_pinned):
+        """Solve ``A Δv = rhs`` (full 3n vectors) with the pinned rows of Δv prescribed:
+        ``A_FF Δv_F = rhs_F - A_FP Δv_P``. Returns the full Δv (n, 3)."""
+        n = self.model.n
+        dv = np.zeros(3 * n)
+        rhs = rhs.reshape(-1)
+        if len(self.model.pins):
+            dv[self._pdof] = dv_pinned.reshape(-1)
+            rhs = rhs - self.assembler.full(A_full_data) @ dv
+        A = self.assembler.reduced(A_full_data)
+        x0 = self._warm if self._warm is not None else None
+        sol = self.solver.solve(A, rhs[self._fdof], x0, pattern=self.assembler.pattern_id)
+        self._warm = sol
+        info = self.solver.info
+        self.n_linear_solves += 1
+        self.linear_iterations += info.iterations
+        self.last_residual = info.residual
+        if not info.converged:
+            self.n_unconverged += 1
+        dv[self._fdof] = sol
+        return dv.reshape(n, 3)
+
+    def _linearized_step(self, x, v, t, a, b, x_hat_minus_x, v_hat_minus_v, h_pin, x_pin_base,
+                         t_new):
+        """One linearized implicit solve about ``(x, v, t)``:
+
+        ``(M - a D - b K) Δv = M (v̂ - v) + a [f + K (x̂ - x + a v)]``
+
+        which is Baraff–Witkin's backward Euler for ``a = h``, ``b = h²``, ``x̂ = x``,
+        ``v̂ = v``, and Choi–Ko's BDF2 for ``a = 2h/3``, ``b = a²``. Pinned rows of Δv are
+        prescribed so the pins land on target (``x_pin_base + h_pin v'``).
+        """
+        model = self.model
+        self.n_force_evals += 1
+        f = model.forces(x, v, t)
+        K, D = self.assembler.jacobians(x, v, t)
+        A = self.assembler.system(K, D, a, b)
+        rhs = model.mass[:, None] * v_hat_minus_v + a * f
+        if K is not None:
+            rhs += a * (self.assembler.full(K) @ (x_hat_minus_x + a * v).reshape(-1)).reshape(-1, 3)
+        pins = model.pins
+        dv_p = self._pinned_velocity(x_pin_base, t_new, h_pin) - v[pins.indices]
+        dv = self._solve(A, rhs, dv_p)
+        self.last_iterations = self.solver.info.iterations
+        return v + dv
+
+
+class BackwardEuler(ImplicitIntegrator):
+    """Baraff–Witkin (1998): one linearized backward-Euler solve per step,
+    ``(M - h ∂f/∂v - h² ∂f/∂x) Δv = h (f + h ∂f/∂x v)``, ``x' = x + h (v + Δv)``."""
+
+    name, order = "backward_euler", 1
+
+    def _step_impl(self, s, h):
+        zero = np.zeros_like(s.x)
+        v_new = self._linearized_step(s.x, s.v, s.t, h, h * h, zero, zero, h, s.x, s.t + h)
+        return State(s.x + h * v_new, v_new, s.t + h)
+
+
+class BDF2(ImplicitIntegrator):
+    """Second-order backward differentiation, linearized once per step as Choi & Ko (2002):
+    ``x' = x̂ + (2h/3) v'``, ``v' = v̂ + (2h/3) a(x', v')`` with ``x̂ = (4x_n - x_{n-1})/3``,
+    ``v̂ = (4v_n - v_{n-1})/3``. The first step, and any step after a change of ``h`` or a
+    state this integrator did not produce, is a backward-Euler step."""
+
+    name, order = "bdf2", 2
+
+    def __init__(self, model, monitor=None, **options):
+        super().__init__(model, monitor, **options)
+        self._prev: State | None = None
+        self._last: State | None = None
+        self._h = None
+
+    def _step_impl(self, s, h):
+        if self._last is not s or self._h != h or self._prev is None:
+            zero = np.zeros_like(s.x)
+            v_new = self._linearized_step(s.x, s.v, s.t, h, h * h, zero, zero, h, s.x, s.t + h)
+            new = State(s.x + h * v_new, v_new, s.t + h)
+        else:
+            p = self._prev
+            beta = 2.0 / 3.0
+            x_hat = (4.0 * s.x - p.x) / 3.0
+            v_hat = (4.0 * s.v - p.v) / 3.0
+            a = beta * h
+            v_new = self._linearized_step(s.x, s.v, s.t, a, a * a, x_hat - s.x, v_hat - s.v,
+                                          a, x_hat, s.t + h)
+            new = State(x_hat + a * v_new, v_new, s.t + h)
+        self._prev, self._h = s, h
+        return new
+
+    def step(self, state, h):
+        new = super().step(state, h)
+        self._last = new
+        return new
+
+
+class ImplicitEulerNewton(ImplicitIntegrator):
+    """Backward Euler solved to a tolerance: Newton on
+    ``g(v') = M (v' - v) - h f(x + h v', v', t + h) = 0`` with a backtracking line search on
+    the incremental potential
+
+    ``Φ(v') = ½ (v' - v)ᵀ M (v' - v) + U(x + h v') + h R(x + h v', v') - h f_w · v'``
+
+    (U the potential energy, R the Rayleigh dissipation of springs and drag, f_w the forces
+    with neither, such as wind, lagged at the current iterate). Φ's gradient is g up to the
+    dependence of the damping directions on x, so where the Newton direction is not a descent
+    direction of Φ the full step is taken. Converged when ``|g_F| <= newton_tolerance · |g_F(v)|``
+    (relative to the residual at the start of the step) or when the update is below round-off.
+    """
+
+    name, order = "implicit_euler_newton", 1
+    options = {**_SOLVER_OPTIONS, "newton_tolerance": 1e-6, "max_newton_iterations": 50}
+
+    def _residual(self, x, v, t, h, v_new):
+        self.n_force_evals += 1
+        x_new = x + h * v_new
+        return self.model.mass[:, None] * (v_new - v) - h * self.model.forces(x_new, v_new, t + h)
+
+    def _merit(self, x, v, h, v_new, t_new, f_lag):
+        m = self.model
+        x_new = x + h * v_new
+        dv = v_new - v
+        phi = 0.5 * float(np.sum(m.mass * np.einsum("ij,ij->i", dv, dv)))
+        phi += m.potential_energy(x_new, t_new)
+        phi += h * sum(term.dissipation(x_new, v_new) for term in m.terms)
+        if f_lag is not None:
+            phi -= h * float(np.sum(f_lag * v_new))
+        return phi
+
+    def _lagged(self, x_new, v_new, t_new):
+        lag = [term for term in self.model.terms if not term.potential_form]
+        if not lag:
+            return None
+        return sum(term.forces(x_new, v_new, t_new) for term in lag)
+
+    def _step_impl(self, s, h):
+        m, x, v, t = self.model, s.x, s.v, s.t
+        t_new = t + h
+        v_new = v.copy()
+        if len(m.pins):
+            v_new[m.pins.indices] = self._pinned_velocity(x, t_new, h)
+        fdof = self.model.free
+        g = self._residual(x, v, t, h, v_new)
+        g0 = np.linalg.norm(g[fdof])
+        tol = self.opts["newton_tolerance"]
+        iters = 0
+        converged = g0 == 0.0
+        lin_iters = 0
+        while not converged and iters < self.opts["max_newton_iterations"]:
+            iters += 1
+            x_new = x + h * v_new
+            K, D = self.assembler.jacobians(x_new, v_new, t_new)
+            A = self.assembler.system(K, D, h, h * h)
+            delta = self._solve(A, -g, np.zeros((len(m.pins), 3)))
+            lin_iters += self.solver.info.iterations
+            f_lag = self._lagged(x_new, v_new, t_new)
+            phi0 = self._merit(x, v, h, v_new, t_new, f_lag)
+            slope = float(np.sum(g * delta))
+            alpha = 1.0
+            if slope < 0:
+                for _ in range(12):
+                    trial = self._merit(x, v, h, v_new + alpha * delta, t_new, f_lag)
+                    if trial <= phi0 + 1e-4 * alpha * slope:
+                        break
+                    alpha *= 0.5
+                else:
+                    alpha = 1.0
+            v_new = v_new + alpha * delta
+            g = self._residual(x, v, t, h, v_new)
+            small_update = alpha * np.max(np.abs(delta)) <= 1e-14 * (1.0 + np.max(np.abs(v_new)))
+            converged = np.linalg.norm(g[fdof]) <= tol * g0 or small_update
+        self.n_newton += iters
+        if not converged:
+            self.n_unconverged += 1
+        self.last_iterations = lin_iters
+        return State(x + h * v_new, v_new, t_new)
+
+
+INTEGRATORS: dict[str, type[Integrator]] = {
+    cls.name: cls for cls in (ExplicitEuler, SymplecticEuler, Verlet, RK4, BackwardEuler,
+                              ImplicitEulerNewton, BDF2)
+}
+
+
+def make_integrator(name: str, model: ClothModel, monitor: StabilityMonitor | None = None,
+                    **options) -> Integrator:
+    """The integrator registered under ``name``. Options an integrator does not take (such as
+    linear-solver settings for an explicit method) are dropped here, so one config section
+    serves every method."""
+    try:
+        cls = INTEGRATORS[name]
+    except KeyError:
+        raise ValueError(f"unknown integrator {name!r}; expected one of {sorted(INTEGRATORS)}") \
+            from None
+    return cls(model, monitor, **{k: v for k, v in options.items() if k in cls.options})

@@ -1,0 +1,195 @@
+"""Triangle meshes, procedural grids, spring topology and lumped masses.
+
+Everything here is computed once per shot from the rest shape; nothing depends on time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+_PLANES = {"xy": (0, 1, 2), "xz": (0, 2, 1), "yz": (1, 2, 0)}
+
+
+@dataclass(frozen=True)
+class TriMesh:
+    """A cloth mesh in its rest state.
+
+    Attributes
+    ----------
+    rest : (n, 3) float64
+        Rest positions, m.
+    triangles : (m, 3) int64
+        Triangles, counter-clockwise seen from the normal side.
+    quads : (q, 4) int64
+        The quads the mesh came with (grid cells, or quads of an OBJ), possibly empty. Their
+        diagonals become shear springs.
+    uvs : (n, 2) float64 or None
+        Texture coordinates, where the mesh has them.
+    grid_shape : (nx, ny) or None
+        Set for procedural grids, whose vertex ``j * nx + i`` sits at column i, row j.
+    """
+
+    rest: np.ndarray
+    triangles: np.ndarray
+    quads: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), np.int64))
+    uvs: np.ndarray | None = None
+    grid_shape: tuple[int, int] | None = None
+
+    def __post_init__(self):
+        rest = np.ascontiguousarray(self.rest, dtype=np.float64)
+        tris = np.ascontiguousarray(self.triangles, dtype=np.int64)
+        quads = np.ascontiguousarray(self.quads, dtype=np.int64).reshape(-1, 4)
+        if rest.ndim != 2 or rest.shape[1] != 3:
+            raise ValueError(f"rest positions must have shape (n, 3), got {rest.shape}")
+        if tris.ndim != 2 or tris.shape[1] != 3 or len(tris) == 0:
+            raise ValueError(f"triangles must have shape (m, 3) with m > 0, got {tris.shape}")
+        n = len(rest)
+        for name, idx in (("triangles", tris), ("quads", quads)):
+            if idx.size and (idx.min() < 0 or idx.max() >= n):
+                raise ValueError(f"{name} index a vertex outside 0..{n - 1}")
+        if not np.all(np.isfinite(rest)):
+            raise ValueError("rest positions contain NaN or infinite values")
+        object.__setattr__(self, "rest", rest)
+        object.__setattr__(self, "triangles", tris)
+        object.__setattr__(self, "quads", quads)
+        if self.uvs is not None:
+            object.__setattr__(self, "uvs", np.ascontiguousarray(self.uvs, dtype=np.float64))
+
+    @property
+    def n_vertices(self) -> int:
+        return len(self.rest)
+
+    def triangle_areas(self, x: np.ndarray | None = None) -> np.ndarray:
+        """Areas (m,) in m² of the triangles at positions ``x`` (default: rest)."""
+        x = self.rest if x is None else x
+        a, b, c = (x[self.triangles[:, k]] for k in range(3))
+        return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+
+
+def grid(size=(1.0, 1.0), resolution=(33, 33), origin=(0.0, 0.0, 0.0), plane="xy") -> TriMesh:
+    """A rectangular sheet of ``nx × ny`` vertices, each cell split into two triangles.
+
+    Parameters
+    ----------
+    size : (w, h) in m, along the plane's first and second axis.
+    resolution : (nx, ny) vertices per side, each >= 2.
+    origin : (3,) position in m of the minimum corner (vertex 0).
+    plane : "xy", "xz" or "yz"; the first axis is the grid's "x" (column), the second its "y".
+    """
+    nx, ny = (int(r) for r in resolution)
+    w, h = (float(s) for s in size)
+    if nx < 2 or ny < 2:
+        raise ValueError(f"grid resolution must be at least 2 x 2, got {nx} x {ny}")
+    if not (w > 0 and h > 0):
+        raise ValueError(f"grid size must be positive, got {w} x {h}")
+    if plane not in _PLANES:
+        raise ValueError(f"plane must be one of {sorted(_PLANES)}, got {plane!r}")
+    u, v = np.meshgrid(np.linspace(0.0, 1.0, nx), np.linspace(0.0, 1.0, ny))  # (ny, nx)
+    rest = np.zeros((nx * ny, 3))
+    a0, a1, _ = _PLANES[plane]
+    rest[:, a0] = (u * w).ravel()
+    rest[:, a1] = (v * h).ravel()
+    rest += np.asarray(origin, dtype=np.float64)
+    i, j = np.meshgrid(np.arange(nx - 1), np.arange(ny - 1))
+    v00 = (j * nx + i).ravel()
+    v10, v01, v11 = v00 + 1, v00 + nx, v00 + nx + 1
+    quads = np.stack([v00, v10, v11, v01], axis=1)
+    tris = np.concatenate([np.stack([v00, v10, v11], 1), np.stack([v00, v11, v01], 1)])
+    uvs = np.stack([u.ravel(), v.ravel()], axis=1)
+    return TriMesh(rest, tris, quads, uvs, grid_shape=(nx, ny))
+
+
+def _unique_edges(pairs: np.ndarray) -> np.ndarray:
+    e = np.sort(pairs, axis=1)
+    return np.unique(e, axis=0)
+
+
+def grid_springs(nx: int, ny: int) -> dict[str, np.ndarray]:
+    """Spring sets of a grid, as the cloth literature defines them.
+
+    structural: neighbours along rows and columns; shear: both diagonals of every cell;
+    bend: neighbours two apart along rows and columns. Each is an (k, 2) int64 array.
+    """
+    idx = np.arange(nx * ny).reshape(ny, nx)
+    structural = np.concatenate([
+        np.stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()], 1),
+        np.stack([idx[:-1, :].ravel(), idx[1:, :].ravel()], 1),
+    ])
+    shear = np.concatenate([
+        np.stack([idx[:-1, :-1].ravel(), idx[1:, 1:].ravel()], 1),
+        np.stack([idx[:-1, 1:].ravel(), idx[1:, :-1].ravel()], 1),
+    ])
+    bend = np.concatenate([
+        np.stack([idx[:, :-2].ravel(), idx[:, 2:].ravel()], 1),
+        np.stack([idx[:-2, :].ravel(), idx[2:, :].ravel()], 1),
+    ])
+    return {"structural": structural, "shear": shear, "bend": bend.reshape(-1, 2)}
+
+
+def interior_hinges(triangles: np.ndarray) -> np.ndarray:
+    """Interior edges with their two opposite vertices: (h, 4) rows ``(e0, e1, o0, o1)``.
+
+    Edges shared by more than two triangles (non-manifold) are skipped.
+    """
+    tris = np.asarray(triangles, dtype=np.int64)
+    local = np.array([[0, 1, 2], [1, 2, 0], [2, 0, 1]])
+    e = tris[:, local[:, :2]].reshape(-1, 2)          # (3m, 2) directed edges
+    opp = tris[:, local[:, 2]].reshape(-1)            # vertex opposite each edge
+    key = np.sort(e, axis=1)
+    order = np.lexsort((key[:, 1], key[:, 0]))
+    key, opp = key[order], opp[order]
+    _, start, counts = np.unique(key, axis=0, return_index=True, return_counts=True)
+    two = start[counts == 2]
+    return np.stack([key[two, 0], key[two, 1], opp[two], opp[two + 1]], axis=1)
+
+
+def mesh_springs(mesh: TriMesh) -> dict[str, np.ndarray]:
+    """Spring sets of a general mesh.
+
+    structural: the triangle edges (without the diagonals that split its quads);
+    shear: both diagonals of each quad; bend: the opposite vertices of each interior edge's
+    triangle pair.
+    """
+    if mesh.grid_shape is not None:
+        return grid_springs(*mesh.grid_shape)
+    t = mesh.triangles
+    edges = _unique_edges(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]))
+    q = mesh.quads
+    if len(q):
+        shear = _unique_edges(np.concatenate([q[:, [0, 2]], q[:, [1, 3]]]))
+        # drop the quad diagonals from the structural set: they are shear springs
+        edges = edges[~_rows_in(edges, shear)]
+    else:
+        shear = np.zeros((0, 2), np.int64)
+    hinges = interior_hinges(t)
+    bend = _unique_edges(hinges[:, 2:]) if len(hinges) else np.zeros((0, 2), np.int64)
+    bend = bend[bend[:, 0] != bend[:, 1]]
+    return {"structural": edges, "shear": shear, "bend": bend}
+
+
+def _rows_in(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Boolean mask of the rows of ``a`` (k, 2) that occur in ``b``."""
+    n = int(max(a.max(initial=0), b.max(initial=0))) + 1
+    return np.isin(a[:, 0] * n + a[:, 1], b[:, 0] * n + b[:, 1])
+
+
+def vertex_areas(mesh: TriMesh) -> np.ndarray:
+    """Lumped (barycentric) vertex areas (n,) in m²: a third of each adjacent triangle."""
+    area = mesh.triangle_areas()
+    return np.bincount(mesh.triangles.ravel(), np.repeat(area / 3.0, 3), minlength=mesh.n_vertices)
+
+
+def lumped_masses(mesh: TriMesh, density: float) -> np.ndarray:
+    """Vertex masses (n,) in kg from an area density (kg/m²).
+
+    Mass follows area, so the total is the same at every resolution and results converge as
+    the mesh is refined.
+    """
+    if not density > 0:
+        raise ValueError(f"area density must be positive, got {density}")
+    m = density * vertex_areas(mesh)
+    if np.any(m <= 0):
+        raise ValueError("some vertices belong to no triangle of positive area and get no mass")
+    return m

@@ -1,0 +1,165 @@
+"""The frozen cloth model, the small simulation state, and pins (prescribed vertices)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .forces import ForceTerm, SpringSet
+from .mesh import TriMesh
+
+Motion = Callable[[float], np.ndarray]
+"""A prescribed translation: time t in s -> (3,) offset in m from the rest position."""
+
+
+@dataclass(frozen=True)
+class State:
+    """Positions ``x`` (n, 3) in m, velocities ``v`` (n, 3) in m/s, time ``t`` in s."""
+
+    x: np.ndarray
+    v: np.ndarray
+    t: float
+
+
+@dataclass(frozen=True)
+class PinGroup:
+    """Vertices that follow their rest positions plus an optional translation ``motion(t)``.
+
+    ``velocity(t)`` (m/s) may be given; otherwise it is taken by a central difference of the
+    motion with a 1e-6 s step (exact for piecewise-linear motion away from its keys).
+    """
+
+    indices: np.ndarray
+    motion: Motion | None = None
+    velocity: Motion | None = None
+
+
+class Pins:
+    """All pinned vertices of a model. Pins are eliminated from implicit solves and set
+    exactly in explicit steps; they are never modelled as stiff springs."""
+
+    def __init__(self, rest: np.ndarray, groups: Sequence[PinGroup] = ()):
+        self.groups = tuple(groups)
+        idx = [np.asarray(g.indices, np.int64).reshape(-1) for g in self.groups]
+        self.indices = np.concatenate(idx) if idx else np.zeros(0, np.int64)
+        n = len(rest)
+        if self.indices.size and (self.indices.min() < 0 or self.indices.max() >= n):
+            raise ValueError(f"pinned vertex index outside 0..{n - 1}")
+        if len(np.unique(self.indices)) != len(self.indices):
+            raise ValueError("a vertex is pinned by more than one pin group")
+        self.rest = rest[self.indices].copy()
+        self._slices = np.cumsum([0] + [len(i) for i in idx])
+        self.moving = any(g.motion is not None for g in self.groups)
+
+    def __len__(self):
+        return len(self.indices)
+
+    def positions(self, t: float) -> np.ndarray:
+        """Prescribed positions (k, 3) at time t."""
+        out = self.rest.copy()
+        for g, a, b in zip(self.groups, self._slices[:-1], self._slices[1:]):
+            if g.motion is not None:
+                out[a:b] += np.asarray(g.motion(t), np.float64)
+        return out
+
+    def velocities(self, t: float) -> np.ndarray:
+        """Prescribed velocities (k, 3) at time t."""
+        out = np.zeros_like(self.rest)
+        eps = 1e-6
+        for g, a, b in zip(self.groups, self._slices[:-1], self._slices[1:]):
+            if g.velocity is not None:
+                out[a:b] = np.asarray(g.velocity(t), np.float64)
+            elif g.motion is not None:
+                ahead, behind = np.asarray(g.motion(t + eps)), np.asarray(g.motion(t - eps))
+                out[a:b] = (ahead - behind) / (2 * eps)
+        return out
+
+    def accelerations(self, t: float) -> np.ndarray:
+        """Prescribed accelerations (k, 3), by a central difference of the velocity."""
+        if not self.moving:
+            return np.zeros_like(self.rest)
+        eps = 1e-4
+        return (self.velocities(t + eps) - self.velocities(t - eps)) / (2 * eps)
+
+    def apply(self, x: np.ndarray, v: np.ndarray, t: float) -> None:
+        """Set pinned rows of ``x`` and ``v`` in place to their prescribed values at t."""
+        if len(self.indices):
+            x[self.indices] = self.positions(t)
+            v[self.indices] = self.velocities(t)
+
+
+@dataclass(frozen=True)
+class ClothModel:
+    """Everything that does not change during a shot: topology, masses, force terms, pins.
+
+    Attributes
+    ----------
+    mesh : the rest mesh (all garments merged).
+    mass : (n,) kg per vertex.
+    terms : the force terms the scene needs, and only those.
+    pins : the pinned vertices.
+    """
+
+    mesh: TriMesh
+    mass: np.ndarray
+    terms: tuple[ForceTerm, ...]
+    pins: Pins
+    free: np.ndarray = field(init=False)
+
+    def __post_init__(self):
+        mass = np.asarray(self.mass, np.float64)
+        if mass.shape != (self.mesh.n_vertices,) or np.any(~(mass > 0)):
+            raise ValueError("mass must be positive, one value per vertex")
+        object.__setattr__(self, "mass", mass)
+        object.__setattr__(self, "terms", tuple(self.terms))
+        free = np.ones(self.mesh.n_vertices, bool)
+        free[self.pins.indices] = False
+        object.__setattr__(self, "free", free)
+
+    @property
+    def n(self) -> int:
+        return self.mesh.n_vertices
+
+    @property
+    def springs(self) -> tuple[SpringSet, ...]:
+        return tuple(t for t in self.terms if isinstance(t, SpringSet))
+
+    @property
+    def has_jacobian(self) -> bool:
+        return any(t.pattern_x is not None or t.pattern_v is not None for t in self.terms)
+
+    def forces(self, x: np.ndarray, v: np.ndarray, t: float) -> np.ndarray:
+        """Total force (n, 3) in N."""
+        f = np.zeros_like(x)
+        for term in self.terms:
+            f += term.forces(x, v, t)
+        return f
+
+    def acceleration(self, x: np.ndarray, v: np.ndarray, t: float) -> np.ndarray:
+        """``f / m`` with pinned rows replaced by their prescribed acceleration."""
+        a = self.forces(x, v, t) / self.mass[:, None]
+        if len(self.pins):
+            a[self.pins.indices] = self.pins.accelerations(t)
+        return a
+
+    def potential_energy(self, x: np.ndarray, t: float = 0.0) -> float:
+        return float(sum(term.energy(x, t) for term in self.terms))
+
+    def kinetic_energy(self, v: np.ndarray) -> float:
+        return 0.5 * float(np.sum(self.mass * np.einsum("ij,ij->i", v, v)))
+
+    def initial_state(self, t: float = 0.0, x=None, v=None) -> State:
+        """The rest shape at rest (or given ``x``, ``v``), pins at their prescribed values."""
+        x = self.mesh.rest.copy() if x is None else np.array(x, np.float64)
+        v = np.zeros_like(x) if v is None else np.array(v, np.float64)
+        self.pins.apply(x, v, t)
+        return State(x, v, float(t))
+
+    def max_strain(self, x: np.ndarray) -> float:
+        """Largest stretch ``(l - l0)/l0`` over the structural springs (or all springs)."""
+        springs = [s for s in self.springs if s.name == "structural"] or list(self.springs)
+        if not springs:
+            return 0.0
+        return float(max(np.max(s.strain(x), initial=0.0) for s in springs))

@@ -1,0 +1,97 @@
+"""Divergence detection after every step, and the largest stable step of explicit methods."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .forces import AirDrag
+from .model import ClothModel, State
+
+
+class DivergenceError(RuntimeError):
+    """A simulation left the physically meaningful range.
+
+    Attributes
+    ----------
+    step : index of the step (0-based, counted by the integrator) that tripped.
+    time : s, the time the diverged state would have had.
+    kind : what tripped: ``"nan"``, ``"strain"`` or ``"energy"``.
+    reason : the same in words, with the numbers.
+    max_strain : the largest structural strain of the diverged state (nan if not finite).
+    suggested_dt : a step (s) that should be stable, or None where no step is (explicit Euler
+        on undamped springs).
+    advice : one sentence for the user.
+    """
+
+    def __init__(self, step: int, time: float, kind: str, reason: str, max_strain: float,
+                 dt: float, suggested_dt: float | None, advice: str = ""):
+        self.step, self.time, self.kind, self.reason = step, time, kind, reason
+        self.max_strain, self.dt = max_strain, dt
+        self.suggested_dt, self.advice = suggested_dt, advice
+        hint = (f"; try a step of at most {suggested_dt:.3g} s" if suggested_dt
+                else "")
+        super().__init__(
+            f"diverged at step {step} (t = {time:.4g} s, dt = {dt:.3g} s): {reason}; "
+            f"max strain {max_strain:.3g}{hint}{'. ' + advice if advice else ''}")
+
+
+def stiffness_bounds(model: ClothModel) -> tuple[float, float]:
+    """Estimates of the fastest mode of the free vertices: ``(ω_max² in 1/s², γ at that
+    vertex in 1/s)``.
+
+    Per vertex ``ω² ≈ 2 Σ k_s / m`` and ``γ ≈ (2 Σ k_d + drag) / m`` over the springs at the
+    vertex (exact for the highest mode of a uniform chain, an upper bound in the Gershgorin
+    sense for a grid). Only free vertices count: pinned ones are not integrated.
+    """
+    n = model.n
+    ks, kd = np.zeros(n), np.zeros(n)
+    for s in model.springs:
+        for col in (0, 1):
+            ks += np.bincount(s.edges[:, col], s.ks, minlength=n)
+            kd += np.bincount(s.edges[:, col], s.kd, minlength=n)
+    for term in model.terms:
+        if isinstance(term, AirDrag):
+            kd += 0.5 * term.c
+    w2 = 2.0 * ks / model.mass
+    gamma = 2.0 * kd / model.mass
+    free = model.free
+    if not free.any() or not np.any(w2[free] > 0):
+        return 0.0, 0.0
+    i = np.flatnonzero(free)[np.argmax(w2[free])]
+    return float(w2[i]), float(gamma[i])
+
+
+class StabilityMonitor:
+    """Checks a state after a step: finite numbers, structural strain below ``max_strain``,
+    kinetic energy below ``½ M max_speed²``.
+
+    Parameters
+    ----------
+    max_strain : dimensionless; 1.0 means a spring stretched to twice its rest length.
+    max_speed : m/s; the kinetic-energy limit is that of the whole cloth moving this fast.
+    """
+
+    def __init__(self, model: ClothModel, max_strain: float = 1.0, max_speed: float = 100.0):
+        self.model = model
+        self.max_strain = float(max_strain)
+        self.energy_limit = 0.5 * float(np.sum(model.mass)) * float(max_speed) ** 2
+
+    def check(self, state: State, step: int, dt: float, integrator) -> None:
+        model = self.model
+        finite = bool(np.all(np.isfinite(state.x)) and np.all(np.isfinite(state.v)))
+        strain = model.max_strain(state.x) if finite else float("nan")
+        reason = None
+        if not finite:
+            reason = "nan"
+        elif strain > self.max_strain:
+            reason = "strain"
+        elif model.kinetic_energy(state.v) > self.energy_limit:
+            reason = "energy"
+        if reason is None:
+            return
+        suggested, advice = integrator.suggest_step(dt)
+        raise DivergenceError(step, state.t, reason, {
+            "nan": "positions or velocities are not finite",
+            "strain": f"strain {strain:.3g} beyond the limit {self.max_strain:.3g}",
+            "energy": f"kinetic energy beyond {self.energy_limit:.3g} J",
+        }[reason], strain, dt, suggested, advice)
