@@ -211,6 +211,11 @@ class IntegratorConfig(_Model):
     max_newton_iterations: Annotated[int, Strict(), Field(ge=1)] = Field(
         50, description="Newton iteration cap (count)."
     )
+    strain_limit: NonNegativeFloat = Field(
+        0.1, description="Implicit integrators: after each step, project structural springs "
+        "onto strain <= this (dimensionless; 0.1 = 10 % stretch, Provot 1995 / Goldenthal et al. "
+        "2007 fast projection); 0 = off."
+    )
     iterations: Annotated[int, Strict(), Field(ge=1)] = Field(
         10, description="Iterations per step for iterative-in-time integrators, e.g. "
         "projective dynamics (count)."
@@ -481,8 +486,53 @@ class ModuliConfig(_Model):
     )
 
 
+class PlasticityConfig(_Model):
+    """Bending plasticity: rest angles creep toward the current fold beyond a yield angle."""
+
+    yield_angle: PositiveFloat = Field(description="Fold beyond the rest angle in rad at which "
+                                       "the cloth starts to crease, > 0.")
+    rate: PositiveFloat = Field(description="Creep rate in 1/s: the excess fold sets in over "
+                                "about 1/rate s.")
+
+
 class ContinuumConfig(_Model):
-    """Parameters of the continuum model (reserved; none yet)."""
+    """Parameters of the continuum model (solvers.fem.continuum_terms).
+
+    ``warp``, ``weft``, ``shear`` and ``bend`` default to the material's moduli (``stretch``,
+    ``stretch``, ``shear``, ``bend``); see ``parameters``.
+    """
+
+    warp: PositiveFloat | None = Field(None, description="Stretch stiffness along the warp "
+                                       "(grid first axis / texture u) in N/m; default "
+                                       "moduli.stretch.")
+    weft: PositiveFloat | None = Field(None, description="Stretch stiffness along the weft "
+                                       "(second axis / texture v) in N/m; default "
+                                       "moduli.stretch.")
+    shear: PositiveFloat | None = Field(None, description="In-plane shear stiffness in N/m "
+                                        "(per rad); default moduli.shear.")
+    bend: PositiveFloat | None = Field(None, description="Bending rigidity in N*m; default "
+                                       "moduli.bend.")
+    poisson: Annotated[float, Strict(), Field(ge=0.0, lt=1.0)] = Field(
+        0.0, description="Warp-weft coupling C12/sqrt(C11*C22) (dimensionless, in [0, 1)).")
+    damping: NonNegativeFloat = Field(
+        0.0, description="Stiffness-proportional (Rayleigh) damping time in s, >= 0: viscous "
+        "stress = damping * elastic stiffness * strain rate, for stretch and bending.")
+    plasticity: PlasticityConfig | None = Field(None, description="Bending plasticity; "
+                                                "absent = elastic.")
+
+    def parameters(self, moduli: ModuliConfig) -> dict[str, Any]:
+        """Keyword arguments of ``solvers.fem.continuum_terms`` (besides the mesh)."""
+        p = self.plasticity
+        return {
+            "warp": self.warp if self.warp is not None else moduli.stretch,
+            "weft": self.weft if self.weft is not None else moduli.stretch,
+            "shear": self.shear if self.shear is not None else moduli.shear,
+            "bend": self.bend if self.bend is not None else moduli.bend,
+            "poisson": self.poisson,
+            "damping": self.damping,
+            "yield_angle": None if p is None else p.yield_angle,
+            "plastic_rate": 0.0 if p is None else p.rate,
+        }
 
 
 def _partial_moduli(schema: dict) -> None:
@@ -511,7 +561,7 @@ class MaterialConfig(_Model):
     moduli: ModuliConfig | None = Field(None, description="Physical moduli.",
                                         json_schema_extra=_partial_moduli)
     continuum: ContinuumConfig | None = Field(None, description="Continuum-model parameters "
-                                              "(reserved).")
+                                              "(model: continuum only).")
 
     @classmethod
     def __get_pydantic_json_schema__(
@@ -631,6 +681,106 @@ class WindConfig(_Model):
         return c
 
 
+# --------------------------------------------------------------------------- colliders
+class ColliderMotion(_Model):
+    """Rigid motion of a collider: a translation and a rotation (Euler XYZ, degrees) about the
+    collider's pivot (sphere/box centre, capsule midpoint, plane point, mesh bounding-box
+    centre), both keyframed by frame (see pipeline.curves.Curve)."""
+
+    translate: Vec3Curve | None = Field(None, description="Offset in m: a 3-vector or "
+                                        "{keys: [[frame, [x, y, z]], ...], interpolation}.")
+    rotate: Vec3Curve | None = Field(None, description="Euler angles XYZ (extrinsic) in "
+                                     "degrees: a 3-vector or a keyframed curve of 3-vectors.")
+
+
+class _ColliderBase(_Model):
+    name: Identifier = Field(description="Collider name, [A-Za-z0-9_.-]+, unique in the shot.")
+    thickness: PositiveFloat = Field(0.005, description="Contact layer in m: the cloth is "
+                                     "kept this far from the surface.")
+    friction: NonNegativeFloat = Field(0.3, description="Coulomb friction coefficient "
+                                       "(dimensionless).")
+    motion: ColliderMotion | None = Field(None, description="Optional rigid motion; None = "
+                                          "static.")
+
+
+class PlaneColliderConfig(_ColliderBase):
+    """An infinite plane; the cloth stays on the side the normal points to."""
+
+    type: Literal["plane"]
+    point: Vec3 = Field((0.0, 0.0, 0.0), description="A point of the plane in m.")
+    normal: Vec3 = Field((0.0, 0.0, 1.0), description="Outward normal (any nonzero length).")
+
+
+class SphereColliderConfig(_ColliderBase):
+    """A solid sphere."""
+
+    type: Literal["sphere"]
+    center: Vec3 = Field(description="Centre in m.")
+    radius: PositiveFloat = Field(description="Radius in m.")
+
+
+class BoxColliderConfig(_ColliderBase):
+    """A solid box."""
+
+    type: Literal["box"]
+    center: Vec3 = Field(description="Centre in m.")
+    size: tuple[PositiveFloat, PositiveFloat, PositiveFloat] = Field(
+        description="Full edge lengths along the box axes in m.")
+    rotation_deg: Vec3 = Field((0.0, 0.0, 0.0), description="Orientation of the box axes: "
+                               "Euler XYZ (extrinsic) in degrees.")
+
+
+class CapsuleColliderConfig(_ColliderBase):
+    """All points within ``radius`` of the segment a-b."""
+
+    type: Literal["capsule"]
+    a: Vec3 = Field(description="First end of the axis in m.")
+    b: Vec3 = Field(description="Second end of the axis in m (!= a).")
+    radius: PositiveFloat = Field(description="Radius in m.")
+
+
+class MeshColliderConfig(_ColliderBase, MeshConfig):
+    """A rigid triangle mesh read from a file (path/prim/scale as for mesh garments);
+    counter-clockwise faces point out."""
+
+    type: Literal["mesh"]
+
+
+ColliderConfig = Annotated[
+    Union[PlaneColliderConfig, SphereColliderConfig, BoxColliderConfig,  # noqa: UP007
+          CapsuleColliderConfig, MeshColliderConfig],
+    Field(discriminator="type"),
+]
+
+
+_COLLIDER_TYPES = {"plane": PlaneColliderConfig, "sphere": SphereColliderConfig,
+                   "box": BoxColliderConfig, "capsule": CapsuleColliderConfig,
+                   "mesh": MeshColliderConfig}
+
+
+class SelfCollisionConfig(_Model):
+    """Cloth-cloth repulsion between vertices that are not neighbours at rest."""
+
+    thickness: PositiveFloat = Field(description="Distance in m kept between layers; should be "
+                                     "at least about the edge length.")
+    stiffness: PositiveFloat | None = Field(None, description="Repulsion in N/m; default "
+                                            "0.5 * min vertex mass / dt^2 (explicit force).")
+
+
+class ContactConfig(_Model):
+    """Contact parameters shared by all colliders (see solvers.collisions)."""
+
+    stiffness: PositiveFloat | None = Field(None, description="Penalty stiffness k_c in N/m; "
+                                            "default m_i / dt^2 + 10 * (sum of spring "
+                                            "stiffness at the vertex) for implicit "
+                                            "integrators, 0.5 m_i / dt^2 for explicit ones.")
+    friction_damping: PositiveFloat = Field(100.0, description="Static-friction damper as a "
+                                            "multiple of m_i / dt (dimensionless); explicit "
+                                            "integrators use at most 1.")
+    self_collision: SelfCollisionConfig | None = Field(None, description="Self-contact; "
+                                                       "absent = off.")
+
+
 # --------------------------------------------------------------------------- the shot
 class ShotConfig(_Model):
     """A whole shot: timing, global forces, solver, garments, wind and outputs."""
@@ -657,8 +807,12 @@ class ShotConfig(_Model):
     outputs: tuple[OutputFormat, ...] = Field(
         ("npz",), min_length=1, description="Cache formats to write, no duplicates."
     )
-    colliders: tuple[Any, ...] = Field(
-        (), max_length=0, description="Reserved for a later issue: must be empty."
+    colliders: tuple[ColliderConfig, ...] = Field(
+        (), description="Rigid colliders (plane, sphere, box, capsule, mesh); empty = none."
+    )
+    contact: ContactConfig = Field(
+        default_factory=ContactConfig, description="Contact stiffness, friction damping and "
+        "self-collision."
     )
 
     @field_validator("garments")
@@ -682,12 +836,19 @@ class ShotConfig(_Model):
 
     @field_validator("colliders", mode="before")
     @classmethod
-    def _no_colliders(cls, value: Any) -> Any:
-        if value is None:
-            return ()
-        if isinstance(value, list | tuple) and value:
-            raise ValueError("colliders are not supported yet: leave the list empty")
-        return value
+    def _none_is_empty(cls, value: Any) -> Any:
+        return () if value is None else value
+
+    @field_validator("colliders")
+    @classmethod
+    def _unique_collider_names(cls, colliders: tuple) -> tuple:
+        seen: dict[str, int] = {}
+        for k, c in enumerate(colliders):
+            if c.name in seen:
+                raise _At((k, "name"), f"duplicate collider name '{c.name}' (also colliders."
+                          f"{seen[c.name]})")
+            seen[c.name] = k
+        return colliders
 
     @property
     def dt(self) -> float:
@@ -875,6 +1036,10 @@ def _map_errors(exc: ValidationError, source: _Source) -> list[ConfigError]:
     for e in raw:
         loc: KeyPath = tuple(e["loc"])
         kind = e["type"]
+        tagged = None   # a collider's discriminator tag is not a YAML key: drop it
+        if len(loc) > 2 and loc[0] == "colliders" and loc[2] in _COLLIDER_TYPES:
+            tagged = _COLLIDER_TYPES[loc[2]]
+            loc = loc[:2] + loc[3:]
         if kind == "too_short" and any(
             len(o["loc"]) > len(loc) and tuple(o["loc"][: len(loc)]) == loc for o in raw
         ):
@@ -886,7 +1051,8 @@ def _map_errors(exc: ValidationError, source: _Source) -> list[ConfigError]:
         elif kind == "value_error" and cause is not None:
             message = str(cause)
         elif kind == "extra_forbidden":
-            valid = _fields_at(ShotConfig, loc[:-1]) or []
+            valid = (list(tagged.model_fields) if tagged is not None and len(loc) == 3
+                     else _fields_at(ShotConfig, loc[:-1]) or [])
             name = str(loc[-1])
             close = difflib.get_close_matches(name, valid, n=1)
             hint = f" (did you mean '{close[0]}'?)" if close else \
@@ -1015,6 +1181,7 @@ __all__ = [
     "MonitorConfig",
     "PinConfig",
     "PinMotion",
+    "PlasticityConfig",
     "ShotConfig",
     "SpringSet",
     "SpringsConfig",

@@ -31,6 +31,16 @@ Natural rubber sheet: E ~ 1.5 MPa, nu ~ 0.5, h ~ 0.9 mm.
 
 *Damping* is a dimensionless ratio of critical damping per spring. It is a numerical tuning
 choice (0.01-0.05 looks like cloth), not a measured material property.
+
+Continuum model (``model: continuum``)
+--------------------------------------
+The same moduli drive ``solvers.fem``: ``warp = weft = stretch``, ``shear = shear``,
+``bend = bend`` and ``poisson = 0`` unless the material's ``continuum`` block says otherwise
+(``ContinuumConfig.parameters``). The spring damping ratio has no continuum meaning and is not
+used; the continuum damping is a time in s (``continuum.damping``). ``as_continuum`` gives the
+full plane-stress values instead: for the isotropic plates ``warp = weft = E h / (1 - nu^2)``
+and ``poisson = nu``; the woven fabrics stay at ``warp = weft = stretch``, ``poisson = 0``
+(their warp/weft difference is not in the sources above).
 """
 
 from __future__ import annotations
@@ -58,6 +68,8 @@ class MaterialPreset:
         Damping ratio (dimensionless): the fraction of critical damping of each spring.
     note : str
         Where the numbers come from and how trustworthy they are.
+    poisson : float
+        Poisson ratio (dimensionless) of the isotropic plates; 0 for the woven fabrics.
     """
 
     name: str
@@ -67,6 +79,7 @@ class MaterialPreset:
     bend: float
     damping: float
     note: str
+    poisson: float = 0.0
 
     def as_material(self) -> dict:
         """The preset as a ``moduli``-style material mapping (config form, SI units)."""
@@ -83,6 +96,14 @@ class MaterialPreset:
         }
 
 
+    def as_continuum(self) -> dict:
+        """The preset's ``continuum`` block (N/m, N m): plane-stress stiffness C11, C22 and the
+        coupling ratio C12 / sqrt(C11 C22) (see the module docstring)."""
+        c11 = self.stretch / (1.0 - self.poisson**2)
+        return {"warp": c11, "weft": c11, "shear": self.shear, "bend": self.bend,
+                "poisson": self.poisson}
+
+
 def _plate(name: str, density: float, e: float, nu: float, h: float, damping: float,
            note: str) -> MaterialPreset:
     """Moduli of an isotropic thin plate of Young's modulus ``e`` [Pa], thickness ``h`` [m]."""
@@ -94,6 +115,7 @@ def _plate(name: str, density: float, e: float, nu: float, h: float, damping: fl
         bend=e * h**3 / (12.0 * (1.0 - nu**2)),
         damping=damping,
         note=note,
+        poisson=nu,
     )
 
 
@@ -132,4 +154,12 @@ PRESETS: dict[str, MaterialPreset] = {
     )
 }
 
-__all__ = ["PRESETS", "MaterialPreset"]
+def continuum_parameters(material) -> dict:
+    """Keyword arguments of ``solvers.fem.continuum_terms`` for a validated
+    ``MaterialConfig`` with ``model: continuum`` (see ``ContinuumConfig.parameters``)."""
+    from pipeline.config import ContinuumConfig  # config imports this module
+
+    return (material.continuum or ContinuumConfig()).parameters(material.moduli)
+
+
+__all__ = ["PRESETS", "MaterialPreset", "continuum_parameters"]

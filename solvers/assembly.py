@@ -14,9 +14,12 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from .forces import SpringSet
+from .kernels import spring_jacobians, use_compiled
 from .model import ClothModel
 
 _I3 = np.arange(3)
+_NO_DATA = np.zeros(0)   # stands in for D where a spring set has no damping
 
 
 def _expand(pattern_rows, pattern_cols):
@@ -39,10 +42,13 @@ class SystemAssembler:
     """Builds ``K = df/dx`` (definite part) and ``D = df/dv`` into a fixed CSR pattern, and the
     implicit matrix ``A = M - a D - b K`` restricted to the free degrees of freedom.
 
+    ``compiled`` selects the numba kernel for the spring blocks (None: where numba is
+    available, see ``solvers.kernels``); other terms always take the vectorized scatter.
+
     Work counters: ``n_assemblies``.
     """
 
-    def __init__(self, model: ClothModel):
+    def __init__(self, model: ClothModel, compiled: bool | None = None):
         self.model = model
         n = model.n
         self.n = n
@@ -59,12 +65,12 @@ class SystemAssembler:
         self.indices = (ukey % (3 * n)).astype(np.int64)
         self.nnz = len(ukey)
 
-        def channel(kind):
+        def channel(kind, skip_springs=False):
             terms, offsets, data_idx, raw_idx, signs = [], [], [], [], []
             off = 0
             for term in model.terms:
                 p = term.pattern_x if kind == "x" else term.pattern_v
-                if p is None:
+                if p is None or (skip_springs and type(term) is SpringSet):
                     continue
                 n_raw = int(p.src.max()) + 1 if len(p.src) else 0
                 r, c = _expand(p.rows, p.cols)
@@ -85,6 +91,19 @@ class SystemAssembler:
 
         self._x = channel("x")
         self._v = channel("v")
+        self.compiled = use_compiled(compiled)
+        if self.compiled:
+            # springs: blocks written by the kernel; the other terms keep their scatter
+            self._springs = []
+            for s in (t for t in model.terms if type(t) is SpringSet):
+                i, j = (np.ascontiguousarray(s.edges[:, c]) for c in (0, 1))
+                blocks = [(i, i), (i, j), (j, i), (j, j)]
+                pos = np.stack([np.searchsorted(
+                    ukey, (3 * r[:, None] + _I3) * (3 * n) + 3 * c[:, None])
+                    for r, c in blocks], axis=1)                     # (k, 4, 3)
+                self._springs.append((s, i, j, pos))
+            self._x_rest = channel("x", skip_springs=True)
+            self._v_rest = channel("v", skip_springs=True)
         diag_r = np.repeat(3 * np.arange(n), 3) + np.tile(_I3, n)
         self._diag = np.searchsorted(ukey, diag_r * (3 * n) + diag_r)
         self._mass_data = np.zeros(self.nnz)
@@ -119,7 +138,22 @@ class SystemAssembler:
         """CSR data arrays (K, D) of ``df/dx`` (definite part) and ``df/dv``; either may be
         None when no term contributes."""
         self.n_assemblies += 1
+        if self.compiled:
+            return self._compiled_values(x, v, t)
         return self._values(self._x, x, v, t, "x"), self._values(self._v, x, v, t, "v")
+
+    def _compiled_values(self, x, v, t):
+        K = np.zeros(self.nnz) if self._x is not None else None
+        D = np.zeros(self.nnz) if self._v is not None else None
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        for s, i, j, pos in self._springs:
+            with_d = s.pattern_v is not None
+            spring_jacobians(x, v, i, j, s.l0, s.ks, s.kd, pos, K,
+                             D if with_d else _NO_DATA, with_d)
+        for data, ch, kind in ((K, self._x_rest, "x"), (D, self._v_rest, "v")):
+            if ch is not None:
+                data += self._values(ch, x, v, t, kind)
+        return K, D
 
     def system(self, K, D, a: float, b: float):
         """Full data of ``A = M - a D - b K`` (pass the arrays from ``jacobians``)."""

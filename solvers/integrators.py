@@ -15,6 +15,7 @@ from .assembly import SystemAssembler
 from .linear import LinearSolver, make_linear_solver
 from .model import ClothModel, State
 from .monitor import StabilityMonitor, stiffness_bounds
+from .strain_limit import StrainLimiter
 
 
 class Integrator:
@@ -49,11 +50,16 @@ class Integrator:
         self.last_iterations = 0
         self.last_residual = 0.0
         self.n_unconverged = 0
+        self._plastic = [t for t in model.terms if hasattr(t, "update_plasticity")]
 
     def step(self, state: State, h: float) -> State:
         """Advance ``state`` by ``h`` seconds; raises DivergenceError from the monitor."""
-        new = self._step_impl(state, float(h))
+        new = self._post_step(self._step_impl(state, float(h)), float(h))
+        for projection in self.model.projections:   # e.g. contact's continuous check
+            new = projection.project(state, new, float(h))
         self.model.pins.apply(new.x, new.v, new.t)
+        for term in self._plastic:   # stateful rest shapes (bending plasticity) creep
+            term.update_plasticity(new.x, float(h))
         if self.monitor is not None:
             self.monitor.check(new, self.n_steps, h, self)
         self.n_steps += 1
@@ -61,6 +67,10 @@ class Integrator:
 
     def _step_impl(self, state: State, h: float) -> State:
         raise NotImplementedError
+
+    def _post_step(self, new: State, h: float) -> State:
+        """A correction applied to every step's result before pins and the monitor."""
+        return new
 
     def _acc(self, x, v, t):
         self.n_force_evals += 1
@@ -142,12 +152,18 @@ class RK4(Integrator):
                      v + h / 6 * (k1v + 2 * k2v + 2 * k3v + k4v), t + h)
 
 
-_SOLVER_OPTIONS = {"linear_solver": "auto", "tolerance": 1e-6, "max_iterations": 1000}
+_SOLVER_OPTIONS = {"linear_solver": "auto", "tolerance": 1e-6, "max_iterations": 1000,
+                   "strain_limit": 0.0}
 
 
 class ImplicitIntegrator(Integrator):
     """Shared machinery: an assembler (pattern computed once) and a linear solver, created
-    on first use so that a model is only analysed by the methods that need it."""
+    on first use so that a model is only analysed by the methods that need it.
+
+    Option ``strain_limit`` (dimensionless, 0 = off): after each step, project the structural
+    springs onto ``strain <= strain_limit`` (solvers.strain_limit), correcting velocities by
+    the same displacement / h.
+    """
 
     implicit = True
     options = dict(_SOLVER_OPTIONS)
@@ -163,6 +179,19 @@ class ImplicitIntegrator(Integrator):
         self._warm = None
         self._fdof = self.assembler.free_dof
         self._pdof = ~self._fdof
+        self.limiter = None
+        if self.opts["strain_limit"] > 0:
+            structural = [t for t in model.springs if t.name == "structural"] or model.springs
+            if structural:
+                inv_mass = np.where(model.free, 1.0 / model.mass, 0.0)
+                self.limiter = StrainLimiter(list(structural), inv_mass,
+                                             self.opts["strain_limit"])
+
+    def _post_step(self, new: State, h: float) -> State:
+        if self.limiter is None:
+            return new
+        x = self.limiter.project(new.x)
+        return State(x, new.v + (x - new.x) / h, new.t)
 
     def _pinned_velocity(self, x_base, t_new, scale):
         """Velocities (k, 3) that land the pins exactly on target: ``x_base + scale v``."""
@@ -209,6 +238,11 @@ class ImplicitIntegrator(Integrator):
         K, D = self.assembler.jacobians(x, v, t)
         A = self.assembler.system(K, D, a, b)
         rhs = model.mass[:, None] * v_hat_minus_v + a * f
+        # explicit time dependence (contact with moving colliders): f(x, t') ≈ f + ∂f/∂t (t' - t)
+        rates = [r for term in model.terms
+                 if (r := getattr(term, "force_rate", lambda *_: None)(x, v, t)) is not None]
+        if rates:
+            rhs += a * (t_new - t) * sum(rates)
         if K is not None:
             rhs += a * (self.assembler.full(K) @ (x_hat_minus_x + a * v).reshape(-1)).reshape(-1, 3)
         pins = model.pins
@@ -277,8 +311,8 @@ class ImplicitEulerNewton(ImplicitIntegrator):
     (U the potential energy, R the Rayleigh dissipation of springs and drag, f_w the forces
     with neither, such as wind, lagged at the current iterate). Φ's gradient is g up to the
     dependence of the damping directions on x, so where the Newton direction is not a descent
-    direction of Φ the full step is taken. Converged when ``|g_F| <= newton_tolerance · |g_F(v)|``
-    (relative to the residual at the start of the step) or when the update is below round-off.
+    direction of Φ the full step is taken. Converged when ``|g_F| <= newton_tolerance · max|g_F|``
+    (relative to the largest residual seen in the step) or when the update is below round-off.
     """
 
     name, order = "implicit_euler_newton", 1
@@ -318,6 +352,9 @@ class ImplicitEulerNewton(ImplicitIntegrator):
         tol = self.opts["newton_tolerance"]
         iters = 0
         converged = g0 == 0.0
+        # relative to the largest residual of the step: a step from rest starts from a tiny
+        # residual (h m g) while the intermediate ones are orders of magnitude larger
+        g_scale = g0
         lin_iters = 0
         while not converged and iters < self.opts["max_newton_iterations"]:
             iters += 1
@@ -341,7 +378,9 @@ class ImplicitEulerNewton(ImplicitIntegrator):
             v_new = v_new + alpha * delta
             g = self._residual(x, v, t, h, v_new)
             small_update = alpha * np.max(np.abs(delta)) <= 1e-14 * (1.0 + np.max(np.abs(v_new)))
-            converged = np.linalg.norm(g[fdof]) <= tol * g0 or small_update
+            g_norm = np.linalg.norm(g[fdof])
+            g_scale = max(g_scale, g_norm)
+            converged = g_norm <= tol * g_scale or small_update
         self.n_newton += iters
         if not converged:
             self.n_unconverged += 1
@@ -366,3 +405,8 @@ def make_integrator(name: str, model: ClothModel, monitor: StabilityMonitor | No
         raise ValueError(f"unknown integrator {name!r}; expected one of {sorted(INTEGRATORS)}") \
             from None
     return cls(model, monitor, **{k: v for k, v in options.items() if k in cls.options})
+
+
+# projective.py subclasses Integrator, so it is imported after it and registers itself in
+# INTEGRATORS (whichever of the two modules is imported first)
+from . import projective  # noqa: E402,F401

@@ -8,10 +8,17 @@ and flagged in ``converged``; the integrators pass it up, it is never silent.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from functools import cache
 
-import numpy as np
-import scipy.sparse as sp
+# MKL's conditional numerical reproducibility: PARDISO's threaded reductions otherwise differ
+# between identical runs (measured: up to 2e-7 m on the stiff sheet after 120 frames). Set
+# before MKL is first loaded (pypardiso loads it lazily); a user's own MKL_CBWR wins.
+os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
+
+import numpy as np  # noqa: E402
+import scipy.sparse as sp  # noqa: E402
 import scipy.sparse.linalg as spla
 
 
@@ -177,6 +184,7 @@ LINEAR_SOLVERS: dict[str, type[LinearSolver]] = {
 }
 
 
+@cache  # constructing a PyPardisoSolver globs sys.prefix for mkl_rt: ~0.7 s a call
 def pardiso_available() -> bool:
     try:
         import pypardiso

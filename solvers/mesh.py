@@ -166,6 +166,9 @@ def mesh_springs(mesh: TriMesh) -> dict[str, np.ndarray]:
     hinges = interior_hinges(t)
     bend = _unique_edges(hinges[:, 2:]) if len(hinges) else np.zeros((0, 2), np.int64)
     bend = bend[bend[:, 0] != bend[:, 1]]
+    if len(bend) and len(shear):
+        # the hinge across a quad's own diagonal pairs the other diagonal: already shear
+        bend = bend[~_rows_in(bend, shear)]
     return {"structural": edges, "shear": shear, "bend": bend}
 
 

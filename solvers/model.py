@@ -100,12 +100,16 @@ class ClothModel:
     mass : (n,) kg per vertex.
     terms : the force terms the scene needs, and only those.
     pins : the pinned vertices.
+    projections : post-step corrections, each with ``project(old, new, h) -> State``, applied
+        in order by every integrator after its step and before the pins (contact's
+        continuous collision check, self-contact impulses; see solvers.collisions).
     """
 
     mesh: TriMesh
     mass: np.ndarray
     terms: tuple[ForceTerm, ...]
     pins: Pins
+    projections: tuple = ()
     free: np.ndarray = field(init=False)
 
     def __post_init__(self):
@@ -114,6 +118,7 @@ class ClothModel:
             raise ValueError("mass must be positive, one value per vertex")
         object.__setattr__(self, "mass", mass)
         object.__setattr__(self, "terms", tuple(self.terms))
+        object.__setattr__(self, "projections", tuple(self.projections))
         free = np.ones(self.mesh.n_vertices, bool)
         free[self.pins.indices] = False
         object.__setattr__(self, "free", free)
@@ -158,8 +163,11 @@ class ClothModel:
         return State(x, v, float(t))
 
     def max_strain(self, x: np.ndarray) -> float:
-        """Largest stretch ``(l - l0)/l0`` over the structural springs (or all springs)."""
+        """Largest stretch over the structural springs (or all springs), ``(l - l0)/l0``, and
+        the continuum terms that report a strain (a membrane's largest principal strain)."""
         springs = [s for s in self.springs if s.name == "structural"] or list(self.springs)
-        if not springs:
+        others = [t for t in self.terms if hasattr(t, "strain") and not isinstance(t, SpringSet)]
+        measured = springs + others
+        if not measured:
             return 0.0
-        return float(max(np.max(s.strain(x), initial=0.0) for s in springs))
+        return float(max(np.max(t.strain(x), initial=0.0) for t in measured))

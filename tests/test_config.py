@@ -258,8 +258,10 @@ REJECTED = [
     ("output format", 1, "shot: s\noutputs: [npz, mp4]", 2, "outputs.1", "'npz'"),
     ("duplicate output", 1, "shot: s\noutputs: [npz, usd, npz]", 2, "outputs.2",
      "duplicate output 'npz'"),
-    ("colliders reserved", 1, "shot: s\ncolliders: [{sphere: 1}]", 2, "colliders",
-     "not supported yet"),
+    ("collider without type", 1, "shot: s\ncolliders: [{sphere: 1}]", 2, "colliders.0",
+     "discriminator 'type'"),
+    ("collider unknown key", 1, "shot: s\ncolliders: [{name: b, type: box, center: [0, 0, 0],"
+     " size: [1, 1, 1], sise: 1}]", 2, "colliders.0.sise", "did you mean 'size'?"),
     ("no pin selector", 13, "- motion: {translate: [0, 0, 1]}", 13, "garments.0.pins.0",
      "exactly one of corner, edge, indices, box"),
     ("duplicate yaml key", 2, "fps: 24\nfps: 25", 3, "fps", "duplicate key 'fps'"),

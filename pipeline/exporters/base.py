@@ -19,7 +19,8 @@ from __future__ import annotations
 
 import abc
 import os
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
@@ -55,7 +56,7 @@ class GarmentTopology:
 
 @dataclass(frozen=True)
 class ColliderInfo:
-    """A collider in the shot (exporters may ignore it for now).
+    """A rigid collider in the shot, for display.
 
     Attributes
     ----------
@@ -63,10 +64,37 @@ class ColliderInfo:
         Collider name.
     kind : str
         One of ``"plane"``, ``"sphere"``, ``"box"``, ``"capsule"``, ``"mesh"``.
+    vertices : ndarray, shape (k, 3), float64
+        A display triangulation in the collider's own frame [m] (a finite square for a plane).
+    faces : ndarray, shape (m, 3), int32
+        Its triangles.
+    params : dict
+        The shape in the collider frame [m]: ``center``/``radius`` (sphere), ``center``/
+        ``half_extents``/``rotation`` (box, rotation (3, 3)), ``a``/``b``/``radius``
+        (capsule), ``point``/``normal`` (plane); empty for a mesh.
+    transform : callable or None
+        ``t [s since frame_start] -> (R (3, 3), p (3,) [m])``, world = R @ local + p; None
+        for a static collider.
     """
 
     name: str
     kind: str
+    vertices: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int32))
+    params: dict = field(default_factory=dict)
+    transform: Callable[[float], tuple[np.ndarray, np.ndarray]] | None = None
+
+    def pose(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(R, p) at time t [s]; the identity for a static collider."""
+        if self.transform is None:
+            return np.eye(3), np.zeros(3)
+        R, p = self.transform(t)
+        return np.asarray(R, np.float64), np.asarray(p, np.float64)
+
+    def world_vertices(self, t: float) -> np.ndarray:
+        """The display vertices (k, 3) placed at time t [s]."""
+        R, p = self.pose(t)
+        return np.asarray(self.vertices, np.float64) @ R.T + p
 
 
 @dataclass(frozen=True)
@@ -88,6 +116,9 @@ class ShotInfo:
         ``"Z"`` or ``"Y"``.
     meters_per_unit : float
         Scene unit [m]; positions are always given in metres, this is metadata for viewers.
+    colliders : tuple of ColliderInfo
+        Rigid colliders to display (may be empty); frame f is at ``t = (f - frame_start) /
+        fps`` of their ``transform``.
     """
 
     shot: str
@@ -97,6 +128,11 @@ class ShotInfo:
     garments: tuple[GarmentTopology, ...]
     up_axis: str = "Z"
     meters_per_unit: float = 1.0
+    colliders: tuple[ColliderInfo, ...] = ()
+
+    def time_of(self, frame: int) -> float:
+        """Time [s] of a frame, 0 at ``frame_start``."""
+        return (frame - self.frame_start) / self.fps
 
 
 @dataclass(frozen=True)

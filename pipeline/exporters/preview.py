@@ -1,9 +1,9 @@
 """Preview backend: ``<shot>_preview.png`` contact sheet and ``<shot>_preview.mp4`` (or ``.gif``).
 
 A quick look at a shot without a DCC: shaded cloth (Lambert from face normals, two-sided), pins
-as red dots, one fixed camera and fixed axis limits framing the whole shot (from the bounding
-box over all frames, so motion is not hidden by re-framing). Rendering needs the whole shot's
-bounding box, so it happens in ``close``; in the meantime only the frames that will be drawn
+as red dots, colliders as grey wireframes (placed at each frame's time), one fixed camera and
+fixed axis limits framing the whole shot (from the cloth's bounding box over all frames, so
+motion is not hidden by re-framing). Rendering needs the whole shot's bounding box, so it happens in ``close``; in the meantime only the frames that will be drawn
 are kept (float32), decimated in time to at most ``max_video_frames``.
 
 The video is an MP4 (H.264) through imageio-ffmpeg; without it a GIF through Pillow. Output
@@ -116,6 +116,12 @@ class PreviewExporter(FileExporter):
         self._kept: dict[int, np.ndarray] = {}  # frame index in shot -> (N, 3) float32
         self._lo = np.full(3, np.inf)
         self._hi = np.full(3, -np.inf)
+        # collider wireframes: the unique edges of each display mesh
+        self._collider_edges = []
+        for c in info.colliders:
+            f = np.asarray(c.faces, np.int64)
+            e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+            self._collider_edges.append(np.unique(e, axis=0))
 
     def _write(self, data: FrameData) -> None:
         assert self.info is not None
@@ -176,6 +182,24 @@ class PreviewExporter(FileExporter):
         )
         return coll, dots
 
+    def _collider_segments(self, k: int) -> np.ndarray:
+        """Display-space wireframe segments (s, 2, 3) of all colliders at shot frame index k."""
+        assert self.info is not None
+        segs = [np.zeros((0, 2, 3))]
+        t = k / self.info.fps
+        for c, e in zip(self.info.colliders, self._collider_edges):
+            p = _to_display(c.world_vertices(t), self.info.up_axis)
+            segs.append(p[e])
+        return np.concatenate(segs)
+
+    def _add_colliders(self, ax, k: int):
+        from mpl_toolkits.mplot3d.art3d import Line3DCollection
+
+        lines = Line3DCollection(self._collider_segments(k), colors=[(0.45, 0.45, 0.5)],
+                                 linewidths=0.5)
+        ax.add_collection3d(lines)
+        return lines
+
     def _render_sheet(self, path: Path) -> None:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
@@ -189,6 +213,8 @@ class PreviewExporter(FileExporter):
         for i, k in enumerate(sorted(self._sheet_idx)):
             ax = fig.add_subplot(rows, cols, i + 1, projection="3d", computed_zorder=False)
             self._setup_axes(ax)
+            if self.info.colliders:
+                self._add_colliders(ax, k)
             self._add_cloth(ax, _to_display(self._kept[k].astype(np.float64), self.info.up_axis))
             ax.text2D(
                 0.04,
@@ -216,6 +242,7 @@ class PreviewExporter(FileExporter):
         keys = [k for k in sorted(self._kept) if k % self._stride == 0]
         first = _to_display(self._kept[keys[0]].astype(np.float64), self.info.up_axis)
         # One figure, artists updated in place: rebuilding the axes per frame costs ~3x more.
+        lines = self._add_colliders(ax, keys[0]) if self.info.colliders else None
         coll, dots = self._add_cloth(ax, first)
         label = ax.text2D(0.03, 0.95, "", transform=ax.transAxes, fontsize=10)
         fps = self.info.fps / self._stride
@@ -227,6 +254,8 @@ class PreviewExporter(FileExporter):
                 self._shade(coll, p)
                 pins = p[self._topo.pinned]
                 dots.set_data_3d(pins[:, 0], pins[:, 1], pins[:, 2])
+                if lines is not None:
+                    lines.set_segments(self._collider_segments(k))
                 label.set_text(f"{self.info.shot}  frame {self.info.frame_start + k}")
                 canvas.draw()
                 yield np.asarray(canvas.buffer_rgba())[..., :3].copy()

@@ -7,6 +7,8 @@ Entities (timeline ``frame``, a sequence equal to the frame number)::
                             normals per frame
     world/<garment>/pins    Points3D per frame
     world/wind              Arrows3D per frame (from the cloth's centroid), when there is wind
+    world/colliders/<name>  Mesh3D static (display mesh in the collider frame), Transform3D
+                            static or per frame for a moving collider
     stats/<name>            Scalars per frame: kinetic_energy, potential_energy, max_strain,
                             solver_iterations
 
@@ -54,6 +56,7 @@ class RerunExporter(FileExporter):
         super().__init__(out_dir)
         self._rec: rr.RecordingStream | None = None
         self._paths: list[str] = []
+        self._moving: list = []
 
     def _outputs(self, info: ShotInfo) -> list[Path]:
         return [self.out_dir / f"{info.shot}.rrd"]
@@ -91,6 +94,16 @@ class RerunExporter(FileExporter):
                 ),
                 static=True,
             )
+        self._moving = []
+        for c in info.colliders:
+            path = f"world/colliders/{entity_name(c.name)}"
+            rec.log(path, rr.Mesh3D(vertex_positions=np.asarray(c.vertices, np.float32),
+                                    triangle_indices=np.asarray(c.faces, np.uint32),
+                                    albedo_factor=(150, 150, 158)), static=True)
+            if c.transform is None:
+                rec.log(path, rr.Transform3D(translation=(0.0, 0.0, 0.0)), static=True)
+            else:
+                self._moving.append((c, path))
         rec.send_blueprint(
             rrb.Blueprint(
                 rrb.Horizontal(
@@ -127,6 +140,10 @@ class RerunExporter(FileExporter):
                 "world/wind",
                 rr.Arrows3D(vectors=[data.wind], origins=[centroid], colors=(60, 160, 230)),
             )
+        for c, path in self._moving:
+            R, p = c.pose(self.info.time_of(data.frame))
+            rec.log(path, rr.Transform3D(translation=p.astype(np.float32),
+                                         mat3x3=R.astype(np.float32)))
         for name in STATS:
             rec.log(f"stats/{name}", rr.Scalars(float(getattr(data, name))))
 

@@ -5,6 +5,9 @@ Layout::
     /<shot>                 Xform, the default prim
         /<garment>          Mesh: topology once; points, normals, extent time-sampled per frame
             /pinned         GeomSubset, elementType "point": the pinned vertices
+        /colliders          Scope, when the shot has colliders
+            /<collider>     Xform with one xformOp:transform (time-sampled when it moves)
+                /geom       Sphere, Cube (scaled), Capsule, Plane or Mesh in the collider frame
 
 plus ``primvars:st`` (texCoord2f, vertex) when the garment has UVs and ``primvars:pinned``
 (int 0/1 per vertex) so that importers which ignore point subsets (Blender turns primvars into
@@ -65,6 +68,7 @@ class UsdExporter(FileExporter):
         super().__init__(out_dir)
         self._stage: Usd.Stage | None = None
         self._meshes: list[UsdGeom.Mesh] = []
+        self._collider_ops: list = []
         self._scale = 1.0
 
     def _outputs(self, info: ShotInfo) -> list[Path]:
@@ -123,6 +127,71 @@ class UsdExporter(FileExporter):
                 "pinned", Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.vertex
             ).Set(Vt.IntArray.FromNumpy(flags))
             self._meshes.append(mesh)
+        self._collider_ops = []
+        if info.colliders:
+            self._define_colliders(stage, root.GetPath().AppendChild("colliders"), info)
+
+    def _matrix(self, R: np.ndarray, p: np.ndarray):
+        """Gf.Matrix4d of ``x -> R x + p`` in stage units (USD multiplies row vectors)."""
+        from pxr import Gf
+
+        M = np.eye(4)
+        M[:3, :3] = np.asarray(R).T
+        M[3, :3] = np.asarray(p) * self._scale
+        return Gf.Matrix4d(M.tolist())
+
+    def _define_colliders(self, stage, path, info: ShotInfo) -> None:
+        from pxr import UsdGeom, Vt
+
+        UsdGeom.Scope.Define(stage, path)
+        s = self._scale
+        for c, ident in zip(info.colliders, unique_identifiers([c.name for c in info.colliders])):
+            xf = UsdGeom.Xform.Define(stage, path.AppendChild(ident))
+            xf.GetPrim().SetCustomDataByKey("muslin:collider", c.name)
+            op = xf.AddTransformOp()
+            op.Set(self._matrix(*c.pose(0.0)))
+            if c.transform is not None:
+                self._collider_ops.append((c, op))
+            gpath = xf.GetPath().AppendChild("geom")
+            pr = c.params
+            local = np.eye(4)   # geometry placement inside the collider frame (row vectors)
+            if c.kind == "sphere":
+                g = UsdGeom.Sphere.Define(stage, gpath)
+                g.CreateRadiusAttr(pr["radius"] * s)
+                local[3, :3] = np.asarray(pr["center"]) * s
+            elif c.kind == "box":
+                g = UsdGeom.Cube.Define(stage, gpath)
+                g.CreateSizeAttr(1.0)
+                local[:3, :3] = (np.asarray(pr["rotation"]) * 2 * np.asarray(pr["half_extents"])
+                                 * s).T
+                local[3, :3] = np.asarray(pr["center"]) * s
+            elif c.kind == "capsule":
+                a, b = np.asarray(pr["a"]), np.asarray(pr["b"])
+                axis = (b - a) / np.linalg.norm(b - a)
+                g = UsdGeom.Capsule.Define(stage, gpath)
+                g.CreateRadiusAttr(pr["radius"] * s)
+                g.CreateHeightAttr(float(np.linalg.norm(b - a)) * s)
+                g.CreateAxisAttr(UsdGeom.Tokens.z)
+                helper = np.array([1.0, 0, 0]) if abs(axis[0]) < 0.9 else np.array([0, 1.0, 0])
+                e1 = np.cross(helper, axis)
+                e1 /= np.linalg.norm(e1)
+                local[:3, :3] = np.stack([e1, np.cross(axis, e1), axis])   # rows: images of x, y, z
+                local[3, :3] = 0.5 * (a + b) * s
+            else:   # plane (its finite display square) and mesh: a Mesh
+                g = UsdGeom.Mesh.Define(stage, gpath)
+                faces = np.asarray(c.faces, np.int32)
+                pts = (np.asarray(c.vertices, np.float64) * s).astype(np.float32)
+                g.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(faces), 3,
+                                                                           np.int32)))
+                g.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(faces.reshape(-1)))
+                g.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(pts))
+                g.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+            if not np.array_equal(local, np.eye(4)):
+                from pxr import Gf
+
+                g.AddTransformOp().Set(Gf.Matrix4d(local.tolist()))
+            g.GetPrim().SetCustomDataByKey("muslin:collider_kind", c.kind)
+            g.CreateDisplayColorAttr([(0.6, 0.6, 0.62)])
 
     def _write(self, data: FrameData) -> None:
         from pxr import Usd, Vt
@@ -137,6 +206,8 @@ class UsdExporter(FileExporter):
             mesh.GetNormalsAttr().Set(Vt.Vec3fArray.FromNumpy(nrm), t)
             extent = np.stack([p32.min(axis=0), p32.max(axis=0)])
             mesh.GetExtentAttr().Set(Vt.Vec3fArray.FromNumpy(extent), t)
+        for c, op in self._collider_ops:
+            op.Set(self._matrix(*c.pose(self.info.time_of(data.frame))), t)
 
     def _finish(self) -> None:
         assert self._stage is not None
@@ -147,6 +218,7 @@ class UsdExporter(FileExporter):
         # Dropping the last reference unloads the layer from the registry, so a later CreateNew
         # on the same temporary name (same process, same shot) does not find a stale layer.
         self._meshes = []
+        self._collider_ops = []
         self._stage = None
 
 

@@ -1,0 +1,331 @@
+"""Batch runs: many shots in parallel, on a local process pool or a Dask cluster.
+
+Each shot runs in its own worker process through :func:`pipeline.runner.run_shot`, with the
+BLAS/OpenMP thread pools pinned to one thread (``OMP_NUM_THREADS``, ``MKL_NUM_THREADS``,
+``OPENBLAS_NUM_THREADS`` = 1): parallelism comes from running shots side by side, and one thread
+per solve also keeps every reduction in a fixed order, so a shot gives the same arrays whichever
+worker runs it.
+
+Those variables are read once, when numpy's BLAS library is loaded, so they have to be set
+before the worker imports numpy: the local pool sets them in the pool's initializer of freshly
+*spawned* processes (a forked child would inherit the parent's already-loaded BLAS), and
+``--scheduler local`` passes them to the Dask nannies, which set them before starting each
+worker process. On an external cluster the workers are started by someone else; the task sets
+the variables too, and the result records (``thread_env``) whether numpy was already loaded
+when it did, so an ineffective setting is visible in the batch report.
+
+A shot that fails validation, raises or diverges is recorded as such; the other shots still run.
+This module imports neither numpy nor dask at import time (the spawned workers import it before
+anything else), and dask only on the Dask path.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+
+STATUSES = ("ok", "diverged", "failed", "invalid")
+DEFAULT_RETRIES = 1   # Dask only: re-run a shot whose worker died (not one that raised)
+
+
+@dataclass(frozen=True)
+class ShotJob:
+    """One shot to run: the config file and overrides (workers re-load and re-validate it, so
+    only strings cross process boundaries) and the output root."""
+
+    index: int
+    config: str
+    overrides: tuple[str, ...]
+    out: str
+
+
+@dataclass
+class BatchResult:
+    """One shot's outcome. ``status`` is one of :data:`STATUSES`."""
+
+    index: int
+    config: str
+    shot: str
+    status: str
+    frames: int = 0
+    wall_time: float = 0.0          # s, the shot's own time (build + simulate + export)
+    max_strain: float = 0.0         # dimensionless
+    message: str = ""
+    outputs: list[str] = field(default_factory=list)
+    report: str = ""
+    worker: str = ""
+    thread_env: dict = field(default_factory=dict)
+
+    @property
+    def frames_per_second(self) -> float:
+        return self.frames / self.wall_time if self.wall_time > 0 else 0.0
+
+    def to_json(self) -> dict:
+        return {**asdict(self), "frames_per_second": self.frames_per_second}
+
+
+# --------------------------------------------------------------------------- collecting
+def collect_configs(paths: Iterable[str | Path]) -> list[str]:
+    """Every ``*.yaml`` in each given directory (sorted by name), and each given file, in the
+    order given; duplicates (same resolved file) are kept once."""
+    out: list[str] = []
+    seen: set[Path] = set()
+    for p in paths:
+        p = Path(p)
+        files = sorted(p.glob("*.yaml")) if p.is_dir() else [p]
+        for f in files:
+            key = f.resolve()
+            if key not in seen:
+                seen.add(key)
+                out.append(str(f))
+    return out
+
+
+# --------------------------------------------------------------------------- worker side
+def set_thread_env() -> dict:
+    """Pin the BLAS/OpenMP pools of this process to one thread.
+
+    Returns the variables as they were before (``before``), whether numpy was already loaded
+    (then OpenBLAS/MKL have read their setting already and only ``before`` counts) and
+    ``effective``: whether one thread really applies to the BLAS numpy uses.
+    """
+    before = {k: os.environ.get(k) for k in THREAD_ENV}
+    preloaded = "numpy" in sys.modules
+    os.environ.update(THREAD_ENV)
+    effective = not preloaded or before == THREAD_ENV
+    return {"before": before, "numpy_preloaded": preloaded, "effective": effective}
+
+
+def pin_threads() -> dict:
+    """:func:`set_thread_env`, and if MKL is loaded already (pypardiso imports it), set its
+    thread count at run time too.
+
+    Multithreaded MKL PARDISO does not reduce in a fixed order: on this machine two runs of
+    ``configs/stiff_sheet.yaml`` differ by up to 2e-7 m after 120 frames with MKL's default
+    thread count, and are bit-identical with one thread. Golden checks and batch workers
+    therefore always run with one MKL thread.
+    """
+    info = set_thread_env()
+    if "pypardiso" in sys.modules:
+        import pypardiso
+
+        pypardiso.ps.libmkl.MKL_Set_Num_Threads(1)
+        info["mkl_set_at_runtime"] = True
+    return info
+
+
+_WORKER_ENV: dict = {}
+
+
+def _pool_initializer() -> None:
+    """ProcessPoolExecutor initializer: runs in each spawned worker before any task."""
+    _WORKER_ENV.update(pin_threads())
+
+
+def run_job(job: ShotJob) -> BatchResult:
+    """Run one shot in this (worker) process. Never raises for a bad shot: validation errors,
+    divergence and exceptions all become a :class:`BatchResult`."""
+    env = dict(_WORKER_ENV) or pin_threads()
+    worker = f"{os.uname().nodename}:{os.getpid()}"
+    base = dict(index=job.index, config=job.config, worker=worker, thread_env=env)
+
+    from .config import ConfigError, load_config
+    from .runner import run_shot
+
+    t0 = time.perf_counter()
+    try:
+        cfg = load_config(job.config, job.overrides)
+    except ConfigError as exc:
+        return BatchResult(shot=_shot_name(job.config), status="invalid", message=str(exc),
+                           **base)
+    try:
+        res = run_shot(cfg, Path(job.out), source=job.config)
+    except ConfigError as exc:      # e.g. a mesh the scene builder cannot use
+        return BatchResult(shot=cfg.shot, status="invalid", message=str(exc),
+                           wall_time=time.perf_counter() - t0, **base)
+    except Exception as exc:        # recorded, not swallowed: status failed + the message
+        report = Path(job.out) / cfg.shot / "report.json"
+        return BatchResult(shot=cfg.shot, status="failed",
+                           message=f"{type(exc).__name__}: {exc}",
+                           wall_time=time.perf_counter() - t0,
+                           report=str(report) if report.is_file() else "", **base)
+    return BatchResult(shot=res.shot, status=res.status, frames=res.frames,
+                       wall_time=res.wall_time, max_strain=res.max_strain, message=res.message,
+                       outputs=list(res.outputs), report=res.report, **base)
+
+
+def _shot_name(config: str) -> str:
+    """Best-effort shot name of a config that failed validation: its ``shot:`` key if that
+    much parses, else the file's stem."""
+    import yaml
+
+    try:
+        data = yaml.safe_load(Path(config).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError):   # reported by load_config already
+        data = None
+    if isinstance(data, dict) and isinstance(data.get("shot"), str):
+        return data["shot"]
+    return Path(config).stem
+
+
+# --------------------------------------------------------------------------- parent side
+def _validate(jobs: Sequence[ShotJob]) -> tuple[list[ShotJob], list[BatchResult]]:
+    """Validate every config up front: invalid ones (and a second config reusing a shot name,
+    which would overwrite the first one's outputs) become results, the rest run."""
+    from .config import ConfigError, load_config
+
+    runnable: list[ShotJob] = []
+    invalid: list[BatchResult] = []
+    owner: dict[str, str] = {}
+    for job in jobs:
+        try:
+            cfg = load_config(job.config, job.overrides)
+        except ConfigError as exc:
+            invalid.append(BatchResult(job.index, job.config, _shot_name(job.config),
+                                       "invalid", message=str(exc)))
+            continue
+        if cfg.shot in owner:
+            invalid.append(BatchResult(job.index, job.config, cfg.shot, "invalid",
+                                       message=f"shot name '{cfg.shot}' is also used by "
+                                               f"{owner[cfg.shot]}"))
+            continue
+        owner[cfg.shot] = job.config
+        runnable.append(job)
+    return runnable, invalid
+
+
+def _crashed(job: ShotJob, exc: BaseException) -> BatchResult:
+    """A shot whose worker process died or could not run it at all."""
+    return BatchResult(job.index, job.config, _shot_name(job.config), "failed",
+                       message=f"worker error: {type(exc).__name__}: {exc}")
+
+
+def _run_local(jobs: Sequence[ShotJob], n_jobs: int,
+               on_done: Callable[[BatchResult], None]) -> list[BatchResult]:
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    results = []
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=max(1, min(n_jobs, len(jobs))), mp_context=ctx,
+                             initializer=_pool_initializer) as pool:
+        futures = {pool.submit(run_job, job): job for job in jobs}
+        for fut in as_completed(futures):
+            try:
+                res = fut.result()
+            except Exception as exc:   # BrokenProcessPool etc.: this shot failed, go on
+                res = _crashed(futures[fut], exc)
+            results.append(res)
+            on_done(res)
+    return results
+
+
+def _run_dask(jobs: Sequence[ShotJob], n_jobs: int, scheduler: str, retries: int,
+              on_done: Callable[[BatchResult], None]) -> list[BatchResult]:
+    from distributed import Client, LocalCluster, as_completed
+
+    cluster = None
+    if scheduler == "local":
+        # The nannies set `env` before spawning each worker process, i.e. before numpy loads.
+        cluster = LocalCluster(n_workers=max(1, n_jobs), threads_per_worker=1, processes=True,
+                               env=dict(THREAD_ENV), dashboard_address=None)
+        client = Client(cluster)
+    else:
+        client = Client(scheduler)
+    results = []
+    try:
+        keys = [f"muslin-{job.index}-{Path(job.config).stem}" for job in jobs]
+        futures = client.map(run_job, list(jobs), key=keys, retries=retries, pure=False)
+        by_key = {f.key: job for f, job in zip(futures, jobs, strict=True)}
+        for fut in as_completed(futures):
+            try:
+                res = fut.result()
+            except Exception as exc:   # KilledWorker after the retries, lost worker, ...
+                res = _crashed(by_key[fut.key], exc)
+            results.append(res)
+            on_done(res)
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    return results
+
+
+def run_batch(configs: Sequence[str], out: Path, *, jobs: int | None = None,
+              scheduler: str | None = None, overrides: Sequence[str] = (),
+              retries: int = DEFAULT_RETRIES,
+              on_done: Callable[[BatchResult], None] | None = None) -> dict:
+    """Validate and run every config; write ``<out>/batch_report.json``; return the report.
+
+    Parameters
+    ----------
+    configs : sequence of str
+        Config files (see :func:`collect_configs` for directories).
+    out : Path
+        Output root; each shot writes ``<out>/<shot>/``.
+    jobs : int, optional
+        Parallel workers (default ``os.cpu_count()``).
+    scheduler : str, optional
+        None: a local spawn process pool. ``"local"``: a Dask ``LocalCluster`` of ``jobs``
+        single-threaded worker processes. Otherwise a Dask scheduler address
+        (``tcp://host:port``); the workers must be able to import muslin and write to ``out``.
+    overrides : sequence of str
+        ``--set`` overrides applied to every config.
+    retries : int
+        Dask only: how often to re-run a shot whose worker was lost.
+    on_done : callable, optional
+        Called with each :class:`BatchResult` as it completes (invalid ones first).
+    """
+    from .atomic import write_text_atomic
+
+    out = Path(out)
+    n_jobs = jobs or os.cpu_count() or 1
+    on_done = on_done or (lambda r: None)
+    t0 = time.perf_counter()
+    all_jobs = [ShotJob(i, c, tuple(overrides), str(out)) for i, c in enumerate(configs)]
+    runnable, results = _validate(all_jobs)
+    for r in results:
+        on_done(r)
+    if runnable:
+        if scheduler is None:
+            results += _run_local(runnable, n_jobs, on_done)
+        else:
+            results += _run_dask(runnable, n_jobs, scheduler, retries, on_done)
+    results.sort(key=lambda r: r.index)
+    counts = {s: sum(r.status == s for r in results) for s in STATUSES}
+    report = {
+        "scheduler": scheduler or "process_pool", "jobs": n_jobs, "out": str(out),
+        "overrides": list(overrides), "wall_time": time.perf_counter() - t0,
+        "counts": counts, "ok": counts["ok"] == len(results),
+        "threads_pinned": all(r.thread_env.get("effective", False) for r in results
+                              if r.thread_env),
+        "shots": [r.to_json() for r in results],
+    }
+    write_text_atomic(out / "batch_report.json", json.dumps(report, indent=1))
+    report["results"] = results
+    return report
+
+
+def summary_table(results: Sequence[BatchResult]) -> str:
+    """Plain-text table: shot, status, frames, wall time, frames/s, max strain, message."""
+    head = ("shot", "status", "frames", "wall s", "frames/s", "max strain", "message")
+    rows = [(r.shot, r.status, str(r.frames), f"{r.wall_time:.2f}",
+             f"{r.frames_per_second:.1f}", f"{r.max_strain:.3g}",
+             r.message.splitlines()[0] if r.message else "") for r in results]
+    widths = [max(len(x) for x in col) for col in zip(head, *rows, strict=False)]
+    widths[-1] = 0   # the message is not padded
+    lines = ["  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip()
+             for row in (head, *rows)]
+    lines.insert(1, "-" * len(lines[0]))
+    return "\n".join(lines)
+
+
+__all__ = ["THREAD_ENV", "BatchResult", "ShotJob", "collect_configs", "run_batch", "run_job",
+           "pin_threads", "set_thread_env", "summary_table"]

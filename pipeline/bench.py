@@ -1,0 +1,244 @@
+"""Benchmark of the integrators and linear solvers on the reference sheet.
+
+The sheet: 1 m × 1 m grid in the xy plane at z = 1 m, vertices 0 and nx-1 (the corners of
+the y_min edge) pinned, structural / shear / bend springs of 1000 / 1000 / 100 N/m with
+0.001 N·s/m damping, 0.1 kg in all (lumped from an area density of 0.1 kg/m²), gravity,
+one step per frame at dt = 1/24 s. Built directly from ``solvers`` objects, no config.
+
+For every integrator (implicit ones once per available linear solver) it reports ms per
+frame, for ``backward_euler`` the split of a step into assembly (Jacobians, system matrix
+and its free block) and linear solve, and the RMS deviation (m) of the final frame from
+``implicit_euler_newton`` converged to ``REFERENCE_TOLERANCE`` at the same step. Explicit
+methods diverge at this step; a StabilityMonitor is attached to every run and a divergence is
+reported as "diverged" with its frame.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from pathlib import Path
+
+import numpy as np
+
+from solvers.forces import Gravity, SpringSet
+from solvers.integrators import INTEGRATORS, make_integrator
+from solvers.linear import LINEAR_SOLVERS, pardiso_available
+from solvers.mesh import grid, grid_springs, lumped_masses
+from solvers.model import ClothModel, PinGroup, Pins
+from solvers.monitor import DivergenceError, StabilityMonitor
+
+DT = 1.0 / 24.0                      # s
+STIFFNESS = {"structural": 1000.0, "shear": 1000.0, "bend": 100.0}   # N/m
+DAMPING = 0.001                      # N·s/m
+DENSITY = 0.1                        # kg/m² (0.1 kg for the 1 m² sheet)
+GRAVITY = (0.0, 0.0, -9.81)          # m/s²
+# Newton on the definite Jacobian converges linearly; at 1e-7 the final frame of 48 frames at
+# 33² sits 0.006 mm from the 1e-8 one, far below the deviations this sheet measures
+REFERENCE_TOLERANCE = 1e-7
+REFERENCE_MAX_ITERATIONS = 100
+
+COLUMNS = ("size", "n_vertices", "integrator", "linear_solver", "status", "frames",
+           "ms_per_frame", "assembly_ms", "solve_ms", "rms_deviation_m", "max_strain",
+           "n_factorizations", "note")
+
+
+def reference_sheet(resolution: int) -> ClothModel:
+    """The benchmark sheet at ``resolution × resolution`` vertices."""
+    nx = int(resolution)
+    mesh = grid((1.0, 1.0), (nx, nx), origin=(0.0, 0.0, 1.0), plane="xy")
+    mass = lumped_masses(mesh, DENSITY)
+    springs = grid_springs(nx, nx)
+    terms = [SpringSet.at_rest(name, springs[name], mesh.rest, k, DAMPING)
+             for name, k in STIFFNESS.items()]
+    terms.append(Gravity(mass, GRAVITY))
+    pins = Pins(mesh.rest, [PinGroup(np.array([0, nx - 1]))])
+    return ClothModel(mesh, mass, tuple(terms), pins)
+
+
+def available_linear_solvers() -> list[str]:
+    return [name for name in LINEAR_SOLVERS if name != "pardiso" or pardiso_available()]
+
+
+class _Timer:
+    """Wraps methods of one object (instance attributes, the class is untouched) and sums
+    their wall time."""
+
+    def __init__(self, obj, names):
+        self.total = 0.0
+        for name in names:
+            fn = getattr(obj, name)
+            setattr(obj, name, self._wrap(fn))
+
+    def _wrap(self, fn):
+        def timed(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.total += time.perf_counter() - t0
+        return timed
+
+
+def _simulate(model, integ, frames):
+    """Run ``frames`` steps; returns (state, wall seconds, frames done, divergence or None)."""
+    state = model.initial_state()
+    t0 = time.perf_counter()
+    done = 0
+    try:
+        for _ in range(frames):
+            state = integ.step(state, DT)
+            done += 1
+    except DivergenceError as exc:
+        return state, time.perf_counter() - t0, done, exc
+    return state, time.perf_counter() - t0, done, None
+
+
+def reference_positions(resolution: int, frames: int, cache_dir: Path | None = None):
+    """Final positions (n, 3) of converged implicit Euler (Newton), cached as .npy."""
+    path = None
+    if cache_dir is not None:
+        path = Path(cache_dir) / f"reference_{resolution}_{frames}.npy"
+        if path.is_file():
+            return np.load(path)
+    model = reference_sheet(resolution)
+    integ = make_integrator("implicit_euler_newton", model, linear_solver="auto",
+                            newton_tolerance=REFERENCE_TOLERANCE,
+                            max_newton_iterations=REFERENCE_MAX_ITERATIONS)
+    state, _, _, exc = _simulate(model, integ, frames)
+    if exc is not None:
+        raise exc
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(path, state.x)
+    return state.x
+
+
+def _runs(integrators, linear_solvers):
+    for name in integrators:
+        cls = INTEGRATORS[name]
+        if "linear_solver" in cls.options:
+            for ls in linear_solvers:
+                yield name, ls
+        else:
+            yield name, None
+
+
+def _warm_up(integrators, linear_solvers):
+    """Two steps of each run on a 5 × 5 sheet, so that loading compiled kernels (numba's
+    on-disk cache; compiling on a fresh install) and solver libraries is not timed."""
+    model = reference_sheet(5)
+    for name, ls in _runs(integrators, linear_solvers):
+        integ = make_integrator(name, model, **({} if ls is None else {"linear_solver": ls}))
+        _simulate(model, integ, 2)
+
+
+def run_bench(sizes=(33, 65, 129), integrators=None, linear_solvers=None, frames=120,
+              out_csv: Path | None = None, reference: bool = True,
+              cache_dir: Path | None = None, progress=None,
+              strain_limit: float = 0.1) -> list[dict]:
+    """Benchmark rows (one dict per size × integrator × linear solver, keys ``COLUMNS``).
+
+    ``integrators`` default to all registered, ``linear_solvers`` to all available.
+    ``reference=False`` skips the Newton reference (its rows get no RMS deviation): at 129²
+    it takes minutes. ``cache_dir`` keeps references between runs. ``progress`` is called
+    with each row as it is done. ``strain_limit`` is passed to the implicit integrators, as a
+    shot config does by default (0.1): without it the first linearized steps from the flat
+    sheet overstretch the springs at 65² and beyond and the monitor stops the run.
+    """
+    integrators = list(integrators or INTEGRATORS)
+    unknown = [n for n in integrators if n not in INTEGRATORS]
+    if unknown:
+        raise ValueError(f"unknown integrator(s) {unknown}; expected some of {sorted(INTEGRATORS)}")
+    linear_solvers = list(linear_solvers or available_linear_solvers())
+    _warm_up(integrators, linear_solvers)
+    rows = []
+    for size in sizes:
+        ref = reference_positions(size, frames, cache_dir) if reference else None
+        for name, ls in _runs(integrators, linear_solvers):
+            model = reference_sheet(size)
+            opts = {"strain_limit": strain_limit}
+            if ls is not None:
+                opts["linear_solver"] = ls
+            integ = make_integrator(name, model, StabilityMonitor(model), **opts)
+            asm = solve = None
+            if name == "backward_euler":
+                asm = _Timer(integ.assembler, ("jacobians", "system", "reduced"))
+                solve = _Timer(integ.solver, ("solve",))
+            state, wall, done, exc = _simulate(model, integ, frames)
+            row = dict.fromkeys(COLUMNS, "")
+            row.update(size=size, n_vertices=model.n, integrator=name,
+                       linear_solver=ls or "", frames=done,
+                       n_factorizations=getattr(integ, "n_factorizations", ""))
+            # timings cover the steps completed, so a run that diverges late still shows
+            # its cost (the diverging step itself is included in the wall time)
+            steps = done + (exc is not None)
+            if steps:
+                row["ms_per_frame"] = 1e3 * wall / steps
+                if asm is not None:
+                    row.update(assembly_ms=1e3 * asm.total / steps,
+                               solve_ms=1e3 * solve.total / steps)
+            if exc is not None:
+                row.update(status="diverged",
+                           note=f"frame {done + 1}: {exc.kind}, strain {exc.max_strain:.3g}")
+            else:
+                row.update(status="ok", max_strain=model.max_strain(state.x))
+                if ref is not None:
+                    dev = np.sum((state.x - ref) ** 2, axis=1)
+                    row["rms_deviation_m"] = float(np.sqrt(np.mean(dev)))
+                if getattr(integ, "n_unconverged", 0):
+                    row["note"] = f"{integ.n_unconverged} unconverged steps"
+            rows.append(row)
+            if progress is not None:
+                progress(row)
+    if out_csv is not None:
+        write_csv(rows, out_csv)
+    return rows
+
+
+def write_csv(rows, path: Path) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=COLUMNS)
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _fmt(key, value):
+    if value == "" or value is None:
+        return "-" if key in ("assembly_ms", "solve_ms", "rms_deviation_m") else ""
+    if key in ("ms_per_frame", "assembly_ms", "solve_ms"):
+        return f"{value:.1f}"
+    if key == "rms_deviation_m":
+        return f"{value * 1e3:.2f} mm"
+    if key == "max_strain":
+        return f"{value:.4f}"
+    return str(value)
+
+
+def format_table(rows) -> str:
+    """A plain-text table of bench rows."""
+    keys = ("size", "integrator", "linear_solver", "status", "ms_per_frame", "assembly_ms",
+            "solve_ms", "rms_deviation_m", "max_strain", "note")
+    heads = ("size", "integrator", "solver", "status", "ms/frame", "asm ms/step",
+             "solve ms/step", "RMS dev", "max strain", "note")
+    cells = [heads] + [tuple(_fmt(k, r.get(k, "")) for k in keys) for r in rows]
+    widths = [max(len(c[i]) for c in cells) for i in range(len(keys))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in cells]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def main(sizes=(33, 65), frames=120, out_dir: Path = Path("outputs/bench"), integrators=None,
+         linear_solvers=None, reference: bool = True) -> list[dict]:
+    """Run the bench, print the table, write ``<out_dir>/bench.csv`` (references are cached
+    in ``out_dir`` too). For the CLI's ``muslin bench``."""
+    out_dir = Path(out_dir)
+    rows = run_bench(sizes, integrators, linear_solvers, frames, out_dir / "bench.csv",
+                     reference=reference, cache_dir=out_dir)
+    print(f"reference sheet, dt = 1/24 s, {frames} frames; RMS deviation of the last frame "
+          f"from implicit_euler_newton at newton_tolerance {REFERENCE_TOLERANCE:g}")
+    print(format_table(rows))
+    print(f"wrote {out_dir / 'bench.csv'}")
+    return rows

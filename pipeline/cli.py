@@ -1,0 +1,343 @@
+"""The ``muslin`` command line."""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+from pathlib import Path
+
+import click
+
+from . import __version__
+
+EXIT_FAILED = 1     # a shot diverged or failed
+EXIT_INVALID = 2    # bad input (config errors), as click does for bad usage
+
+
+def _load(config: str, overrides: tuple[str, ...]):
+    from .config import ConfigError, load_config
+
+    try:
+        return load_config(config, overrides)
+    except ConfigError as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(EXIT_INVALID)
+
+
+def _terminate_as_interrupt() -> None:
+    """Let SIGTERM (a farm pre-empting a job) unwind like Ctrl-C, so exporters remove their
+    temporary files instead of leaving them behind."""
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    signal.signal(signal.SIGTERM, handler)
+
+
+set_option = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+                          help="Override a config key, e.g. garments.0.grid.resolution=[65,65]"
+                               " (repeatable).")
+out_option = click.option("--out", "out", type=click.Path(file_okay=False), default="outputs",
+                          show_default=True, help="Output folder; each shot writes <out>/<shot>/.")
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="muslin")
+def main():
+    """Muslin: offline batch cloth simulation. YAML shots in; USD, PC2, Rerun and NPZ out."""
+
+
+@main.command()
+@click.argument("configs", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@out_option
+@set_option
+@click.option("--quiet", "-q", is_flag=True, help="No progress bar or summary.")
+def run(configs, out, overrides, quiet):
+    """Simulate each CONFIG in turn and write its outputs under OUT/<shot>/.
+
+    Exits 2 on an invalid config (before anything is simulated), 1 if a shot diverged.
+    """
+    from .config import ConfigError
+    from .runner import run_shot
+
+    cfgs = [(c, _load(c, overrides)) for c in configs]
+    _terminate_as_interrupt()
+    progress = not quiet and sys.stderr.isatty()
+    failed = False
+    for path, cfg in cfgs:
+        try:
+            res = run_shot(cfg, Path(out), source=path, progress=progress)
+        except ConfigError as exc:
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(EXIT_INVALID)
+        if res.status != "ok":
+            failed = True
+            click.echo(f"error: {cfg.shot} {res.status}: {res.message}", err=True)
+        elif not quiet:
+            click.echo(f"{cfg.shot}: {res.frames} frames in {res.wall_time:.2f} s "
+                       f"({res.frames_per_second:.1f} frames/s), max strain "
+                       f"{res.max_strain:.3g} -> {Path(res.report).parent}")
+    sys.exit(EXIT_FAILED if failed else 0)
+
+
+@main.command()
+@click.argument("configs", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@set_option
+def validate(configs, overrides):
+    """Check each CONFIG without simulating; exit 2 on the first invalid one."""
+    from .config import ConfigError
+    from .scene import build_scene
+
+    for path in configs:
+        cfg = _load(path, overrides)
+        try:
+            scene = build_scene(cfg, path)
+        except ConfigError as exc:
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(EXIT_INVALID)
+        click.echo(f"{path}: ok ({cfg.shot}: {scene.model.n} vertices, "
+                   f"terms {', '.join(scene.term_names)}, {cfg.integrator.name})")
+
+
+@main.command()
+def schema():
+    """Print the JSON Schema of shot configs (for editors)."""
+    from .config import config_schema
+
+    click.echo(json.dumps(config_schema(), indent=2))
+
+
+@main.command()
+@click.option("--sizes", default="33,65,129", show_default=True,
+              help="Grid resolutions, comma separated.")
+@click.option("--frames", default=120, show_default=True, type=click.IntRange(1))
+@click.option("--integrators", default=None, help="Comma-separated integrator names.")
+@click.option("--solvers", "linear_solvers", default=None,
+              help="Comma-separated linear solvers (direct, cg, pardiso); default all available.")
+@click.option("--no-reference", is_flag=True,
+              help="Skip the converged implicit-Euler reference (no RMS deviation column).")
+@click.option("--out", "out", type=click.Path(file_okay=False), default="outputs/bench",
+              show_default=True)
+def bench(sizes, frames, integrators, linear_solvers, no_reference, out):
+    """Benchmark the reference sheet (1 m, two corners pinned, k = 1000/1000/100 N/m, 0.1 kg,
+    one step per frame): ms per frame for each integrator and linear solver, and the RMS
+    deviation of the last frame from converged implicit Euler. Writes OUT/bench.csv."""
+    from .bench import main as bench_main
+
+    def names(text):
+        return text.split(",") if text else None
+
+    bench_main([int(s) for s in sizes.split(",")], frames, Path(out), names(integrators),
+               names(linear_solvers), reference=not no_reference)
+
+
+@main.command()
+@click.argument("paths", nargs=-1, required=True, type=click.Path(exists=True))
+@click.option("--jobs", "-j", type=click.IntRange(1), default=None,
+              help="Parallel shots (default: the number of CPUs).")
+@click.option("--scheduler", default=None, metavar="ADDRESS|local",
+              help="Run on a Dask cluster: a scheduler address (tcp://host:port) or 'local' "
+                   "for a LocalCluster of --jobs worker processes. Default: a local process "
+                   "pool.")
+@out_option
+@set_option
+@click.option("--quiet", "-q", is_flag=True, help="No per-shot lines or summary table.")
+def batch(paths, jobs, scheduler, out, overrides, quiet):
+    """Run every shot in PATHS (config files, or folders whose *.yaml are taken in name order)
+    in parallel and write OUT/batch_report.json.
+
+    A shot that is invalid, fails or diverges does not stop the others. Exits 1 if any did.
+    """
+    from .batch import collect_configs, run_batch, summary_table
+
+    configs = collect_configs(paths)
+    if not configs:
+        click.echo("error: no *.yaml configs found", err=True)
+        sys.exit(EXIT_INVALID)
+
+    def on_done(res):
+        if not quiet:
+            click.echo(f"{res.shot}: {res.status} ({res.frames} frames, {res.wall_time:.1f} s)",
+                       err=True)
+
+    report = run_batch(configs, Path(out), jobs=jobs, scheduler=scheduler,
+                       overrides=overrides, on_done=on_done)
+    if not quiet:
+        click.echo(summary_table(report["results"]))
+        click.echo(f"report: {Path(out) / 'batch_report.json'}")
+    if not report["threads_pinned"]:
+        click.echo("warning: some workers had loaded numpy before OMP/MKL/OPENBLAS_NUM_THREADS=1 "
+                   "was set; start them with those variables set (see thread_env in the "
+                   "report)", err=True)
+    sys.exit(0 if report["ok"] else EXIT_FAILED)
+
+
+@main.group()
+def golden():
+    """Golden frames: record reference positions, check re-simulations against them."""
+
+
+@golden.command("record")
+@click.argument("configs", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.option("--frames", "frames", default=None, metavar="LIST",
+              help="Comma-separated frame numbers (default: start, middle and end frame).")
+@click.option("--tolerance", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Absolute tolerance in m stored in the golden (default 1e-6).")
+@click.option("--golden-dir", type=click.Path(file_okay=False), default=None,
+              help="Where goldens live (default: tests/golden of the checkout).")
+def golden_record(configs, frames, tolerance, golden_dir):
+    """Simulate each CONFIG and store its golden frames as <golden-dir>/<shot>.npz."""
+    from . import golden as g
+    from .config import ConfigError
+
+    frame_list = None
+    if frames:
+        try:
+            frame_list = [int(f) for f in frames.split(",") if f.strip()]
+        except ValueError:
+            raise click.BadParameter(f"not a comma-separated list of integers: {frames}",
+                                     param_hint="--frames") from None
+    gdir = Path(golden_dir) if golden_dir else g.GOLDEN_DIR
+    failed = False
+    for path in configs:
+        cfg = _load(path, ())
+        try:
+            gold = g.record(cfg, path, frame_list, tolerance or g.DEFAULT_TOLERANCE)
+        except ConfigError as exc:
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(EXIT_INVALID)
+        except Exception as exc:   # diverged, bad --frames, or a shot that cannot be built:
+            click.echo(f"error: {cfg.shot}: {type(exc).__name__}: {exc}", err=True)
+            failed = True          # reported, and the other configs are still recorded
+            continue
+        dest = g.save(gold, gdir)
+        click.echo(f"{cfg.shot}: frames {', '.join(map(str, gold.frames))} -> {dest}")
+    sys.exit(EXIT_FAILED if failed else 0)
+
+
+@golden.command("check")
+@click.argument("configs", nargs=-1, type=click.Path(dir_okay=False))
+@set_option
+@click.option("--review", is_flag=True,
+              help="Also write OUT/<shot>_golden_review.rrd: golden and new meshes side by "
+                   "side.")
+@click.option("--out", "out", type=click.Path(file_okay=False), default="outputs",
+              show_default=True, help="Folder for --review recordings.")
+@click.option("--golden-dir", type=click.Path(file_okay=False), default=None,
+              help="Where goldens live (default: tests/golden of the checkout).")
+def golden_check(configs, overrides, review, out, golden_dir):
+    """Re-simulate each CONFIG (default: every configs/*.yaml of the checkout) in memory and
+    compare with its golden. Exits 1 on any mismatch or missing golden."""
+    from . import golden as g
+    from .config import ConfigError
+
+    gdir = Path(golden_dir) if golden_dir else g.GOLDEN_DIR
+    paths = list(configs) or [str(p) for p in sorted(g.CONFIG_DIR.glob("*.yaml"))]
+    failed = False
+    for path in paths:
+        cfg = _load(path, overrides)
+        try:
+            res = g.check(cfg, path, gdir)
+        except ConfigError as exc:
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(EXIT_INVALID)
+        except Exception as exc:   # a shot that cannot even be built is a failed check
+            click.echo(f"{cfg.shot}: ERROR {type(exc).__name__}: {exc}", err=True)
+            failed = True
+            continue
+        click.echo(res.summary(), err=not res.ok)
+        failed |= not res.ok
+        if review and res.golden is not None and res.new is not None:
+            from .exporters.golden_review import write_review
+
+            dest = write_review(Path(out) / f"{cfg.shot}_golden_review.rrd", res)
+            click.echo(f"  review: {dest}")
+    sys.exit(EXIT_FAILED if failed else 0)
+
+
+@main.group()
+def study():
+    """Integrator studies: work–precision against a SciPy reference, and stability sweeps."""
+
+
+def _int_list(text: str, option: str) -> list[int]:
+    try:
+        values = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise click.BadParameter(f"not a comma-separated list of integers: {text}",
+                                 param_hint=option) from None
+    if not values or min(values) < 1:
+        raise click.BadParameter("give positive integers", param_hint=option)
+    return values
+
+
+@study.command("accuracy")
+@click.argument("config", required=False, type=click.Path(dir_okay=False))
+@click.option("--integrators", default=None, help="Comma-separated names (default: all).")
+@click.option("--substeps", default="1,2,4,8,16,32,64", show_default=True,
+              help="Substeps per frame, comma separated.")
+@click.option("--repeat", default=3, show_default=True, type=click.IntRange(1),
+              help="Timed runs per point (the median is kept).")
+@click.option("--frames", default=None, type=click.IntRange(1),
+              help="Horizon in frames after the start frame (default: the shot's range).")
+@click.option("--out", "out", type=click.Path(file_okay=False), default="outputs/study",
+              show_default=True)
+@set_option
+def study_accuracy(config, integrators, substeps, repeat, frames, out, overrides):
+    """Work–precision of every integrator on CONFIG (default configs/studies/accuracy.yaml):
+    error against solve_ivp and wall time at each step; writes accuracy.csv/.md/.png."""
+    from .config import ConfigError
+    from .studies import ACCURACY_CONFIG, accuracy_study, study_config
+    from .study_report import write_accuracy
+
+    path = config or str(ACCURACY_CONFIG)
+    subs = _int_list(substeps, "--substeps")
+    try:
+        cfg, notes = study_config(path, overrides, frames)
+        names = integrators.split(",") if integrators else None
+        res = accuracy_study(cfg, names, subs, repeat, notes=notes, source=path,
+                             on_row=lambda r: click.echo(
+                                 f"{r.integrator} x{r.substeps}: "
+                                 + (f"{r.rms_error:.3e} m" if r.ok else "diverged")
+                                 + f", {r.wall:.3f} s", err=True))
+    except ConfigError as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(EXIT_INVALID)
+    except ValueError as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(EXIT_INVALID)
+    for p in write_accuracy(res, Path(out)):
+        click.echo(str(p))
+
+
+@study.command("stability")
+@click.argument("config", required=False, type=click.Path(dir_okay=False))
+@click.option("--integrators", default=None, help="Comma-separated names (default: all).")
+@click.option("--quick", is_flag=True, help="A small sweep (two stiffnesses, two steps, 0.1 s).")
+@click.option("--out", "out", type=click.Path(file_okay=False), default="outputs/study",
+              show_default=True)
+@set_option
+def study_stability(config, integrators, quick, out, overrides):
+    """Classify every integrator over spring stiffness × step and extreme inputs on CONFIG
+    (default configs/studies/stability.yaml); writes stability.csv/.md and a heatmap PNG per
+    integrator."""
+    from .config import ConfigError
+    from .studies import STABILITY_CONFIG, quick_settings, stability_study
+    from .study_report import write_stability
+
+    path = config or str(STABILITY_CONFIG)
+    names = integrators.split(",") if integrators else None
+    try:
+        rows = stability_study(path, overrides, names, **(quick_settings() if quick else {}),
+                               on_row=lambda r: click.echo(
+                                   f"{r.case} {r.integrator} k={r.stiffness:g} "
+                                   f"dt={r.dt:.4g}: {r.status} ({r.wall:.2f} s)", err=True))
+    except ConfigError as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(EXIT_INVALID)
+    for p in write_stability(rows, Path(out), Path(path).stem):
+        click.echo(str(p))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,209 @@
+"""From the shot's ``colliders`` and ``contact`` config to solver objects and display info.
+
+``contact_setup`` is called by ``build_scene`` only when the shot has colliders or
+self-collision (no collider: no contact term, no projection). It returns
+
+* the force terms: one ``Contact`` for all rigid colliders, a ``SelfContact`` if configured;
+* the post-step projections: the continuous collision check and the self-contact impulses;
+* one ``ColliderInfo`` per collider for the exporters (display mesh + its transform).
+
+Contact constants, from the vertex mass ``m_i``, the solver step ``h`` and the cloth's own
+springs unless given: ``k_c = m_i / h² + 10 Σ k_s`` (the sum over the springs at the vertex)
+for implicit integrators, so that neither gravity (a resting vertex sinks ``< g h²`` into the
+layer) nor the cloth's tension pressing it onto a curved collider (``~ k_s ε l²/R``) pushes it
+through the contact layer; ``0.5 m_i / h²`` for explicit ones (their stability needs
+``h² k/m < 4`` on top of the cloth's springs). Continuum (FEM) garments have no springs and
+get ``m_i / h²`` only;
+static-friction damper ``η_i = friction_damping · m_i / h`` (so a sticking vertex creeps at
+``|f_t| h / (friction_damping m_i)``), at most ``m_i / h`` for explicit integrators.
+
+Motions: ``translate`` and ``rotate`` (Euler XYZ degrees, extrinsic) are curves by frame; the
+rotation is about the collider's pivot (sphere/box centre, capsule midpoint, plane point, mesh
+bounding-box centre): ``x = R(t) (y − c) + c + T(t)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from solvers.collisions import (
+    Box,
+    Capsule,
+    Collider,
+    Contact,
+    ContactProjection,
+    Plane,
+    SelfContact,
+    Sphere,
+    TriangleMeshCollider,
+)
+from solvers.forces import SpringSet
+from solvers.integrators import INTEGRATORS
+from solvers.mesh import TriMesh, mesh_springs
+
+from .config import ConfigError, ShotConfig
+from .curves import make_translation
+from .exporters.base import ColliderInfo
+
+PLANE_DISPLAY_SIZE = 4.0   # m, side of the square that stands for an infinite plane
+
+
+def _euler(deg) -> np.ndarray:
+    return Rotation.from_euler("xyz", np.asarray(deg, np.float64), degrees=True).as_matrix()
+
+
+def _motion(motion, pivot: np.ndarray, frame_start: float, fps: float) \
+        -> Callable[[float], tuple[np.ndarray, np.ndarray]] | None:
+    """The rigid transform ``t -> (R, p)`` of a collider motion config, or None."""
+    if motion is None or (motion.translate is None and motion.rotate is None):
+        return None
+    tr = make_translation(motion.translate, frame_start, fps) if motion.translate else None
+    rot = motion.rotate
+
+    def transform(t: float) -> tuple[np.ndarray, np.ndarray]:
+        R = _euler(rot(frame_start + t * fps)) if rot is not None else np.eye(3)
+        p = pivot - R @ pivot
+        if tr is not None:
+            p = p + tr(t)
+        return R, p
+
+    return transform
+
+
+# ---- display triangulations (collider frame) ---------------------------------------------
+def _uv_sphere(n_lat: int = 10, n_lon: int = 20):
+    """Unit sphere: vertices (k, 3), faces (m, 3) counter-clockwise from outside."""
+    th = np.linspace(0.0, np.pi, n_lat + 1)
+    ph = np.linspace(0.0, 2 * np.pi, n_lon, endpoint=False)
+    T, P = np.meshgrid(th, ph, indexing="ij")
+    v = np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], -1).reshape(-1, 3)
+    faces = []
+    for i in range(n_lat):
+        for j in range(n_lon):
+            a, b = i * n_lon + j, i * n_lon + (j + 1) % n_lon
+            c, d = a + n_lon, b + n_lon
+            faces += [[a, c, b], [b, c, d]]
+    return v, np.array(faces, np.int32)
+
+
+def _box_mesh(half: np.ndarray):
+    v = np.array([[x, y, z] for z in (-1, 1) for y in (-1, 1) for x in (-1, 1)], float) * half
+    f = np.array([[0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4],
+                  [2, 6, 3], [3, 6, 7], [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5]], np.int32)
+    return v, f
+
+
+def _frame_of(axis: np.ndarray) -> np.ndarray:
+    """A rotation whose third column is ``axis`` (unit)."""
+    helper = np.array([1.0, 0, 0]) if abs(axis[0]) < 0.9 else np.array([0, 1.0, 0])
+    e1 = np.cross(helper, axis)
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(axis, e1), axis], axis=1)
+
+
+def _display(col: Collider):
+    """(vertices, faces, params) of a solver collider, in its frame."""
+    if isinstance(col, Sphere):
+        v, f = _uv_sphere()
+        return v * col.radius + col.center, f, {"center": col.center, "radius": col.radius}
+    if isinstance(col, Box):
+        v, f = _box_mesh(col.half)
+        return v @ col.rotation.T + col.center, f, {
+            "center": col.center, "half_extents": col.half, "rotation": col.rotation}
+    if isinstance(col, Capsule):
+        v, f = _uv_sphere()
+        v = v * col.radius
+        v[:, 2] += np.where(v[:, 2] > 0, col.length, 0.0)   # split the sphere along its axis
+        return v @ _frame_of(col.axis).T + col.a, f, {"a": col.a, "b": col.b,
+                                                       "radius": col.radius}
+    if isinstance(col, Plane):
+        E = _frame_of(col.normal)
+        s = 0.5 * PLANE_DISPLAY_SIZE
+        corners = np.array([[-s, -s, 0], [s, -s, 0], [s, s, 0], [-s, s, 0]])
+        return corners @ E.T + col.point, np.array([[0, 1, 2], [0, 2, 3]], np.int32), {
+            "point": col.point, "normal": col.normal}
+    assert isinstance(col, TriangleMeshCollider)
+    return col.vertices, col.triangles.astype(np.int32), {}
+
+
+def _collider(c, key: str, frame_start: float, fps: float, source: str) -> Collider:
+    kind = c.type
+    if kind == "plane":
+        normal = np.asarray(c.normal)
+        if not np.linalg.norm(normal) > 0:
+            raise ConfigError(source, None, f"{key}.normal", "plane normal must be nonzero")
+        pivot = np.asarray(c.point)
+        geom = dict(point=c.point, normal=normal)
+        cls = Plane
+    elif kind == "sphere":
+        pivot, cls = np.asarray(c.center), Sphere
+        geom = dict(center=c.center, radius=c.radius)
+    elif kind == "box":
+        pivot, cls = np.asarray(c.center), Box
+        geom = dict(center=c.center, half_extents=0.5 * np.asarray(c.size),
+                    rotation=_euler(c.rotation_deg))
+    elif kind == "capsule":
+        a, b = np.asarray(c.a), np.asarray(c.b)
+        if np.linalg.norm(b - a) == 0:
+            raise ConfigError(source, None, f"{key}.b", "capsule ends a and b must differ")
+        pivot, cls = 0.5 * (a + b), Capsule
+        geom = dict(a=a, b=b, radius=c.radius)
+    else:
+        from .meshes import MeshError, load_mesh
+
+        try:
+            m = load_mesh(c.path, c.prim, c.scale)
+        except MeshError as exc:
+            raise ConfigError(source, None, f"{key}.path", str(exc)) from None
+        pivot = 0.5 * (m.vertices.min(axis=0) + m.vertices.max(axis=0))
+        cls = TriangleMeshCollider
+        geom = dict(vertices=m.vertices, triangles=m.triangles)
+    return cls(**geom, name=c.name, transform=_motion(c.motion, pivot, frame_start, fps))
+
+
+def _spring_stiffness(terms, n: int) -> np.ndarray:
+    """Σ k_s (N/m) of the springs at each vertex."""
+    total = np.zeros(n)
+    for t in terms:
+        if isinstance(t, SpringSet):
+            for col in (0, 1):
+                total += np.bincount(t.edges[:, col], t.ks, minlength=n)
+    return total
+
+
+def contact_setup(cfg: ShotConfig, mesh: TriMesh, mass: np.ndarray, free: np.ndarray,
+                  terms_so_far=(), source: str = "<config>"):
+    """(terms, projections, collider infos) for a shot with colliders or self-collision;
+    ``terms_so_far`` are the cloth's own terms (their springs set the default stiffness)."""
+    h = cfg.dt
+    explicit = not INTEGRATORS[cfg.integrator.name].implicit
+    ct = cfg.contact
+    n = len(mass)
+    terms, projections, infos = [], [], []
+    colliders = [_collider(c, f"colliders.{k}", cfg.frames.start, cfg.fps, source)
+                 for k, c in enumerate(cfg.colliders)]
+    if colliders:
+        k_c = np.full(n, ct.stiffness) if ct.stiffness is not None else \
+            (0.5 * mass / h**2 if explicit
+             else mass / h**2 + 10.0 * _spring_stiffness(terms_so_far, n))
+        ratio = min(ct.friction_damping, 1.0) if explicit else ct.friction_damping
+        terms.append(Contact(colliders, [c.thickness for c in cfg.colliders],
+                             [c.friction for c in cfg.colliders], k_c, n,
+                             friction_damping=ratio * mass / h, active=free))
+        projections.append(ContactProjection(colliders, free,
+                                              [c.thickness for c in cfg.colliders]))
+        for col in colliders:
+            v, f, params = _display(col)
+            infos.append(ColliderInfo(col.name, col.kind, np.asarray(v, np.float64), f, params,
+                                      col.transform))
+    sc = ct.self_collision
+    if sc is not None:
+        k_s = sc.stiffness if sc.stiffness is not None else 0.5 * float(mass.min()) / h**2
+        edges = mesh_springs(mesh)["structural"]
+        self_term = SelfContact(mesh.rest, mass, sc.thickness, k_s, edges=edges, free=free)
+        terms.append(self_term)
+        projections.append(self_term)
+    return terms, tuple(projections), tuple(infos)

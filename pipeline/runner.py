@@ -1,0 +1,201 @@
+"""The shot runner: frames × substeps, per-frame statistics, exporters, and the shot report.
+
+Every output file is written under a temporary name and renamed only when the shot
+completes, so an interrupted, failed or diverged run never leaves a partial cache under a
+final name. The report (``<out>/<shot>/report.json``) is written in every case but an
+interrupt.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from solvers.monitor import DivergenceError
+
+from . import __version__
+from .atomic import write_text_atomic
+from .config import ShotConfig, config_hash, dump_config
+from .exporters import make_exporter
+from .exporters.base import FrameData
+from .scene import Scene, build_scene
+
+
+@dataclass
+class ShotResult:
+    """What a shot run produced. ``status`` is ``ok``, ``diverged`` or ``failed``."""
+
+    shot: str
+    status: str
+    frames: int = 0
+    wall_time: float = 0.0
+    max_strain: float = 0.0
+    message: str = ""
+    outputs: list[str] = field(default_factory=list)
+    report: str = ""
+
+    @property
+    def frames_per_second(self) -> float:
+        return self.frames / self.wall_time if self.wall_time > 0 else 0.0
+
+
+def versions() -> dict[str, str]:
+    import scipy
+
+    return {"muslin": __version__, "python": platform.python_version(),
+            "numpy": np.__version__, "scipy": scipy.__version__,
+            "platform": platform.platform()}
+
+
+def _frame_stats(scene: Scene, state, integ, iterations: int, residual: float, wall: float):
+    m = scene.model
+    return {
+        "kinetic_energy": m.kinetic_energy(state.v),
+        "potential_energy": m.potential_energy(state.x, state.t),
+        "max_strain": m.max_strain(state.x),
+        "solver_iterations": int(iterations),
+        "solver_residual": float(residual),
+        "wall_time": wall,
+    }
+
+
+def simulate(scene: Scene, on_frame=None, progress: bool = False):
+    """Run the shot's frames; call ``on_frame(frame, state, stats)`` for each, the start frame
+    (the initial state) included. Returns the integrator (for its work counters).
+
+    Raises DivergenceError with ``frame`` set on the exception.
+    """
+    cfg = scene.config
+    model = scene.model
+    integ = scene.make_integrator()
+    h = scene.dt
+    state = model.initial_state(t=0.0)
+    start, end = cfg.frames.start, cfg.frames.end
+    if on_frame is not None:
+        on_frame(start, state, _frame_stats(scene, state, integ, 0, 0.0, 0.0))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=end - start, desc=cfg.shot, unit="frame", file=sys.stderr, leave=False)
+    try:
+        for frame in range(start + 1, end + 1):
+            t0 = time.perf_counter()
+            iters, residual = 0, 0.0
+            t_frame = scene.time_of(frame)
+            for sub in range(cfg.substeps):
+                try:
+                    state = integ.step(state, h)
+                except DivergenceError as exc:
+                    exc.frame = frame
+                    exc.substep = sub
+                    raise
+                iters += integ.last_iterations
+                residual = max(residual, integ.last_residual)
+            # keep the frame times exact (substeps add h in floating point)
+            state = type(state)(state.x, state.v, t_frame)
+            if on_frame is not None:
+                on_frame(frame, state, _frame_stats(scene, state, integ, iters, residual,
+                                                    time.perf_counter() - t0))
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return integ
+
+
+def _counters(integ) -> dict:
+    names = ("n_steps", "n_force_evals", "n_linear_solves", "linear_iterations", "n_newton",
+             "n_unconverged", "n_factorizations")
+    out = {k: int(getattr(integ, k)) for k in names if hasattr(integ, k)}
+    asm = getattr(integ, "assembler", None)
+    out["n_assemblies"] = int(asm.n_assemblies) if asm is not None else 0
+    return out
+
+
+def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
+             progress: bool = False) -> ShotResult:
+    """Simulate one shot and write its outputs and report under ``out_root/<shot>/``."""
+    out_dir = Path(out_root) / cfg.shot
+    t_start = time.perf_counter()
+    scene = build_scene(cfg, source)
+    t_built = time.perf_counter()
+    exporters = [make_exporter(kind, out_dir) for kind in cfg.outputs]
+    per_frame: list[dict] = []
+    report = {
+        "shot": cfg.shot, "config": source, "config_hash": config_hash(cfg),
+        "integrator": cfg.integrator.model_dump(), "force_terms": scene.term_names,
+        "vertices": scene.model.n, "pinned": len(scene.model.pins),
+        "frames": {"start": cfg.frames.start, "end": cfg.frames.end}, "fps": cfg.fps,
+        "substeps": cfg.substeps, "dt": scene.dt, "outputs": list(cfg.outputs),
+        "versions": versions(),
+    }
+    info = scene.shot_info()
+    wind = scene.wind
+
+    def on_frame(frame, state, stats):
+        per_frame.append({"frame": frame, **stats})
+        data = FrameData(frame=frame, positions=scene.split(state.x),
+                         kinetic_energy=stats["kinetic_energy"],
+                         potential_energy=stats["potential_energy"],
+                         max_strain=stats["max_strain"],
+                         solver_iterations=stats["solver_iterations"],
+                         wind=None if wind is None else np.asarray(wind.velocity(state.t)))
+        for e in exporters:
+            e.write_frame(data)
+
+    status, message, integ = "ok", "", None
+    written: list[str] = []
+    try:
+        for e in exporters:
+            e.begin(info)
+        integ = simulate(scene, on_frame, progress)
+        t_sim = time.perf_counter()
+        for e in exporters:
+            written += [str(p) for p in e.close()]
+    except DivergenceError as exc:
+        for e in exporters:
+            e.abort()
+        t_sim = time.perf_counter()
+        status = "diverged"
+        message = f"frame {exc.frame}, substep {exc.substep}: {exc}"
+        report["divergence"] = {
+            "frame": exc.frame, "substep": exc.substep, "step": exc.step, "time": exc.time,
+            "kind": exc.kind, "reason": exc.reason,
+            "max_strain": None if not np.isfinite(exc.max_strain) else exc.max_strain,
+            "dt": exc.dt, "suggested_dt": exc.suggested_dt, "advice": exc.advice}
+    except BaseException as exc:
+        for e in exporters:
+            e.abort()
+        if isinstance(exc, Exception):
+            report.update(status="failed", error=f"{type(exc).__name__}: {exc}",
+                          per_frame=per_frame)
+            write_text_atomic(out_dir / "report.json", json.dumps(report, indent=1))
+        raise
+    t_end = time.perf_counter()
+    n_frames = max(len(per_frame) - 1, 0)
+    sim_time = t_sim - t_built
+    max_strain = max((f["max_strain"] for f in per_frame), default=0.0)
+    report.update(
+        status=status, message=message,
+        timings={"build": t_built - t_start, "simulate": sim_time, "export": t_end - t_sim,
+                 "total": t_end - t_start},
+        frames_simulated=n_frames,
+        frames_per_second=n_frames / sim_time if sim_time > 0 else 0.0,
+        max_strain=max_strain,
+        work=_counters(integ) if integ is not None else {},
+        written=written, per_frame=per_frame)
+    report_path = out_dir / "report.json"
+    write_text_atomic(report_path, json.dumps(report, indent=1))
+    return ShotResult(cfg.shot, status, n_frames, t_end - t_start, max_strain, message,
+                      written, str(report_path))
+
+
+__all__ = ["ShotResult", "run_shot", "simulate", "versions", "dump_config"]

@@ -1,0 +1,505 @@
+"""Continuum cloth: a triangle membrane (orthotropic StVK) and dihedral-angle hinge bending.
+
+Two force terms replace the structural/shear/bend springs when a material says
+``model: continuum``; ``continuum_terms`` builds them from a mesh. Both follow the conventions
+of ``solvers.forces``: exact forces, raw 3×3 Jacobian blocks of the *force* on a block pattern
+fixed at construction, ``exact=False`` giving the positive-semi-definite part of ``-df/dx``
+(per-element eigenvalue clamping, Teran et al. 2005, "Robust quasistatic finite elements and
+flesh simulation") so that ``M - h D - h² K`` stays SPD.
+
+Not included: strain limiting (Provot 1995; Goldenthal et al. 2007) — large strains are only
+resisted by the StVK energy, which stiffens in tension; compression of StVK softens and can
+invert, which cloth tolerates since bending carries out-of-plane compression.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .forces import BlockPattern, ForceTerm
+from .mesh import TriMesh, interior_hinges
+
+
+def _element_pattern(elements: np.ndarray) -> BlockPattern:
+    """All ``k²`` blocks of k-vertex elements (m, k); raw block ``k² e + k a + b`` is the
+    block (elements[e, a], elements[e, b])."""
+    m, k = elements.shape
+    a, b = np.meshgrid(np.arange(k), np.arange(k), indexing="ij")
+    a, b = a.ravel(), b.ravel()
+    rows = elements[:, a].T.ravel()          # entry order: (a, b) major, element minor
+    cols = elements[:, b].T.ravel()
+    src = (k * k * np.arange(m)[None, :] + (k * a + b)[:, None]).ravel()
+    return BlockPattern(rows, cols, src, np.ones(len(src)))
+
+
+def _scatter(elements: np.ndarray, f: np.ndarray, n: int) -> np.ndarray:
+    """Per-element vertex forces f (m, k, 3) summed onto n vertices (n, 3)."""
+    idx = (3 * elements[:, :, None] + np.arange(3)).ravel()
+    return np.bincount(idx, f.ravel(), minlength=3 * n).reshape(n, 3)
+
+
+def _translation_complement(k: int) -> np.ndarray:
+    """Orthonormal basis (3k, 3k - 3) of the dofs of a k-vertex element orthogonal to rigid
+    translations."""
+    T = np.tile(np.eye(3), (k, 1)) / np.sqrt(k)               # (3k, 3), orthonormal
+    w, V = np.linalg.eigh(np.eye(3 * k) - T @ T.T)           # projector: eigenvalues 0 or 1
+    return V[:, w > 0.5]
+
+
+_COMPLEMENT = {k: _translation_complement(k) for k in (3, 4)}
+
+
+def _psd_project(H: np.ndarray, k: int) -> np.ndarray:
+    """Each symmetric (3k, 3k) element matrix of H (m, 3k, 3k) with its negative eigenvalues
+    set to 0. Translation-invariant energies have the translations in their null space
+    exactly, so the eigenproblem is solved on the (3k - 3)-dimensional complement."""
+    Q = _COMPLEMENT[k]
+    Hr = Q.T @ H @ Q
+    w, V = np.linalg.eigh(0.5 * (Hr + np.swapaxes(Hr, 1, 2)))
+    W = Q @ V
+    return (W * np.maximum(w, 0.0)[:, None, :]) @ np.swapaxes(W, 1, 2)
+
+
+def _blocks(J: np.ndarray, k: int) -> np.ndarray:
+    """(m, 3k, 3k) element matrices (vertex-major dofs) -> (m k², 3, 3) raw blocks."""
+    m = len(J)
+    return J.reshape(m, k, 3, k, 3).transpose(0, 1, 3, 2, 4).reshape(-1, 3, 3)
+
+
+# --------------------------------------------------------------------------- membrane
+def _orthotropic_tensor(warp: float, weft: float, shear: float, poisson: float) -> np.ndarray:
+    """Plane-stress stiffness C (2, 2, 2, 2) in N/m with ``S = C : E``:
+    C0000 = warp, C1111 = weft, C0011 = C1100 = poisson·√(warp·weft), C0101 = ... = shear."""
+    C = np.zeros((2, 2, 2, 2))
+    C[0, 0, 0, 0], C[1, 1, 1, 1] = warp, weft
+    C[0, 0, 1, 1] = C[1, 1, 0, 0] = poisson * np.sqrt(warp * weft)
+    C[0, 1, 0, 1] = C[0, 1, 1, 0] = C[1, 0, 0, 1] = C[1, 0, 1, 0] = shear
+    return C
+
+
+class Membrane(ForceTerm):
+    """Orthotropic St. Venant–Kirchhoff membrane on linear triangles (constant strain).
+
+    Per triangle, ``F = Ds Dm⁻¹`` (3×2) maps rest material coordinates to world space (Sifakis
+    & Barbič 2012, "FEM simulation of 3D deformable solids: a practitioner's guide"), the Green
+    strain is ``E = ½(FᵀF - I)`` and the energy, in the orthotropic plane-stress form used for
+    woven cloth by Volino, Magnenat-Thalmann & Faure 2009 ("A simple approach to nonlinear
+    tensile stiffness for accurate cloth simulation"), is
+
+    ``U = A0 [½ C11 E11² + ½ C22 E22² + C12 E11 E22 + 2 G E12²]``,
+
+    ``C11 = warp``, ``C22 = weft``, ``C12 = poisson·√(warp·weft)``, ``G = shear``; ``2 E12`` is
+    the engineering shear angle for small strains, so ``G`` is per radian as in the presets.
+    For an isotropic plate of Young's modulus E, thickness h and Poisson ratio ν:
+    ``warp = weft = E h / (1 - ν²)``, ``poisson = ν``, ``shear = E h / (2 (1 + ν))``.
+
+    Damping (optional) is stiffness-proportional on the strain rate, ``S_v = β C : Ė`` with
+    ``Ė = sym(Fᵀ Ḟ)``; its Rayleigh dissipation is ``R = A0 · ½ β Ė : C : Ė``.
+
+    Rest frame (material coordinates, m): each rest triangle gets an orthonormal frame in its
+    plane whose first axis (warp) is the direction of increasing u of the texture coordinates
+    when ``uvs`` are given and non-degenerate, else ``warp_direction`` projected onto the
+    triangle (else its first edge). The metric always comes from the 3-D rest shape; UVs only
+    orient the weave. The second axis (weft) is ``n × warp``.
+
+    Parameters
+    ----------
+    triangles : (m, 3) int vertex indices.
+    rest : (n, 3) rest positions in m.
+    warp, weft : stretch stiffness C11, C22 along the first / second material axis, N/m, > 0.
+    shear : in-plane shear stiffness G, N/m (per radian), > 0.
+    poisson : coupling ratio ``C12 / √(C11 C22)``, in [0, 1).
+    damping : β in s, >= 0.
+    uvs : (n, 2) texture coordinates or None.
+    warp_direction : (3,) fallback warp direction in world space.
+    offset : the term acts on vertices ``offset + triangles`` of the full state (one garment
+        of a merged scene); ``rest`` and ``uvs`` are indexed by ``triangles``.
+    """
+
+    name = "membrane"
+    conservative = True
+
+    def __init__(self, triangles, rest, warp, weft, shear, poisson=0.0, damping=0.0,
+                 uvs=None, warp_direction=(1.0, 0.0, 0.0), offset=0):
+        local = np.ascontiguousarray(triangles, np.int64).reshape(-1, 3)
+        self.tris = local + int(offset)
+        rest = np.asarray(rest, np.float64)
+        if not (warp > 0 and weft > 0 and shear > 0):
+            raise ValueError("membrane: warp, weft and shear stiffness must be positive")
+        if not 0.0 <= poisson < 1.0:
+            raise ValueError(f"membrane: poisson must be in [0, 1), got {poisson}")
+        if damping < 0:
+            raise ValueError("membrane: damping must be non-negative")
+        self.C = _orthotropic_tensor(float(warp), float(weft), float(shear), float(poisson))
+        self.beta = float(damping)
+
+        X = rest[local]
+        d1, d2 = X[:, 1] - X[:, 0], X[:, 2] - X[:, 0]
+        normal = np.cross(d1, d2)
+        twice_area = np.linalg.norm(normal, axis=1)
+        if np.any(twice_area <= 1e-14 * np.einsum("ij,ij->i", d1, d1)):
+            raise ValueError("membrane: degenerate (zero-area) rest triangles")
+        normal /= twice_area[:, None]
+        self.area = 0.5 * twice_area
+
+        axis = np.broadcast_to(np.asarray(warp_direction, np.float64), d1.shape).copy()
+        if uvs is not None:
+            du = np.asarray(uvs, np.float64)[local]
+            du1, du2 = du[:, 1] - du[:, 0], du[:, 2] - du[:, 0]
+            det = du1[:, 0] * du2[:, 1] - du2[:, 0] * du1[:, 1]
+            ok = np.abs(det) > 1e-12
+            # [d1 d2] = [T_u T_v] [du1 du2]: T_u is the first column of [d1 d2] [du1 du2]⁻¹
+            t_u = (d1 * du2[:, 1:2] - d2 * du1[:, 1:2]) / np.where(ok, det, 1.0)[:, None]
+            axis[ok] = t_u[ok]
+        axis -= np.einsum("ij,ij->i", axis, normal)[:, None] * normal
+        length = np.linalg.norm(axis, axis=1)
+        bad = length <= 1e-9 * np.sqrt(np.einsum("ij,ij->i", d1, d1))
+        axis[bad], length[bad] = d1[bad], np.linalg.norm(d1[bad], axis=1)
+        e1 = axis / length[:, None]
+        e2 = np.cross(normal, e1)
+        E12 = np.stack([e1, e2], axis=1)                       # (m, 2, 3)
+        Dm = np.einsum("mki,mci->mkc", E12, np.stack([d1, d2], axis=1))
+        Dm_inv = np.linalg.inv(Dm)
+        # F = Σ_a x_a ⊗ B_a: B (m, 3, 2) the rest shape-function gradients
+        self.B = np.stack([-(Dm_inv[:, 0] + Dm_inv[:, 1]), Dm_inv[:, 0], Dm_inv[:, 1]], axis=1)
+        self.frame = np.stack([e1, e2], axis=2)   # (m, 3, 2) rest warp/weft axes, world space
+        self.pattern_x = _element_pattern(self.tris)
+        self.pattern_v = self.pattern_x if self.beta > 0 else None
+
+    # kinematics -------------------------------------------------------------------------
+    def deformation_gradient(self, x: np.ndarray) -> np.ndarray:
+        """F (m, 3, 2) at positions x (n, 3)."""
+        return np.einsum("mai,mak->mik", x[self.tris], self.B)
+
+    def green_strain(self, x: np.ndarray) -> np.ndarray:
+        """E (m, 2, 2), dimensionless, in the warp/weft frame."""
+        F = self.deformation_gradient(x)
+        return 0.5 * (np.einsum("mik,mil->mkl", F, F) - np.eye(2))
+
+    def strain(self, x: np.ndarray) -> np.ndarray:
+        """Largest principal stretch minus one per triangle (m,) (engineering strain)."""
+        F = self.deformation_gradient(x)
+        return np.sqrt(np.linalg.eigvalsh(np.einsum("mik,mil->mkl", F, F))[:, -1]) - 1.0
+
+    def _stress(self, F, v):
+        """Second Piola–Kirchhoff stress S (m, 2, 2) in N/m, elastic plus viscous, and Ḟ."""
+        E = 0.5 * (np.einsum("mik,mil->mkl", F, F) - np.eye(2))
+        S = np.einsum("abcd,mcd->mab", self.C, E)
+        Fdot = None
+        if self.beta > 0 and v is not None:
+            Fdot = np.einsum("mai,mak->mik", v[self.tris], self.B)
+            G = np.einsum("mik,mil->mkl", F, Fdot)
+            S = S + self.beta * np.einsum("abcd,mcd->mab", self.C, 0.5 * (G + G.transpose(0, 2, 1)))
+        return S, Fdot
+
+    # ForceTerm ----------------------------------------------------------------------------
+    def energy(self, x, t=0.0):
+        E = self.green_strain(x)
+        return 0.5 * float(np.einsum("m,mab,abcd,mcd->", self.area, E, self.C, E))
+
+    def dissipation(self, x, v):
+        if self.beta == 0:
+            return 0.0
+        F = self.deformation_gradient(x)
+        G = np.einsum("mik,mil->mkl", F, np.einsum("mai,mak->mik", v[self.tris], self.B))
+        Ed = 0.5 * (G + G.transpose(0, 2, 1))
+        return 0.5 * self.beta * float(np.einsum("m,mab,abcd,mcd->", self.area, Ed, self.C, Ed))
+
+    def forces(self, x, v, t=0.0):
+        F = self.deformation_gradient(x)
+        S, _ = self._stress(F, v)
+        P = np.einsum("mik,mkl->mil", F, S)                         # first Piola–Kirchhoff
+        f = -self.area[:, None, None] * np.einsum("mil,mal->mai", P, self.B)
+        return _scatter(self.tris, f, len(x))
+
+    def _material(self, F, G):
+        """``F_iγ C_γαβε G_jε`` (m, 3, 2, 3, 2)."""
+        return np.einsum("mig,gabe,mje->miajb", F, self.C, G, optimize=True)
+
+    def _to_vertices(self, dPdF):
+        """``A0 B_aα dP_iα/dF_jβ B_bβ`` as (m, 9, 9) over vertex-major dofs (a, i)."""
+        H = np.einsum("maz,mizjy,mby->maibj", self.B, dPdF, self.B, optimize=True)
+        return (self.area[:, None, None, None, None] * H).reshape(-1, 9, 9)
+
+    def hessian(self, x: np.ndarray) -> np.ndarray:
+        """Exact element Hessians of the elastic energy (m, 9, 9), J/m²."""
+        F = self.deformation_gradient(x)
+        S, _ = self._stress(F, None)
+        dPdF = self._material(F, F) + np.einsum("ij,mba->miajb", np.eye(3), S)
+        return self._to_vertices(dPdF)
+
+    def jacobian_x(self, x, v, t=0.0, exact=False):
+        """``df/dx`` blocks (9 m, 3, 3): ``-∂²U/∂x²`` per triangle, eigenvalue-clamped to
+        negative semi-definite unless ``exact``; ``exact`` adds the viscous stress's position
+        derivative ``δ_ij S_v,βα + β F_iγ C_γαβε Ḟ_jε`` (in dP/dF)."""
+        F = self.deformation_gradient(x)
+        S, Fdot = self._stress(F, v if exact else None)
+        dPdF = self._material(F, F) + np.einsum("ij,mba->miajb", np.eye(3), S)
+        if Fdot is not None:
+            dPdF = dPdF + self.beta * self._material(F, Fdot)
+        H = self._to_vertices(dPdF)
+        if not exact:
+            H = _psd_project(H, 3)
+        return _blocks(-H, 3)
+
+    def jacobian_v(self, x, v, t=0.0):
+        """``df/dv`` blocks (9 m, 3, 3): ``-β A0 Bᵀ (F C F) B``, symmetric negative
+        semi-definite."""
+        if self.pattern_v is None:
+            return None
+        F = self.deformation_gradient(x)
+        return _blocks(-self.beta * self._to_vertices(self._material(F, F)), 3)
+
+
+# --------------------------------------------------------------------------- bending
+class _Jet:
+    """A scalar per element with its gradient and (optionally) Hessian over 12 inputs:
+    ``val`` (h,), ``g`` (h or 1, 12), ``H`` (h or 1, 12, 12) or None for zero. Exact second-
+    order forward differentiation of the dihedral angle, so the Hessian needs no hand-derived
+    formula (and is tested against finite differences)."""
+
+    __slots__ = ("val", "g", "H")
+
+    def __init__(self, val, g, H=None):
+        self.val, self.g, self.H = val, g, H
+
+    @staticmethod
+    def _add_h(a, b, sign=1.0):
+        if a is None:
+            return None if b is None else sign * b
+        return a if b is None else a + sign * b
+
+    def __add__(self, o):
+        return _Jet(self.val + o.val, self.g + o.g, self._add_h(self.H, o.H))
+
+    def __sub__(self, o):
+        return _Jet(self.val - o.val, self.g - o.g, self._add_h(self.H, o.H, -1.0))
+
+    def mul(self, o, hessian):
+        g = self.val[:, None] * o.g + o.val[:, None] * self.g
+        H = None
+        if hessian:
+            H = self.g[:, :, None] * o.g[:, None, :]
+            H = H + np.swapaxes(H, 1, 2)
+            if o.H is not None:
+                H = H + self.val[:, None, None] * o.H
+            if self.H is not None:
+                H = H + o.val[:, None, None] * self.H
+        return _Jet(self.val * o.val, g, H)
+
+    def chain(self, f, df, d2f, hessian):
+        """``f(self)`` given the values of f, f', f''."""
+        H = None
+        if hessian:
+            H = d2f[:, None, None] * (self.g[:, :, None] * self.g[:, None, :])
+            if self.H is not None:
+                H = H + df[:, None, None] * self.H
+        return _Jet(f, df[:, None] * self.g, H)
+
+
+def _cross(a, b, hess):
+    return [a[1].mul(b[2], hess) - a[2].mul(b[1], hess),
+            a[2].mul(b[0], hess) - a[0].mul(b[2], hess),
+            a[0].mul(b[1], hess) - a[1].mul(b[0], hess)]
+
+
+def _dot(a, b, hess):
+    return a[0].mul(b[0], hess) + a[1].mul(b[1], hess) + a[2].mul(b[2], hess)
+
+
+def _atan2(y: _Jet, x: _Jet, hessian: bool) -> _Jet:
+    r2 = x.val**2 + y.val**2
+    fy, fx = x.val / r2, -y.val / r2
+    g = fy[:, None] * y.g + fx[:, None] * x.g
+    H = None
+    if hessian:
+        r4 = r2**2
+        fyy, fxx, fxy = -2 * x.val * y.val / r4, 2 * x.val * y.val / r4, (y.val**2 - x.val**2) / r4
+        gy, gx = y.g, x.g
+        H = (fyy[:, None, None] * gy[:, :, None] * gy[:, None, :]
+             + fxx[:, None, None] * gx[:, :, None] * gx[:, None, :]
+             + fxy[:, None, None] * (gx[:, :, None] * gy[:, None, :]
+                                     + gy[:, :, None] * gx[:, None, :]))
+        for c, Hc in ((fy, y.H), (fx, x.H)):
+            if Hc is not None:
+                H = H + c[:, None, None] * Hc
+    return _Jet(np.arctan2(y.val, x.val), g, H)
+
+
+_ONEHOT = np.eye(9)
+# (e, d2, d3) = L x over the stacked hinge coordinates (x0, x1, x2, x3)
+_EDGE_MAP = np.kron(np.array([[-1.0, 1.0, 0.0, 0.0], [-1.0, 0.0, 1.0, 0.0],
+                              [-1.0, 0.0, 0.0, 1.0]]), np.eye(3))      # (9, 12)
+
+
+def dihedral_angles(x: np.ndarray, hinges: np.ndarray, order: int = 0):
+    """Signed dihedral angles of hinges ``(e0, e1, o0, o1)`` (h, 4), in rad, 0 when flat.
+
+    With ``e = x1 - x0``, ``d2 = x2 - x0``, ``d3 = x3 - x0`` and the wing normals
+    ``N0 = e × d2``, ``N1 = d3 × e``: ``θ = atan2((N0 × N1)·ê, N0·N1)``, evaluated through the
+    identities ``(N0 × N1)·ê = -|e| e·(d2 × d3)`` and
+    ``N0·N1 = (e·d2)(e·d3) - |e|² d2·d3``. ``order`` 1 or 2 also returns the gradient (h, 12)
+    and the Hessian (h, 12, 12) over the stacked hinge coordinates (differentiated in the nine
+    edge-vector coordinates, then mapped by the constant ``L``: ``g L``, ``Lᵀ H L``).
+    """
+    hess = order >= 2
+    X = x[hinges]                                   # (h, 4, 3)
+    D = [X[:, 1] - X[:, 0], X[:, 2] - X[:, 0], X[:, 3] - X[:, 0]]
+    e, d2, d3 = ([_Jet(D[a][:, k], _ONEHOT[3 * a + k][None, :]) for k in range(3)]
+                 for a in range(3))
+    ee = _dot(e, e, hess)
+    le = np.sqrt(ee.val)
+    elen = ee.chain(le, 0.5 / le, -0.25 / le**3, hess)
+    y = elen.mul(_dot(e, _cross(d2, d3, hess), hess), hess)
+    y = _Jet(-y.val, -y.g, None if y.H is None else -y.H)
+    xx = _dot(e, d2, hess).mul(_dot(e, d3, hess), hess) - ee.mul(_dot(d2, d3, hess), hess)
+    theta = _atan2(y, xx, hess)
+    if order == 0:
+        return theta.val
+    g = theta.g @ _EDGE_MAP
+    if order == 1:
+        return theta.val, g
+    return theta.val, g, _EDGE_MAP.T @ theta.H @ _EDGE_MAP
+
+
+class HingeBending(ForceTerm):
+    """Discrete-shell bending on interior edges (Grinspun, Hirani, Desbrun & Schröder 2003,
+    "Discrete shells"; Bridson, Marino & Fedkiw 2003).
+
+    ``U = Σ_hinges ½ k w (θ - θ̄)²`` with ``w = 3 |ē|² / (Ā0 + Ā1)`` from the rest edge length
+    and the two rest triangle areas; for a sheet bent to a cylinder of curvature κ this tends to
+    ``½ k κ² · area`` (k the bending rigidity in N·m, as in the presets; the cylinder test in
+    tests/test_fem.py checks it). ``θ`` is the signed dihedral angle of ``dihedral_angles``
+    and ``θ̄`` the rest angle (taken from the rest shape, or given).
+
+    Damping (optional) is stiffness-proportional on the fold rate: ``R = ½ β k w θ̇²``.
+
+    Plasticity (optional): ``update_plasticity(x, dt)``, called by the pipeline after each
+    step, moves θ̄ toward θ wherever ``|θ - θ̄|`` exceeds ``yield_angle``, by
+    ``min(1, rate·dt)`` of the excess, so a crease sets in over about ``1/rate`` seconds. θ̄ is
+    the only state a term changes; the Jacobian pattern does not depend on it.
+
+    Parameters
+    ----------
+    hinges : (h, 4) int, rows ``(e0, e1, o0, o1)`` as from ``solvers.mesh.interior_hinges``.
+    rest : (n, 3) rest positions in m.
+    stiffness : bending rigidity k in N·m, >= 0.
+    damping : β in s, >= 0.
+    rest_angle : (h,) rest angles in rad, or None for those of ``rest``.
+    yield_angle : plastic yield in rad (> 0), or None for purely elastic bending.
+    rate : plastic flow rate in 1/s, >= 0.
+    offset : the term acts on vertices ``offset + hinges`` of the full state; ``rest`` is
+        indexed by ``hinges``.
+    """
+
+    name = "hinge_bending"
+    conservative = True
+
+    def __init__(self, hinges, rest, stiffness, damping=0.0, rest_angle=None,
+                 yield_angle=None, rate=0.0, offset=0):
+        local = np.ascontiguousarray(hinges, np.int64).reshape(-1, 4)
+        self.hinges = local + int(offset)
+        rest = np.asarray(rest, np.float64)
+        if stiffness < 0 or damping < 0 or rate < 0:
+            raise ValueError("hinge_bending: stiffness, damping and rate must be non-negative")
+        if yield_angle is not None and not yield_angle > 0:
+            raise ValueError("hinge_bending: yield_angle must be positive")
+        X = rest[local]
+        e = X[:, 1] - X[:, 0]
+        a0 = 0.5 * np.linalg.norm(np.cross(e, X[:, 2] - X[:, 0]), axis=1)
+        a1 = 0.5 * np.linalg.norm(np.cross(e, X[:, 3] - X[:, 0]), axis=1)
+        if np.any(a0 + a1 <= 0):
+            raise ValueError("hinge_bending: hinge with zero rest area")
+        self.k = float(stiffness) * np.einsum("ij,ij->i", e, e) / (a0 + a1)
+        self.beta = float(damping)
+        self.rest_angle = (dihedral_angles(rest, local) if rest_angle is None else
+                           np.broadcast_to(np.asarray(rest_angle, np.float64),
+                                           (len(self.hinges),)).copy())
+        self.yield_angle = yield_angle
+        self.rate = float(rate)
+        self.pattern_x = _element_pattern(self.hinges)
+        self.pattern_v = self.pattern_x if self.beta > 0 else None
+
+    def _rate(self, g, v):
+        return np.einsum("hk,hk->h", g, v[self.hinges].reshape(-1, 12))
+
+    def energy(self, x, t=0.0):
+        d = dihedral_angles(x, self.hinges) - self.rest_angle
+        return 0.5 * float(np.sum(self.k * d**2))
+
+    def dissipation(self, x, v):
+        if self.beta == 0:
+            return 0.0
+        _, g = dihedral_angles(x, self.hinges, order=1)
+        return 0.5 * self.beta * float(np.sum(self.k * self._rate(g, v) ** 2))
+
+    def forces(self, x, v, t=0.0):
+        theta, g = dihedral_angles(x, self.hinges, order=1)
+        s = self.k * (theta - self.rest_angle)
+        if self.beta > 0 and v is not None:
+            s = s + self.beta * self.k * self._rate(g, v)
+        return _scatter(self.hinges, (-s[:, None] * g).reshape(-1, 4, 3), len(x))
+
+    def jacobian_x(self, x, v, t=0.0, exact=False):
+        """``df/dx`` blocks (16 h, 3, 3): ``-k w (∇θ ∇θᵀ + (θ - θ̄) ∇²θ)`` per hinge,
+        eigenvalue-clamped to negative semi-definite unless ``exact``; ``exact`` adds the
+        damping force's position derivative ``-β k w (∇θ (∇²θ v)ᵀ + θ̇ ∇²θ)``."""
+        theta, g, Hth = dihedral_angles(x, self.hinges, order=2)
+        s = theta - self.rest_angle
+        H = self.k[:, None, None] * (g[:, :, None] * g[:, None, :] + s[:, None, None] * Hth)
+        if exact and self.beta > 0:
+            ve = v[self.hinges].reshape(-1, 12)
+            Hv = np.einsum("hkl,hl->hk", Hth, ve)
+            H = H + (self.beta * self.k)[:, None, None] * (
+                g[:, :, None] * Hv[:, None, :] + self._rate(g, v)[:, None, None] * Hth)
+        elif not exact:
+            H = _psd_project(H, 4)
+        return _blocks(-H, 4)
+
+    def jacobian_v(self, x, v, t=0.0):
+        """``df/dv`` blocks (16 h, 3, 3): ``-β k w ∇θ ∇θᵀ``."""
+        if self.pattern_v is None:
+            return None
+        _, g = dihedral_angles(x, self.hinges, order=1)
+        return _blocks(-(self.beta * self.k)[:, None, None] * (g[:, :, None] * g[:, None, :]), 4)
+
+    def update_plasticity(self, x: np.ndarray, dt: float) -> None:
+        """Let the rest angles creep toward the current ones beyond the yield (see class)."""
+        if self.yield_angle is None or self.rate == 0:
+            return
+        d = dihedral_angles(x, self.hinges) - self.rest_angle
+        excess = np.maximum(np.abs(d) - self.yield_angle, 0.0)
+        self.rest_angle += min(1.0, self.rate * dt) * np.sign(d) * excess
+
+
+def continuum_terms(mesh: TriMesh, *, warp: float, weft: float, shear: float, bend: float,
+                    poisson: float = 0.0, damping: float = 0.0,
+                    yield_angle: float | None = None, plastic_rate: float = 0.0,
+                    triangles: np.ndarray | None = None, offset: int = 0,
+                    n_total: int | None = None) -> list[ForceTerm]:
+    """The continuum cloth force terms of a mesh: a ``Membrane`` and a ``HingeBending``.
+
+    Parameters
+    ----------
+    mesh : the rest mesh (its UVs, where present, orient the warp).
+    warp, weft, shear : membrane stiffness in N/m (see ``Membrane``).
+    bend : bending rigidity in N·m (0 switches bending off).
+    poisson : warp–weft coupling ratio in [0, 1).
+    damping : stiffness-proportional damping β in s, for membrane and bending alike.
+    yield_angle, plastic_rate : bending plasticity (rad, 1/s); None = elastic.
+    triangles : the triangles to cover, default all of ``mesh``.
+    offset : where ``mesh``'s vertices start in the full state (a garment's mesh inside a
+        merged scene); the terms index vertices ``offset + i``.
+    n_total : vertex count of the full state, only checked (forces take it from ``x``).
+    """
+    tris = mesh.triangles if triangles is None else np.asarray(triangles, np.int64)
+    if n_total is not None and offset + mesh.n_vertices > n_total:
+        raise ValueError(f"garment vertices {offset}..{offset + mesh.n_vertices - 1} lie "
+                         f"outside a state of {n_total} vertices")
+    terms: list[ForceTerm] = [Membrane(tris, mesh.rest, warp, weft, shear, poisson, damping,
+                                       uvs=mesh.uvs, offset=offset)]
+    hinges = interior_hinges(tris)
+    if bend > 0 and len(hinges):
+        terms.append(HingeBending(hinges, mesh.rest, bend, damping, yield_angle=yield_angle,
+                                  rate=plastic_rate, offset=offset))
+    return terms

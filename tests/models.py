@@ -1,0 +1,100 @@
+"""Small cloth models for the solver tests, built directly from ``solvers`` (no config).
+
+Every builder returns a frozen ``ClothModel``; none of them does I/O.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from solvers.forces import AirDrag, Gravity, SpringSet, Wind
+from solvers.mesh import TriMesh, grid, grid_springs, lumped_masses, vertex_areas
+from solvers.model import ClothModel, PinGroup, Pins
+
+G = np.array([0.0, 0.0, -9.81])  # m/s²
+
+
+def particles(n: int = 4, g=G, seed: int = 0) -> ClothModel:
+    """``n`` unconnected particles (one degenerate triangle only to satisfy TriMesh) under
+    gravity, no pins."""
+    rng = np.random.default_rng(seed)
+    rest = rng.uniform(-1.0, 1.0, (n, 3))
+    tris = np.array([[0, 1, 2]])
+    mass = rng.uniform(0.5, 2.0, n)
+    return ClothModel(TriMesh(rest, tris), mass, (Gravity(mass, g),), Pins(rest))
+
+
+def spring_mass(m: float = 1.0, k: float = 100.0, c: float = 2.0, l0: float = 1.0) -> ClothModel:
+    """Vertex 0 pinned at the origin, vertex 1 of mass ``m`` on a spring along x (rest at
+    ``x = l0``), stiffness ``k`` N/m, damping ``c`` N·s/m, no gravity.
+
+    The triangle (0, 1, 1) is degenerate: TriMesh requires one, nothing here uses areas.
+    """
+    rest = np.array([[0.0, 0.0, 0.0], [l0, 0.0, 0.0]])
+    mesh = TriMesh(rest, np.array([[0, 1, 1]]))
+    spring = SpringSet("structural", [[0, 1]], [l0], k, c, 2)
+    return ClothModel(mesh, np.array([m, m]), (spring,), Pins(rest, [PinGroup([0])]))
+
+
+def damped_oscillator(t, u0, v0, m, k, c):
+    """Closed form of ``m u'' = -k u - c u'`` (underdamped): displacement and velocity.
+
+    ``u = e^{-γt} (u0 cos ω_d t + B sin ω_d t)``, ``γ = c / 2m``, ``ω_d = √(k/m - γ²)``,
+    ``B = (v0 + γ u0) / ω_d``.
+    """
+    gam = c / (2.0 * m)
+    wd = np.sqrt(k / m - gam**2)
+    B = (v0 + gam * u0) / wd
+    e = np.exp(-gam * t)
+    cs, sn = np.cos(wd * t), np.sin(wd * t)
+    u = e * (u0 * cs + B * sn)
+    du = e * (-gam * (u0 * cs + B * sn) + (-u0 * wd * sn + B * wd * cs))
+    return u, du
+
+
+def sheet(res: int = 5, size: float = 1.0, k: float = 1000.0, kd: float = 0.0,
+          total_mass: float = 0.1, gravity=None, pins=(), drag: float = 0.0,
+          wind=None, wind_coefficient: float = 1.0, sets=("structural", "shear", "bend"),
+          plane: str = "xy") -> ClothModel:
+    """A square ``res × res`` sheet of side ``size`` m with lumped (area) masses summing to
+    ``total_mass`` kg, spring sets at rest with stiffness ``k`` N/m and damping ``kd`` N·s/m.
+
+    pins : PinGroups. gravity : (3,) m/s² or None. drag : air-drag coefficient kg/(m²·s).
+    wind : callable t -> (3,) m/s or None.
+    """
+    mesh = grid((size, size), (res, res), plane=plane)
+    mass = lumped_masses(mesh, total_mass / size**2)
+    n = mesh.n_vertices
+    edges = grid_springs(res, res)
+    terms = [SpringSet.at_rest(name, edges[name], mesh.rest, k, kd) for name in sets]
+    if gravity is not None:
+        terms.append(Gravity(mass, gravity))
+    if drag:
+        terms.append(AirDrag(vertex_areas(mesh), drag))
+    if wind is not None:
+        terms.append(Wind(mesh.triangles, wind, wind_coefficient, n))
+    return ClothModel(mesh, mass, tuple(terms), Pins(mesh.rest, pins))
+
+
+def perturbed(model: ClothModel, dx: float = 0.01, dv: float = 0.1, seed: int = 1,
+              drift=(0.0, 0.0, 0.0)):
+    """An initial state: rest positions plus uniform noise of ``dx`` m, random velocities of
+    ``dv`` m/s plus a common ``drift`` (m/s); pins at their prescribed values."""
+    rng = np.random.default_rng(seed)
+    x = model.mesh.rest + rng.uniform(-dx, dx, model.mesh.rest.shape)
+    v = rng.uniform(-dv, dv, x.shape) + np.asarray(drift)
+    return model.initial_state(x=x, v=v)
+
+
+def run(integrator, state, h: float, n_steps: int, each=None):
+    """``n_steps`` steps of ``h`` s; ``each(state)`` after every step if given."""
+    for _ in range(n_steps):
+        state = integrator.step(state, h)
+        if each is not None:
+            each(state)
+    return state
+
+
+# Options that make implicit methods solve tightly (direct solver, converged Newton), so the
+# observed error is the time discretization's; make_integrator drops what a method lacks.
+TIGHT = {"linear_solver": "direct", "tolerance": 1e-12, "newton_tolerance": 1e-12}

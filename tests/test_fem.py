@@ -1,0 +1,296 @@
+"""Continuum cloth (solvers.fem): derivatives, invariance, closed forms, refinement, stiffness."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from solvers.fem import HingeBending, Membrane, continuum_terms, dihedral_angles
+from solvers.forces import AirDrag, Gravity, dense_jacobian
+from solvers.integrators import make_integrator
+from solvers.mesh import grid, interior_hinges, lumped_masses, vertex_areas
+from solvers.model import ClothModel, PinGroup, Pins
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+RNG = np.random.default_rng(7)
+
+
+def _membrane(mesh, damping=0.05):
+    return Membrane(mesh.triangles, mesh.rest, warp=1000.0, weft=400.0, shear=30.0,
+                    poisson=0.3, damping=damping, uvs=mesh.uvs)
+
+
+def _hinges(mesh, damping=0.05, rest_angle=None):
+    return HingeBending(interior_hinges(mesh.triangles), mesh.rest, 0.01, damping=damping,
+                        rest_angle=rest_angle)
+
+
+def _terms():
+    mesh = grid((1.0, 0.8), (4, 3))
+    h = len(interior_hinges(mesh.triangles))
+    return mesh, {"membrane": _membrane(mesh),
+                  "hinge": _hinges(mesh, rest_angle=0.2 * RNG.standard_normal(h))}
+
+
+def _fd(fun, x, eps=1e-6):
+    """Central differences of fun (array-valued) over the entries of x: (fun.size, x.size)."""
+    cols = []
+    for c in range(x.size):
+        xp, xm = x.copy().ravel(), x.copy().ravel()
+        xp[c] += eps
+        xm[c] -= eps
+        cols.append((np.ravel(fun(xp.reshape(x.shape))) - np.ravel(fun(xm.reshape(x.shape))))
+                    / (2 * eps))
+    return np.stack(cols, axis=1)
+
+
+def _rel(a, b):
+    return np.abs(a - b).max() / np.abs(b).max()
+
+
+@pytest.fixture(scope="module")
+def deformed():
+    mesh, terms = _terms()
+    x = mesh.rest + 0.08 * RNG.standard_normal(mesh.rest.shape)
+    v = RNG.standard_normal(mesh.rest.shape)
+    return mesh, terms, x, v
+
+
+# --------------------------------------------------------------------------- derivatives
+@pytest.mark.parametrize("kind", ["membrane", "hinge"])
+def test_force_is_minus_energy_gradient(deformed, kind):
+    _, terms, x, _ = deformed
+    t = terms[kind]
+    grad = _fd(lambda y: t.energy(y), x).reshape(x.shape)
+    assert _rel(t.forces(x, None), -grad) < 1e-6
+
+
+@pytest.mark.parametrize("kind", ["membrane", "hinge"])
+def test_damping_force_is_minus_dissipation_gradient(deformed, kind):
+    _, terms, x, v = deformed
+    t = terms[kind]
+    f_damp = t.forces(x, v) - t.forces(x, None)
+    grad = _fd(lambda w: t.dissipation(x, w), v).reshape(v.shape)
+    assert _rel(f_damp, -grad) < 1e-6
+
+
+@pytest.mark.parametrize("kind", ["membrane", "hinge"])
+def test_exact_jacobians_match_finite_differences(deformed, kind):
+    mesh, terms, x, v = deformed
+    t, n = terms[kind], mesh.n_vertices
+    Jx = dense_jacobian(t.pattern_x, t.jacobian_x(x, v, 0.0, exact=True), n)
+    assert _rel(Jx, _fd(lambda y: t.forces(y, v), x)) < 1e-5
+    Jv = dense_jacobian(t.pattern_v, t.jacobian_v(x, v, 0.0), n)
+    assert _rel(Jv, _fd(lambda w: t.forces(x, w), v)) < 1e-5
+    # -df/dv of a Rayleigh dissipation: symmetric negative semi-definite
+    assert np.abs(Jv - Jv.T).max() < 1e-9 * np.abs(Jv).max()
+    assert np.linalg.eigvalsh(Jv).max() < 1e-9 * np.abs(Jv).max()
+
+
+@pytest.mark.parametrize("kind", ["membrane", "hinge"])
+def test_projected_jacobian_is_symmetric_negative_semidefinite(deformed, kind):
+    mesh, terms, x, v = deformed
+    t, n = terms[kind], mesh.n_vertices
+    J = dense_jacobian(t.pattern_x, t.jacobian_x(x, v, 0.0), n)
+    Je = dense_jacobian(t.pattern_x, t.jacobian_x(x, v, 0.0, exact=True), n)
+    scale = np.abs(Je).max()
+    assert np.abs(J - J.T).max() < 1e-10 * scale
+    assert np.linalg.eigvalsh(J).max() < 1e-10 * scale
+    # the exact Hessian is indefinite here, so the projection did something
+    assert np.linalg.eigvalsh(0.5 * (Je + Je.T)).max() > 1e-3 * scale
+
+
+def _rigid(x):
+    Q, _ = np.linalg.qr(RNG.standard_normal((3, 3)))
+    Q *= np.sign(np.linalg.det(Q))
+    return x @ Q.T + np.array([0.3, -1.2, 2.0])
+
+
+@pytest.mark.parametrize("kind", ["membrane", "hinge"])
+def test_no_force_at_rest_or_after_rigid_motion(kind):
+    mesh = grid((1.0, 0.8), (5, 4))
+    t = _membrane(mesh) if kind == "membrane" else _hinges(mesh)
+    x = _rigid(mesh.rest)
+    # rigid velocity ω × x + u: no strain rate, no damping force
+    v = np.cross(np.array([0.4, -0.1, 0.7]), x) + np.array([1.0, 2.0, 3.0])
+    # a force of 1e-9 of the force a 10 % stretch gives is round-off
+    ref = np.abs(t.forces(mesh.rest * 1.1, None)).max() if kind == "membrane" else \
+        np.abs(t.forces(mesh.rest + 0.1 * RNG.standard_normal(mesh.rest.shape), None)).max()
+    for y, w in ((mesh.rest, None), (x, v)):
+        assert np.abs(t.forces(y, w)).max() < 1e-9 * ref
+        assert abs(t.energy(y)) < 1e-12 * ref
+
+
+# --------------------------------------------------------------------------- closed forms
+def test_patch_uniform_stretch():
+    """x = diag(λ1, λ2, 1) X on a flat square of 32 triangles: constant strain
+    E11 = (λ1² - 1)/2, E22 = (λ2² - 1)/2, so U = A [½ C11 E11² + ½ C22 E22² + C12 E11 E22],
+    interior nodes carry no force and the x_max edge carries -P11 · height with
+    P11 = λ1 (C11 E11 + C12 E22)."""
+    w, h = 1.0, 0.6
+    mesh = grid((w, h), (5, 5))
+    c11, c22, nu = 1000.0, 400.0, 0.3
+    t = Membrane(mesh.triangles, mesh.rest, c11, c22, 30.0, nu, uvs=mesh.uvs)
+    l1, l2 = 1.1, 0.97
+    x = mesh.rest * np.array([l1, l2, 1.0])
+    e11, e22 = 0.5 * (l1**2 - 1), 0.5 * (l2**2 - 1)
+    c12 = nu * np.sqrt(c11 * c22)
+    U = w * h * (0.5 * c11 * e11**2 + 0.5 * c22 * e22**2 + c12 * e11 * e22)
+    assert t.energy(x) == pytest.approx(U, rel=1e-12)
+    f = t.forces(x, None)
+    X = mesh.rest
+    inner = (X[:, 0] > 0) & (X[:, 0] < w) & (X[:, 1] > 0) & (X[:, 1] < h)
+    assert np.abs(f[inner]).max() < 1e-10
+    right = np.isclose(X[:, 0], w)
+    assert f[right, 0].sum() == pytest.approx(-l1 * (c11 * e11 + c12 * e22) * h, rel=1e-12)
+    np.testing.assert_allclose(t.green_strain(x)[:, 0, 0], e11, rtol=1e-12)
+
+
+def test_warp_follows_uvs():
+    """The warp axis is texture u: swapping u and v swaps which direction is stiff."""
+    mesh = grid((1.0, 1.0), (3, 3))
+    x = mesh.rest * np.array([1.1, 1.0, 1.0])
+    stiff_x = Membrane(mesh.triangles, mesh.rest, 1000.0, 10.0, 5.0, uvs=mesh.uvs)
+    stiff_y = Membrane(mesh.triangles, mesh.rest, 1000.0, 10.0, 5.0, uvs=mesh.uvs[:, ::-1])
+    assert stiff_x.energy(x) == pytest.approx(100.0 * stiff_y.energy(x), rel=1e-12)
+
+
+def test_dihedral_angle_of_a_hinge():
+    # edge along x; wings at +y (flat) and folded up by 0.7 rad out of the plane
+    a = 0.7
+    x = np.array([[0, 0, 0], [1, 0, 0], [0.5, 1, 0], [0.5, -np.cos(a), np.sin(a)]], float)
+    theta = dihedral_angles(x, np.array([[0, 1, 2, 3]]))
+    assert abs(theta[0]) == pytest.approx(a, rel=1e-12)
+
+
+@pytest.mark.parametrize("axis", [0, 1])
+def test_cylinder_bending_energy(axis):
+    """A grid rolled to radius R about a grid axis: U → ½ k A / R² (Grinspun et al. 2003 with
+    w = |ē|²/(Ā0 + Ā1)); the hinges of the first cell row are missing, a 1/(N - 1) deficit."""
+    N, R, k = 17, 2.0, 0.3
+    mesh = grid((1.0, 1.0), (N, N))
+    t = HingeBending(interior_hinges(mesh.triangles), mesh.rest, k)
+    u = mesh.rest[:, axis]
+    x = mesh.rest.copy()
+    x[:, axis], x[:, 2] = R * np.sin(u / R), R * (1 - np.cos(u / R))
+    assert t.energy(x) / (0.5 * k / R**2) == pytest.approx(1 - 1 / (N - 1), rel=1e-3)
+
+
+def test_plasticity_creeps_beyond_yield_only():
+    x = np.array([[0, 0, 0], [1, 0, 0], [0.5, 1, 0], [0.5, -1, 0]], float)
+    hinges = np.array([[0, 1, 2, 3]])
+    t = HingeBending(hinges, x, 1.0, yield_angle=0.3, rate=2.0)
+    a = 0.5
+    bent = x.copy()
+    bent[3] = [0.5, -np.cos(a), np.sin(a)]
+    theta = dihedral_angles(bent, hinges)[0]
+    t.update_plasticity(bent, dt=0.1)
+    # rest angle moves by rate·dt = 0.2 of the excess |θ| - 0.3
+    assert t.rest_angle[0] == pytest.approx(np.sign(theta) * 0.2 * (a - 0.3), rel=1e-12)
+    before = t.rest_angle.copy()
+    t.update_plasticity(x, dt=0.1)      # back to flat: |0 - θ̄| < yield, nothing moves
+    np.testing.assert_array_equal(t.rest_angle, before)
+
+
+# --------------------------------------------------------------------------- dynamics
+def _sheet(n, warp=1000.0, weft=1000.0, shear=30.0, pins=("x_min", "x_max"), gravity=(0, 0, -9.81),
+           bend=1e-5, damping=0.0, drag=0.0):
+    """A 1 m horizontal sheet (xy, z = 1) with whole grid edges or corners pinned."""
+    mesh = grid((1.0, 1.0), (n, n), (0.0, 0.0, 1.0))
+    i, j = np.arange(n * n) % n, np.arange(n * n) // n
+    select = {"x_min": i == 0, "x_max": i == n - 1, "y_min": j == 0, "y_max": j == n - 1,
+              "corners_y_min": (j == 0) & ((i == 0) | (i == n - 1))}
+    mask = np.any([select[p] for p in pins], axis=0)
+    mass = lumped_masses(mesh, 0.2)
+    terms = continuum_terms(mesh, warp=warp, weft=weft, shear=shear, bend=bend,
+                            damping=damping)
+    terms.append(Gravity(mass, gravity))
+    if drag:
+        terms.append(AirDrag(vertex_areas(mesh), drag))
+    model = ClothModel(mesh, mass, terms, Pins(mesh.rest, [PinGroup(np.flatnonzero(mask))]))
+    return model, terms[0]
+
+
+def _settle(model, h, steps, vtol=1e-7):
+    """Backward-Euler steps until the sheet is static (max |v| < vtol m/s)."""
+    it = make_integrator("backward_euler", model, linear_solver="direct")
+    s = model.initial_state()
+    for _ in range(steps):
+        s = it.step(s, h)
+        if np.abs(s.v).max() < vtol:
+            break
+    assert np.abs(s.v).max() < vtol, "did not reach equilibrium"
+    return s
+
+
+def test_sag_converges_under_refinement():
+    """Static sag of the centre of a sheet pinned along two opposite edges: successive
+    differences over 5², 9², 17² shrink, so the discretization converges. With no Poisson
+    coupling each strip is a shallow elastic cable: tension ``T = k ε``, ``ε ≈ (8/3)(δ/L)²``,
+    ``T = q L² / (8 δ)``, so ``δ ≈ (3 q L⁴ / (64 k))^(1/3)`` with ``q = ρ g`` (bending and
+    the shear coupling near the pinned edges account for the few % left)."""
+    sags = []
+    for n in (5, 9, 17):
+        model, _ = _sheet(n)
+        s = _settle(model, h=0.5, steps=200)
+        centre = (n // 2) * n + n // 2
+        sags.append(1.0 - s.x[centre, 2])
+    d1, d2 = abs(sags[1] - sags[0]), abs(sags[2] - sags[1])
+    cable = (3 * 0.2 * 9.81 / (64 * 1000.0)) ** (1 / 3)
+    assert sags[-1] == pytest.approx(cable, rel=0.05), sags
+    assert d2 < 0.6 * d1, sags
+
+
+def test_stiff_membrane_is_stable_at_film_rate():
+    """1e6 N/m membrane (shear 3e5 N/m), h = 1/24 s, 96 steps from rest, hanging from two
+    corners: bounded, and the strain settles near the static ρ g L / k ~ 1e-6. One linearized
+    backward-Euler step per frame stretches the sheet by up to ~40 % in the first, fastest
+    swinging steps (the rotation the linearization misses; stiff springs show ~5 %;
+    Newton-converged implicit Euler keeps it below 1e-4 but takes 15x longer)."""
+    model, membrane = _sheet(9, warp=1e6, weft=1e6, shear=3e5, pins=("corners_y_min",),
+                             bend=1e-4)
+    it = make_integrator("backward_euler", model, linear_solver="direct")
+    s = model.initial_state()
+    worst = 0.0
+    for _ in range(96):
+        s = it.step(s, 1.0 / 24.0)
+        assert np.all(np.isfinite(s.x))
+        worst = max(worst, membrane.strain(s.x).max())
+    assert worst < 0.5
+    assert membrane.strain(s.x).max() < 2e-3
+    assert np.abs(s.v).max() < 1.0
+    assert s.x[:, 2].min() < 0.2          # it did fall and hang
+
+
+def test_stiffer_warp_stretches_less():
+    """Same sheet hanging from an edge under the same load, once along warp (x) and once
+    along weft (y): warp 4x stiffer than weft, so the warp extension is the smaller."""
+    ext = {}
+    for axis, edge in (("warp", "x_max"), ("weft", "y_max")):
+        g = (-9.81, 0, 0) if axis == "warp" else (0, -9.81, 0)
+        model, membrane = _sheet(7, warp=400.0, weft=100.0, pins=(edge,), gravity=g,
+                                 drag=0.5)
+        s = _settle(model, h=0.5, steps=300)
+        k = 0 if axis == "warp" else 1
+        ext[axis] = np.ptp(s.x[:, k]) - 1.0
+    assert 0 < ext["warp"] < 0.5 * ext["weft"], ext
+
+
+# --------------------------------------------------------------------------- configs
+@pytest.mark.parametrize("name", ["hanging_sheet_fem.yaml", "draped_fem.yaml"])
+def test_configs_give_continuum_parameters(name):
+    from pipeline.config import ContinuumConfig, load_config
+
+    cfg = load_config(CONFIGS / name)
+    m = cfg.garments[0].material
+    assert m.model == "continuum"
+    params = (m.continuum or ContinuumConfig()).parameters(m.moduli)
+    mesh = grid((1.0, 1.0), (3, 3))
+    terms = continuum_terms(mesh, **params)
+    assert [t.name for t in terms] == ["membrane", "hinge_bending"]
+    if name == "draped_fem.yaml":
+        assert (params["warp"], params["weft"], params["yield_angle"]) == (1200.0, 800.0, 0.6)
+    else:
+        assert params["warp"] == params["weft"] == m.moduli.stretch

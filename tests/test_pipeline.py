@@ -1,0 +1,188 @@
+"""The shot pipeline end to end: CLI exit codes, overrides, the leave-out rule, atomic
+outputs, the reference scene's physics, and every example config."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.config import load_config
+from pipeline.runner import run_shot, simulate
+from pipeline.scene import build_scene
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = sorted((ROOT / "configs").glob("*.yaml"))
+
+SMALL = """\
+shot: small
+fps: 24
+frames: {start: 1, end: 6}
+integrator: {name: backward_euler}
+garments:
+  - name: sheet
+    grid: {size: [1.0, 1.0], resolution: [9, 9], origin: [0, 0, 1]}
+    material:
+      mass: 0.1
+      springs:
+        structural: {stiffness: 1000, damping: 0.001}
+        shear: {stiffness: 1000, damping: 0.001}
+        bend: {stiffness: 100, damping: 0.001}
+    pins:
+      - corner: [x_min, y_min]
+      - corner: [x_max, y_min]
+outputs: [npz]
+"""
+
+
+def muslin(*args, cwd=ROOT, timeout=300):
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.run([sys.executable, "-m", "pipeline.cli", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture
+def small(tmp_path):
+    p = tmp_path / "small.yaml"
+    p.write_text(SMALL)
+    return p
+
+
+@pytest.mark.parametrize("override, key", [
+    ("garments.0.material.mass=-1", "garments.0.material.mass"),
+    ("fps=0", "fps"),
+    ("frames.end=1", "frames.end"),
+    ("garments.0.grid.size=[0,1]", "garments.0.grid.size"),
+    ("garments.0.material.springs.bend.stiffness=0", "garments.0.material.springs.bend.stiffness"),
+    ("garments.0.pins.0={indices: [81]}", "garments.0.pins.0"),
+    ("garments.0.material.springs.shear.stifness=3", "stifness"),
+    ("gravity=[0, 0, .nan]", "gravity"),
+])
+def test_bad_input_exits_2_names_key_and_writes_nothing(small, tmp_path, override, key):
+    out = tmp_path / "out"
+    r = muslin("run", str(small), "--out", str(out), "--set", override)
+    assert r.returncode == 2, r.stderr
+    assert str(small) in r.stderr and key in r.stderr
+    assert "Traceback" not in r.stderr
+    assert not out.exists()
+
+
+def test_missing_mesh_file_is_a_config_error(tmp_path):
+    p = tmp_path / "m.yaml"
+    corners = "      - corner: [x_min, y_min]\n      - corner: [x_max, y_min]\n"
+    p.write_text(SMALL.replace("grid: {size: [1.0, 1.0], resolution: [9, 9], origin: [0, 0, 1]}",
+                               "mesh: {path: nowhere.obj}").replace(corners,
+                                                                    "      - indices: [0]\n"))
+    r = muslin("validate", str(p))
+    assert r.returncode == 2 and "garments.0.mesh.path" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_set_overrides_reach_the_model(small):
+    cfg = load_config(small, ["garments.0.grid.resolution=[5,7]", "integrator.name=rk4"])
+    scene = build_scene(cfg)
+    assert scene.model.n == 35
+    assert type(scene.make_integrator()).name == "rk4"
+
+
+def test_leave_out_what_the_scene_does_not_need(small):
+    cfg = load_config(small)
+    scene = build_scene(cfg)
+    assert scene.term_names == ["structural", "shear", "bend", "gravity"]   # no wind, no drag
+    cfg = load_config(small, ["garments.0.material.springs.bend=false", "air_drag=0.1",
+                              "wind={direction: [0, 1, 0], speed: 3}"])
+    assert build_scene(cfg).term_names == ["structural", "shear", "gravity", "wind", "air_drag"]
+    # an explicit integrator never builds an assembler: no Jacobian is assembled
+    cfg = load_config(small, ["integrator.name=symplectic_euler", "substeps=200"])
+    integ = simulate(build_scene(cfg))
+    assert not hasattr(integ, "assembler") and integ.n_steps == 5 * 200
+    # the implicit one does, once per step
+    integ = simulate(build_scene(load_config(small)))
+    assert integ.assembler.n_assemblies == 5
+
+
+def test_reference_scene_hangs_below_its_pins(tmp_path):
+    cfg = load_config(ROOT / "configs" / "hanging_sheet.yaml", ["outputs=[npz]"])
+    res = run_shot(cfg, tmp_path)
+    assert res.status == "ok"
+    d = np.load(tmp_path / "hanging_sheet" / "hanging_sheet.npz")
+    pos = d["positions"]
+    assert pos.shape == (120, 33 * 33, 3) and list(d["frames"]) == list(range(1, 121))
+    # pinned corners are exactly at rest in every frame
+    np.testing.assert_array_equal(pos[:, [0, 32]], np.broadcast_to(d["rest_positions"][[0, 32]],
+                                                                   (120, 2, 3)))
+    final = pos[-1]
+    # after 5 s of damped swinging the sheet hangs below its pins: nothing above the pin line
+    # and the free edge about one sheet length (1 m, springs stretch a little) below it
+    assert final[:, 2].max() <= 1.0 + 1e-6
+    sag = 1.0 - final[-33:, 2].mean()
+    assert 0.9 < sag < 1.15, sag
+    rep = json.loads((tmp_path / "hanging_sheet" / "report.json").read_text())
+    assert rep["status"] == "ok" and rep["force_terms"] == ["structural", "shear", "bend",
+                                                            "gravity"]
+    assert len(rep["per_frame"]) == 120 and rep["work"]["n_assemblies"] == 119
+
+
+def test_diverged_shot_exits_nonzero_with_diagnostic_and_no_cache(small, tmp_path):
+    out = tmp_path / "out"
+    r = muslin("run", str(small), "--out", str(out), "--set", "integrator.name=explicit_euler",
+               "--set", "garments.0.material.springs.structural.stiffness=1e6")
+    assert r.returncode == 1
+    assert "diverged" in r.stderr and "frame" in r.stderr and "try a step" in r.stderr
+    rep = json.loads((out / "small" / "report.json").read_text())
+    assert rep["status"] == "diverged" and rep["divergence"]["suggested_dt"] < 1 / 24
+    assert not (out / "small" / "small.npz").exists()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
+def test_interrupted_run_leaves_no_final_file(tmp_path, sig):
+    cfg = tmp_path / "long.yaml"
+    cfg.write_text(SMALL.replace("shot: small", "shot: long").replace("end: 6", "end: 100000")
+                   .replace("[9, 9]", "[17, 17]").replace("outputs: [npz]",
+                                                          "outputs: [npz, pc2, usd]"))
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    p = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "run", str(cfg), "--out",
+                          str(out), "-q"], cwd=ROOT, env=env, stderr=subprocess.PIPE)
+    shot_dir = out / "long"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (shot_dir.exists() and any(shot_dir.iterdir())):
+        time.sleep(0.1)
+    assert shot_dir.exists(), "the shot never started"
+    time.sleep(1.0)           # well into the shot, exporters streaming to temporaries
+    assert p.poll() is None and [f.name for f in shot_dir.iterdir()]
+    p.send_signal(sig)
+    p.wait(timeout=60)
+    assert p.returncode != 0
+    left = [f.name for f in shot_dir.iterdir()]
+    assert not [f for f in left if not f.startswith(".")], left   # no final-named file
+    if sig != signal.SIGKILL:   # a handled interrupt also removes its temporaries
+        assert not left, left
+
+
+@pytest.mark.parametrize("config", CONFIGS, ids=[c.stem for c in CONFIGS])
+def test_every_example_config_runs(config, tmp_path):
+    r = muslin("run", str(config), "--out", str(tmp_path), "-q")
+    assert r.returncode == 0, r.stderr
+    cfg = load_config(config)
+    rep = json.loads((tmp_path / cfg.shot / "report.json").read_text())
+    assert rep["status"] == "ok"
+    assert rep["frames_simulated"] == cfg.frames.end - cfg.frames.start
+    for kind in cfg.outputs:
+        assert rep["written"], kind
+    d = np.load(tmp_path / cfg.shot / f"{cfg.shot}.npz") if "npz" in cfg.outputs else None
+    if d is not None:
+        assert np.all(np.isfinite(d["positions"]))
+
+
+def test_schema_and_version():
+    r = muslin("schema")
+    assert r.returncode == 0 and json.loads(r.stdout)["title"] == "ShotConfig"
+    r = muslin("--version")
+    assert r.returncode == 0 and "muslin" in r.stdout
