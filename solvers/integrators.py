@@ -161,8 +161,8 @@ class ImplicitIntegrator(Integrator):
     on first use so that a model is only analysed by the methods that need it.
 
     Option ``strain_limit`` (dimensionless, 0 = off): after each step, project the structural
-    springs onto ``strain <= strain_limit`` (solvers.strain_limit), correcting velocities by
-    the same displacement / h.
+    springs onto ``strain <= strain_limit`` (solvers.strain_limit) and remove the stretching
+    rate of the springs at the limit from the velocities (which never adds energy).
     """
 
     implicit = True
@@ -191,7 +191,7 @@ class ImplicitIntegrator(Integrator):
         if self.limiter is None:
             return new
         x = self.limiter.project(new.x)
-        return State(x, new.v + (x - new.x) / h, new.t)
+        return State(x, self.limiter.limit_velocity(x, new.v), new.t)
 
     def _pinned_velocity(self, x_base, t_new, scale):
         """Velocities (k, 3) that land the pins exactly on target: ``x_base + scale v``."""

@@ -7,7 +7,8 @@ its current direction; when a step moves vertices by a good fraction of the spri
 order amount the solve cannot see: 50 % strain on a 1e6 N/m sheet. The projection moves the
 positions, with mass weighting and pins fixed, onto ``l <= (1 + ε) l0`` for every spring of
 the limited sets, by a few Newton steps on the active constraints, each solving
-``(J W Jᵀ) λ = C`` with ``W`` the inverse masses; velocities take the same correction / h.
+``(J W Jᵀ) λ = C`` with ``W`` the inverse masses; then the springs at the limit lose their
+stretching rate (a mass-weighted velocity projection, which never adds kinetic energy).
 Internal corrections: linear momentum is unchanged where no pin is involved.
 """
 
@@ -45,6 +46,30 @@ class StrainLimiter:
         # a spring between two pinned vertices cannot be corrected: leave it out
         self._movable = (self.w[self.edges[:, 0]] + self.w[self.edges[:, 1]]) > 0
 
+    def _system(self, x, active):
+        """Constraint gradients J (a, 3n), unit directions and lengths of ``active`` springs,
+        and ``S = J W Jᵀ`` factored (regularized against dependent constraints)."""
+        n = len(x)
+        ai, aj = self.edges[active, 0], self.edges[active, 1]
+        d = x[ai] - x[aj]
+        length = np.linalg.norm(d, axis=1)
+        u = d / length[:, None]
+        a = len(active)
+        rows = np.repeat(np.arange(a), 6)
+        cols = np.concatenate([3 * ai[:, None] + np.arange(3), 3 * aj[:, None] + np.arange(3)],
+                              axis=1).ravel()
+        J = sp.csr_matrix((np.concatenate([u, -u], axis=1).ravel(), (rows, cols)),
+                          shape=(a, 3 * n))
+        S = (J @ self._W(n) @ J.T).tocsc()
+        S = S + sp.diags(np.full(a, 1e-12 * S.diagonal().max()))
+        return J, length, spla.splu(S, permc_spec="MMD_AT_PLUS_A")
+
+    def _W(self, n):
+        return sp.diags(np.repeat(self.w, 3))
+
+    def _lengths(self, x):
+        return np.linalg.norm(x[self.edges[:, 0]] - x[self.edges[:, 1]], axis=1)
+
     def project(self, x: np.ndarray) -> np.ndarray:
         """Positions (n, 3) with every limited spring within the strain limit (to 1e-3 of the
         limit), or as close as ``max_iterations`` gets."""
@@ -52,28 +77,45 @@ class StrainLimiter:
         x = x.copy()
         n = len(x)
         projected = False
+        # a sticky active set: a spring projected once keeps its length to first order in
+        # later iterations, instead of being pushed over the limit again (zig-zag)
+        sticky = np.zeros(len(self.l0), bool)
         for _ in range(self.max_iterations):
-            i, j = self.edges[:, 0], self.edges[:, 1]
-            d = x[i] - x[j]
-            length = np.linalg.norm(d, axis=1)
-            active = np.flatnonzero((length > target * (1.0 + 1e-3)) & self._movable)
-            if not len(active):
+            over = (self._lengths(x) > target * (1.0 + 1e-3)) & self._movable
+            if not over.any():
                 break
+            sticky |= over
+            active = np.flatnonzero(sticky)
             projected = True
             self.n_iterations += 1
-            ai, aj = i[active], j[active]
-            u = d[active] / length[active, None]
-            c = length[active] - target[active]
-            a = len(active)
-            rows = np.repeat(np.arange(a), 6)
-            cols = np.concatenate([3 * ai[:, None] + np.arange(3), 3 * aj[:, None] + np.arange(3)],
-                                  axis=1).ravel()
-            vals = np.concatenate([u, -u], axis=1).ravel()
-            J = sp.csr_matrix((vals, (rows, cols)), shape=(a, 3 * n))
-            W = sp.diags(np.repeat(self.w, 3))
-            S = (J @ W @ J.T).tocsc()
-            S = S + sp.diags(np.full(a, 1e-12 * S.diagonal().max()))
-            lam = spla.splu(S, permc_spec="MMD_AT_PLUS_A").solve(c)
-            x -= (W @ (J.T @ lam)).reshape(n, 3)
+            J, length, lu = self._system(x, active)
+            lam = lu.solve(np.maximum(length - target[active], 0.0))
+            x -= (self._W(n) @ (J.T @ lam)).reshape(n, 3)
         self.n_projections += projected
         return x
+
+    def limit_velocity(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Velocities (n, 3) without the stretching rate of the springs at the limit.
+
+        ``v - W Jᵀ (J W Jᵀ)⁻¹ J v`` over the springs at the limit that are still stretching:
+        the mass-weighted orthogonal projection onto ``J v = 0``, so kinetic energy never
+        grows (unlike a ``Δx / h`` velocity update, which feeds the projection's displacement
+        back as energy where the limit cannot be met, e.g. pins pulled apart).
+        """
+        target = (1.0 + self.limit) * self.l0
+        near = np.flatnonzero((self._lengths(x) >= target * (1.0 - 1e-3)) & self._movable)
+        if not len(near):
+            return v
+        J_near, _, _ = self._system(x, near)
+        active = np.zeros(len(near), bool)
+        v = v.reshape(-1)
+        scale = 1e-12 * (1.0 + np.abs(v).max())
+        for _ in range(self.max_iterations):
+            # grow the set: projecting some springs can start others stretching
+            stretching = (J_near @ v) > scale
+            if not np.any(stretching & ~active):
+                break
+            active |= stretching
+            J, _, lu = self._system(x, near[active])
+            v = v - self._W(len(x)) @ (J.T @ lu.solve(J @ v))
+        return v.reshape(-1, 3)

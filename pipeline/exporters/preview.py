@@ -3,8 +3,9 @@
 A quick look at a shot without a DCC: shaded cloth (Lambert from face normals, two-sided), pins
 as red dots, colliders as grey wireframes (placed at each frame's time), one fixed camera and
 fixed axis limits framing the whole shot (from the cloth's bounding box over all frames, so
-motion is not hidden by re-framing). Rendering needs the whole shot's bounding box, so it happens in ``close``; in the meantime only the frames that will be drawn
-are kept (float32), decimated in time to at most ``max_video_frames``.
+motion is not hidden by re-framing). Rendering needs the whole shot's bounding box, so it
+happens in ``close``; in the meantime only the frames that will be drawn are kept (float32),
+decimated in time to at most ``max_video_frames``.
 
 The video is an MP4 (H.264) through imageio-ffmpeg; without it a GIF through Pillow. Output
 is not byte-deterministic (encoders, fonts); the tests check it is a sane image instead.

@@ -1,0 +1,68 @@
+"""Strain limiting (fast projection): the limit is met where it can be, and the velocity
+update never adds energy nor momentum."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from models import sheet
+
+from solvers.model import PinGroup
+from solvers.strain_limit import StrainLimiter
+
+
+def _limiter(model, limit=0.1):
+    structural = [s for s in model.springs if s.name == "structural"]
+    inv_mass = np.where(model.free, 1.0 / model.mass, 0.0)
+    return StrainLimiter(structural, inv_mass, limit), structural[0]
+
+
+def test_projection_meets_the_limit_and_keeps_pins_and_momentum():
+    model = sheet(res=9, pins=[PinGroup([0, 8])])
+    lim, springs = _limiter(model)
+    rng = np.random.default_rng(1)
+    x = model.mesh.rest * 1.15 + 0.01 * rng.standard_normal(model.mesh.rest.shape)
+    x[[0, 8]] = model.mesh.rest[[0, 8]]
+    y = lim.project(x)
+    # every structural spring within (1 + 0.1) l0, to the projection's 1e-3 of the target
+    assert springs.strain(y).max() <= 0.1 + 1.1e-3
+    np.testing.assert_array_equal(y[[0, 8]], x[[0, 8]])     # pins have infinite mass
+    unpinned = sheet(res=9)
+    lim2, _ = _limiter(unpinned)
+    y2 = lim2.project(x)
+    m = unpinned.mass[:, None]
+    # internal constraint forces: the mass-weighted centre does not move
+    np.testing.assert_allclose((m * y2).sum(0), (m * x).sum(0), atol=1e-12)
+
+
+def test_velocity_limit_removes_stretching_rate_without_adding_energy():
+    model = sheet(res=7)
+    lim, springs = _limiter(model, limit=0.05)
+    x = lim.project(model.mesh.rest * 1.2)
+    rng = np.random.default_rng(2)
+    v = rng.standard_normal(x.shape)
+    w = lim.limit_velocity(x, v)
+    # the projection is M-orthogonal: kinetic energy can only drop; momentum is kept
+    assert model.kinetic_energy(w) <= model.kinetic_energy(v) + 1e-12
+    m = model.mass[:, None]
+    np.testing.assert_allclose((m * w).sum(0), (m * v).sum(0), atol=1e-10)
+    # no spring at the limit is still stretching
+    i, j = springs.edges.T
+    d = x[i] - x[j]
+    at_limit = springs.strain(x) >= 0.05 * (1 - 1e-3)
+    rate = np.einsum("ij,ij->i", d, w[i] - w[j]) / np.linalg.norm(d, axis=1)
+    assert at_limit.any() and rate[at_limit].max() < 1e-9
+
+
+def test_pins_pulled_apart_gain_no_energy_from_the_limiter():
+    """Pins moved to 3× their distance make the limit infeasible; the limiter must then not
+    feed its displacement back as kinetic energy."""
+    model = sheet(res=5, k=1000.0, kd=0.0, gravity=(0, 0, 0), pins=[PinGroup([0]), PinGroup([4])])
+    lim, _ = _limiter(model)
+    x = model.mesh.rest.copy()
+    x[4, 0] = 3.0 * x[4, 0]
+    v = np.zeros_like(x)
+    for _ in range(20):
+        x = lim.project(x)
+        v = lim.limit_velocity(x, v)
+    assert model.kinetic_energy(v) == pytest.approx(0.0, abs=1e-20)
