@@ -186,3 +186,14 @@ def test_schema_and_version():
     assert r.returncode == 0 and json.loads(r.stdout)["title"] == "ShotConfig"
     r = muslin("--version")
     assert r.returncode == 0 and "muslin" in r.stdout
+
+
+def test_readme_config_reference_is_a_valid_config(tmp_path):
+    """The config reference in README.md validates as it stands (docs that cannot rot)."""
+    text = (ROOT / "README.md").read_text()
+    block = text.split("## Shot configs", 1)[1].split("```yaml", 1)[1].split("```", 1)[0]
+    p = tmp_path / "readme.yaml"
+    p.write_text(block)
+    cfg = load_config(p)
+    scene = build_scene(cfg)
+    assert scene.term_names == ["structural", "shear", "bend", "gravity", "wind"]
