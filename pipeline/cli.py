@@ -70,6 +70,8 @@ def run(configs, out, overrides, quiet):
         except ConfigError as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(EXIT_INVALID)
+        for warning in res.warnings:
+            click.echo(f"warning: {cfg.shot}: {warning}", err=True)
         if res.status != "ok":
             failed = True
             click.echo(f"error: {cfg.shot} {res.status}: {res.message}", err=True)

@@ -39,6 +39,7 @@ class ShotResult:
     message: str = ""
     outputs: list[str] = field(default_factory=list)
     report: str = ""
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def frames_per_second(self) -> float:
@@ -192,10 +193,16 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
         max_strain=max_strain,
         work=_counters(integ) if integ is not None else {},
         written=written, per_frame=per_frame)
+    warnings = []
+    unconverged = report["work"].get("n_unconverged", 0)
+    if unconverged:
+        warnings.append(f"{unconverged} of {report['work'].get('n_steps', 0)} steps did not "
+                        "reach the solver tolerance (see per_frame solver_residual)")
+    report["warnings"] = warnings
     report_path = out_dir / "report.json"
     write_text_atomic(report_path, json.dumps(report, indent=1))
     return ShotResult(cfg.shot, status, n_frames, t_end - t_start, max_strain, message,
-                      written, str(report_path))
+                      written, str(report_path), warnings)
 
 
 __all__ = ["ShotResult", "run_shot", "simulate", "versions", "dump_config"]

@@ -197,3 +197,14 @@ def test_readme_config_reference_is_a_valid_config(tmp_path):
     cfg = load_config(p)
     scene = build_scene(cfg)
     assert scene.term_names == ["structural", "shear", "bend", "gravity", "wind"]
+
+
+def test_unconverged_solves_are_reported_never_silent(small, tmp_path):
+    out = tmp_path / "out"
+    r = muslin("run", str(small), "--out", str(out), "--set",
+               "integrator={name: implicit_euler_newton, max_newton_iterations: 1, "
+               "newton_tolerance: 1.0e-12}")
+    assert r.returncode == 0, r.stderr
+    assert "warning: small: 5 of 5 steps did not reach the solver tolerance" in r.stderr
+    rep = json.loads((out / "small" / "report.json").read_text())
+    assert rep["work"]["n_unconverged"] == 5 and rep["warnings"]
