@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from solvers.forces import AirDrag, ForceTerm, Gravity, SpringSet, Wind
-from solvers.integrators import INTEGRATORS, Integrator, make_integrator
+from solvers.integrators import Integrator, make_integrator
 from solvers.mesh import TriMesh, grid, mesh_springs, vertex_areas
 from solvers.model import ClothModel, PinGroup, Pins
 from solvers.monitor import StabilityMonitor
@@ -167,6 +167,7 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
                 raise ConfigError(source, None, f"{key}.pins.{pi}",
                                   "selects no vertex of the garment"
                                   if len(idx) == 0 else "names a vertex that does not exist")
+            # a vertex named by two pin entries (an edge and its corner) follows the first
             idx = np.setdiff1d(idx, np.concatenate(pinned) if pinned else [])
             pinned.append(idx)
             if pin.motion is not None:
@@ -179,7 +180,7 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
 
             from .presets import continuum_parameters
             continuum.extend(continuum_terms(mesh, **continuum_parameters(g.material),
-                                             offset=offset, n_total=None))
+                                             offset=offset))
         else:
             edges = mesh_springs(mesh)
             for name, (k, kd) in _spring_constants(g, mesh, edges, mass).items():
@@ -228,4 +229,4 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
     return Scene(cfg, model, tuple(parts), wind, collider_infos)
 
 
-__all__ = ["Scene", "GarmentPart", "build_scene", "INTEGRATORS"]
+__all__ = ["Scene", "GarmentPart", "build_scene"]

@@ -206,7 +206,7 @@ class ImplicitIntegrator(Integrator):
         n = self.model.n
         dv = np.zeros(3 * n)
         rhs = rhs.reshape(-1)
-        if len(self.model.pins):
+        if len(self.model.pins) and np.any(dv_pinned):
             dv[self._pdof] = dv_pinned.reshape(-1)
             rhs = rhs - self.assembler.full(A_full_data) @ dv
         A = self.assembler.reduced(A_full_data)
