@@ -80,8 +80,17 @@ class StrainLimiter:
         # a sticky active set: a spring projected once keeps its length to first order in
         # later iterations, instead of being pushed over the limit again (zig-zag)
         sticky = np.zeros(len(self.l0), bool)
+        # where the limit cannot be met (pins pulled apart beyond it) the iterates may grow:
+        # keep the one with the smallest overshoot
+        best, best_over = x.copy(), np.inf
         for _ in range(self.max_iterations):
-            over = (self._lengths(x) > target * (1.0 + 1e-3)) & self._movable
+            lengths = self._lengths(x)
+            over = (lengths > target * (1.0 + 1e-3)) & self._movable
+            worst = float(np.max(np.where(self._movable, lengths / target, 0.0)))
+            if not np.isfinite(worst) or worst > best_over:
+                x = best
+                break
+            best, best_over = x.copy(), worst
             if not over.any():
                 break
             sticky |= over
@@ -91,6 +100,10 @@ class StrainLimiter:
             J, length, lu = self._system(x, active)
             lam = lu.solve(np.maximum(length - target[active], 0.0))
             x -= (self._W(n) @ (J.T @ lam)).reshape(n, 3)
+        else:
+            final = float(np.max(np.where(self._movable, self._lengths(x) / target, 0.0)))
+            if not np.isfinite(final) or final > best_over:
+                x = best
         self.n_projections += projected
         return x
 
