@@ -3,13 +3,19 @@
 Two force terms replace the structural/shear/bend springs when a material says
 ``model: continuum``; ``continuum_terms`` builds them from a mesh. Both follow the conventions
 of ``solvers.forces``: exact forces, raw 3×3 Jacobian blocks of the *force* on a block pattern
-fixed at construction, ``exact=False`` giving the positive-semi-definite part of ``-df/dx``
-(per-element eigenvalue clamping, Teran et al. 2005, "Robust quasistatic finite elements and
-flesh simulation") so that ``M - h D - h² K`` stays SPD.
+fixed at construction, ``exact=False`` giving a positive-semi-definite part of ``-df/dx`` so
+that ``M - h D - h² K`` stays SPD. It is built in closed form per element, with no eigensolves:
+the membrane keeps its material stiffness and only the positive part of the stress in its
+geometric stiffness (the continuum analogue of clamping a compressed spring's transverse
+stiffness, see ``Membrane.jacobian_x``), the hinges keep the Gauss–Newton part
+``k w ∇θ ∇θᵀ`` (see ``HingeBending.jacobian_x``). Both are exact where the dropped part
+vanishes: a membrane in tension, a hinge at its rest angle.
 
-Not included: strain limiting (Provot 1995; Goldenthal et al. 2007) — large strains are only
-resisted by the StVK energy, which stiffens in tension; compression of StVK softens and can
-invert, which cloth tolerates since bending carries out-of-plane compression.
+Strain limiting is not a force term: the implicit integrators' ``strain_limit`` option
+projects each membrane triangle's principal stretches (solvers.strain_limit). Without it
+large strains are only resisted by the StVK energy, which stiffens in tension; compression of
+StVK softens and can invert, which cloth tolerates since bending carries out-of-plane
+compression.
 """
 
 from __future__ import annotations
@@ -38,28 +44,6 @@ def _scatter(elements: np.ndarray, f: np.ndarray, n: int) -> np.ndarray:
     return np.bincount(idx, f.ravel(), minlength=3 * n).reshape(n, 3)
 
 
-def _translation_complement(k: int) -> np.ndarray:
-    """Orthonormal basis (3k, 3k - 3) of the dofs of a k-vertex element orthogonal to rigid
-    translations."""
-    T = np.tile(np.eye(3), (k, 1)) / np.sqrt(k)               # (3k, 3), orthonormal
-    w, V = np.linalg.eigh(np.eye(3 * k) - T @ T.T)           # projector: eigenvalues 0 or 1
-    return V[:, w > 0.5]
-
-
-_COMPLEMENT = {k: _translation_complement(k) for k in (3, 4)}
-
-
-def _psd_project(H: np.ndarray, k: int) -> np.ndarray:
-    """Each symmetric (3k, 3k) element matrix of H (m, 3k, 3k) with its negative eigenvalues
-    set to 0. Translation-invariant energies have the translations in their null space
-    exactly, so the eigenproblem is solved on the (3k - 3)-dimensional complement."""
-    Q = _COMPLEMENT[k]
-    Hr = Q.T @ H @ Q
-    w, V = np.linalg.eigh(0.5 * (Hr + np.swapaxes(Hr, 1, 2)))
-    W = Q @ V
-    return (W * np.maximum(w, 0.0)[:, None, :]) @ np.swapaxes(W, 1, 2)
-
-
 def _blocks(J: np.ndarray, k: int) -> np.ndarray:
     """(m, 3k, 3k) element matrices (vertex-major dofs) -> (m k², 3, 3) raw blocks."""
     m = len(J)
@@ -75,6 +59,35 @@ def _orthotropic_tensor(warp: float, weft: float, shear: float, poisson: float) 
     C[0, 0, 1, 1] = C[1, 1, 0, 0] = poisson * np.sqrt(warp * weft)
     C[0, 1, 0, 1] = C[0, 1, 1, 0] = C[1, 0, 0, 1] = C[1, 0, 1, 0] = shear
     return C
+
+
+_VOIGT = ((0, 0), (1, 1), (0, 1))
+
+
+def _voigt(C: np.ndarray) -> np.ndarray:
+    """C (2, 2, 2, 2) as the symmetric 3×3 matrix on ``(E00, E11, 2 E01)``, so that
+    ``E : C : E = eᵀ C_v e``. For ``_orthotropic_tensor`` it is ``[[warp, C12, 0], [C12, weft,
+    0], [0, 0, shear]]``: positive definite for positive stiffnesses and poisson in [0, 1)
+    (``warp·weft - C12² = (1 - poisson²) warp·weft > 0``)."""
+    return np.array([[C[a + b] for b in _VOIGT] for a in _VOIGT])
+
+
+def _positive_part_2x2(a: np.ndarray, b: np.ndarray, c: np.ndarray):
+    """Positive part ``S₊ = Σ max(λ, 0) v vᵀ`` of the symmetric 2×2 matrices
+    ``S = [[a, b], [b, c]]`` (arrays of one shape), in closed form, as ``(a₊, b₊, c₊)``.
+
+    With eigenvalues ``λ± = μ ± r`` (``μ = (a + c)/2``, ``r = hypot((a - c)/2, b)``), S₊ is S
+    where ``λ- >= 0``, 0 where ``λ+ <= 0``, and otherwise ``λ+`` times the projector onto its
+    eigenvector, ``λ+ (S - λ- I) / (2 r)`` (r > |μ| >= 0 there). Continuous in S, so nothing
+    jumps as a stress turns from tension to compression."""
+    mean, r = 0.5 * (a + c), np.hypot(0.5 * (a - c), b)
+    hi, lo = mean + r, mean - r
+    mixed = (hi > 0) & (lo < 0)
+    scale = (lo >= 0).astype(np.float64)            # S₊ = scale S + shift I
+    shift = np.zeros_like(scale)
+    w = hi[mixed] / (2 * r[mixed])
+    scale[mixed], shift[mixed] = w, -w * lo[mixed]
+    return scale * a + shift, scale * b, scale * c + shift
 
 
 class Membrane(ForceTerm):
@@ -131,6 +144,9 @@ class Membrane(ForceTerm):
         if damping < 0:
             raise ValueError("membrane: damping must be non-negative")
         self.C = _orthotropic_tensor(float(warp), float(weft), float(shear), float(poisson))
+        self._voigt = _voigt(self.C)
+        w, V = np.linalg.eigh(self._voigt)
+        self._voigt_root = V * np.sqrt(np.maximum(w, 0.0))     # C_v = R Rᵀ, (3, 3)
         self.beta = float(damping)
 
         X = rest[local]
@@ -163,6 +179,11 @@ class Membrane(ForceTerm):
         # F = Σ_a x_a ⊗ B_a: B (m, 3, 2) the rest shape-function gradients
         self.B = np.stack([-(Dm_inv[:, 0] + Dm_inv[:, 1]), Dm_inv[:, 0], Dm_inv[:, 1]], axis=1)
         self.frame = np.stack([e1, e2], axis=2)   # (m, 3, 2) rest warp/weft axes, world space
+        # element-minor copies for the definite Jacobian: vertex indices (3, m), B and √A0 B
+        # as (3 a, 2 α, m)
+        self._tris_t = np.ascontiguousarray(self.tris.T)
+        self._B_t = np.ascontiguousarray(self.B.transpose(1, 2, 0))
+        self._B_t_scaled = self._B_t * np.sqrt(self.area)
         self.pattern_x = _element_pattern(self.tris)
         self.pattern_v = self.pattern_x if self.beta > 0 else None
 
@@ -229,18 +250,64 @@ class Membrane(ForceTerm):
         return self._to_vertices(dPdF)
 
     def jacobian_x(self, x, v, t=0.0, exact=False):
-        """``df/dx`` blocks (9 m, 3, 3): ``-∂²U/∂x²`` per triangle, eigenvalue-clamped to
-        negative semi-definite unless ``exact``; ``exact`` adds the viscous stress's position
-        derivative ``δ_ij S_v,βα + β F_iγ C_γαβε Ḟ_jε`` (in dP/dF)."""
-        F = self.deformation_gradient(x)
-        S, Fdot = self._stress(F, v if exact else None)
-        dPdF = self._material(F, F) + np.einsum("ij,mba->miajb", np.eye(3), S)
-        if Fdot is not None:
-            dPdF = dPdF + self.beta * self._material(F, Fdot)
-        H = self._to_vertices(dPdF)
-        if not exact:
-            H = _psd_project(H, 3)
-        return _blocks(-H, 3)
+        """``df/dx`` blocks (9 m, 3, 3), per triangle ``-A0 Bᵀ (dP/dF) B`` with
+        ``dP_iα/dF_jβ = F_iγ C_γαβε F_jε + δ_ij S_βα`` (material + geometric stiffness).
+
+        ``exact``: the true derivative, adding the viscous stress's position derivative
+        ``δ_ij S_v,βα + β F_iγ C_γαβε Ḟ_jε``.
+
+        Otherwise the negative-semi-definite part ``-A0 Bᵀ (F C Fᵀ + δ_ij S₊) B``: the elastic
+        stress only, with ``S₊`` the positive part of the 2×2 second Piola–Kirchhoff stress
+        (``_positive_part_2x2``). The material term is the Gram matrix ``Dᵀ C_v D`` of the
+        strain variations ``D = δE/δx`` (``C_v`` from ``_voigt``, positive definite) and the
+        geometric term ``A0 (B S₊ Bᵀ) ⊗ I₃``, so the sum is PSD for every F. It equals the
+        exact elastic Hessian wherever the membrane is in tension (S PSD) and only drops the
+        negative stiffness of compressed directions: the continuum analogue of clamping a
+        compressed spring's transverse stiffness (``solvers.forces.SpringSet``).
+        """
+        if exact:
+            F = self.deformation_gradient(x)
+            S, Fdot = self._stress(F, v)
+            dPdF = self._material(F, F) + np.einsum("ij,mba->miajb", np.eye(3), S)
+            if Fdot is not None:
+                dPdF = dPdF + self.beta * self._material(F, Fdot)
+            return _blocks(-self._to_vertices(dPdF), 3)
+        return self._definite_blocks(x)
+
+    def _definite_blocks(self, x):
+        """``-A0 Bᵀ (F C Fᵀ + δ_ij S₊) B`` as (9 m, 3, 3) raw blocks (see ``jacobian_x``),
+        computed element-minor (every array ends in the m elements, so each numpy operation
+        runs over all elements at once) and transposed to element-major at the end."""
+        Bt, Bs = self._B_t, self._B_t_scaled                  # (3 a, 2 α, m)
+        m = Bt.shape[2]
+        F = np.einsum("iam,agm->igm", x.T[:, self._tris_t], Bt)          # (3 i, 2 γ, m)
+        # Green strain (E00, E11, 2 E01) and elastic stress (S00, S11, S01), Voigt
+        e = np.stack([0.5 * (np.einsum("im,im->m", F[:, 0], F[:, 0]) - 1.0),
+                      0.5 * (np.einsum("im,im->m", F[:, 1], F[:, 1]) - 1.0),
+                      np.einsum("im,im->m", F[:, 0], F[:, 1])])
+        s00, s11, s01 = self._voigt @ e
+        s00, s01, s11 = _positive_part_2x2(s00, s01, s11)
+        # geometric stiffness A0 (B S₊ Bᵀ)_ab
+        T0 = Bs[:, 0] * s00 + Bs[:, 1] * s01                              # (B S₊)_a0
+        T1 = Bs[:, 0] * s01 + Bs[:, 1] * s11
+        G = T0[:, None] * Bs[None, :, 0] + T1[:, None] * Bs[None, :, 1]   # (3 a, 3 b, m)
+        # √A0 δe/δx_ai (Voigt) per vertex dof, (3 v, 3 a, 3 i, m), then R = √C_vᵀ δe
+        D = np.empty((3, 3, 3, m))
+        np.multiply(Bs[:, None, 0], F[None, :, 0], out=D[0])
+        np.multiply(Bs[:, None, 1], F[None, :, 1], out=D[1])
+        np.multiply(Bs[:, None, 1], F[None, :, 0], out=D[2])
+        D[2] += Bs[:, None, 0] * F[None, :, 1]
+        R = (self._voigt_root.T @ D.reshape(3, -1)).reshape(3, 3, 3, m)
+        H = np.empty((3, 3, 3, 3, m))                                     # (a, b, i, j, m)
+        tmp = np.empty_like(H)
+        np.multiply(R[0, :, None, :, None], R[0, None, :, None, :], out=H)
+        for w in (1, 2):
+            H += np.multiply(R[w, :, None, :, None], R[w, None, :, None, :], out=tmp)
+        for i in range(3):
+            H[:, :, i, i] += G
+        out = np.empty((m, 81))
+        np.negative(H.reshape(81, m).T, out=out)
+        return out.reshape(-1, 3, 3)
 
     def jacobian_v(self, x, v, t=0.0):
         """``df/dv`` blocks (9 m, 3, 3): ``-β A0 Bᵀ (F C F) B``, symmetric negative
@@ -332,6 +399,10 @@ _EDGE_MAP = np.kron(np.array([[-1.0, 1.0, 0.0, 0.0], [-1.0, 0.0, 1.0, 0.0],
                               [-1.0, 0.0, 0.0, 1.0]]), np.eye(3))      # (9, 12)
 
 
+def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.einsum("ij,ij->i", a, b)
+
+
 def dihedral_angles(x: np.ndarray, hinges: np.ndarray, order: int = 0):
     """Signed dihedral angles of hinges ``(e0, e1, o0, o1)`` (h, 4), in rad, 0 when flat.
 
@@ -339,10 +410,40 @@ def dihedral_angles(x: np.ndarray, hinges: np.ndarray, order: int = 0):
     ``N0 = e × d2``, ``N1 = d3 × e``: ``θ = atan2((N0 × N1)·ê, N0·N1)``, evaluated through the
     identities ``(N0 × N1)·ê = -|e| e·(d2 × d3)`` and
     ``N0·N1 = (e·d2)(e·d3) - |e|² d2·d3``. ``order`` 1 or 2 also returns the gradient (h, 12)
-    and the Hessian (h, 12, 12) over the stacked hinge coordinates (differentiated in the nine
-    edge-vector coordinates, then mapped by the constant ``L``: ``g L``, ``Lᵀ H L``).
+    over the stacked hinge coordinates, and 2 the Hessian (h, 12, 12).
+
+    Order 1 uses the closed-form gradient (Bridson, Marino & Fedkiw 2003): the wing vertices
+    move θ along their triangle normals by the inverse of their heights over the edge,
+    ``∇₂θ = -|e| N0/|N0|²``, ``∇₃θ = -|e| N1/|N1|²``, and the edge vertices take the opposite
+    in the proportions ``αᵢ = dᵢ·e/|e|²`` of the wing vertices' projections on the edge,
+    ``∇₁θ = -(α₂ ∇₂θ + α₃ ∇₃θ)``, ``∇₀θ = -(∇₁θ + ∇₂θ + ∇₃θ)``.
+    Order 2 differentiates forward to second order in the nine edge-vector coordinates
+    (``_Jet``), then maps by the constant ``L``: ``g L``, ``Lᵀ H L``; its gradient equals the
+    closed form to round-off (tested).
     """
-    hess = order >= 2
+    if order >= 2:
+        return _dihedral_jet(x, hinges)
+    X = x[hinges]                                   # (h, 4, 3)
+    x0 = X[:, 0]
+    e, d2, d3 = X[:, 1] - x0, X[:, 2] - x0, X[:, 3] - x0
+    ee = _dot3(e, e)
+    le = np.sqrt(ee)
+    theta = np.arctan2(-le * _dot3(e, np.cross(d2, d3)),
+                       _dot3(e, d2) * _dot3(e, d3) - ee * _dot3(d2, d3))
+    if order == 0:
+        return theta
+    N0, N1 = np.cross(e, d2), np.cross(d3, e)
+    g = np.empty((len(X), 4, 3))
+    g[:, 2] = (-le / _dot3(N0, N0))[:, None] * N0
+    g[:, 3] = (-le / _dot3(N1, N1))[:, None] * N1
+    g[:, 1] = -((_dot3(d2, e) / ee)[:, None] * g[:, 2] + (_dot3(d3, e) / ee)[:, None] * g[:, 3])
+    g[:, 0] = -(g[:, 1] + g[:, 2] + g[:, 3])
+    return theta, g.reshape(-1, 12)
+
+
+def _dihedral_jet(x: np.ndarray, hinges: np.ndarray):
+    """``dihedral_angles(x, hinges, order=2)`` by second-order forward differentiation."""
+    hess = True                                     # the _Jet operations' Hessian switch
     X = x[hinges]                                   # (h, 4, 3)
     D = [X[:, 1] - X[:, 0], X[:, 2] - X[:, 0], X[:, 3] - X[:, 0]]
     e, d2, d3 = ([_Jet(D[a][:, k], _ONEHOT[3 * a + k][None, :]) for k in range(3)]
@@ -354,12 +455,7 @@ def dihedral_angles(x: np.ndarray, hinges: np.ndarray, order: int = 0):
     y = _Jet(-y.val, -y.g, None if y.H is None else -y.H)
     xx = _dot(e, d2, hess).mul(_dot(e, d3, hess), hess) - ee.mul(_dot(d2, d3, hess), hess)
     theta = _atan2(y, xx, hess)
-    if order == 0:
-        return theta.val
-    g = theta.g @ _EDGE_MAP
-    if order == 1:
-        return theta.val, g
-    return theta.val, g, _EDGE_MAP.T @ theta.H @ _EDGE_MAP
+    return theta.val, theta.g @ _EDGE_MAP, _EDGE_MAP.T @ theta.H @ _EDGE_MAP
 
 
 class HingeBending(ForceTerm):
@@ -441,19 +537,29 @@ class HingeBending(ForceTerm):
         return _scatter(self.hinges, (-s[:, None] * g).reshape(-1, 4, 3), len(x))
 
     def jacobian_x(self, x, v, t=0.0, exact=False):
-        """``df/dx`` blocks (16 h, 3, 3): ``-k w (∇θ ∇θᵀ + (θ - θ̄) ∇²θ)`` per hinge,
-        eigenvalue-clamped to negative semi-definite unless ``exact``; ``exact`` adds the
-        damping force's position derivative ``-β k w (∇θ (∇²θ v)ᵀ + θ̇ ∇²θ)``."""
+        """``df/dx`` blocks (16 h, 3, 3).
+
+        ``exact``: ``-k w (∇θ ∇θᵀ + (θ - θ̄) ∇²θ)`` per hinge plus the damping force's position
+        derivative ``-β k w (∇θ (∇²θ v)ᵀ + θ̇ ∇²θ)``.
+
+        Otherwise the Gauss–Newton part ``-k w ∇θ ∇θᵀ``: negative semi-definite (rank one),
+        exact at the rest angle, and needing only the gradient of θ, not its Hessian. The
+        dropped ``(θ - θ̄) ∇²θ`` is indefinite and grows with the fold away from θ̄."""
+        if not exact:
+            _, g = dihedral_angles(x, self.hinges, order=1)
+            g = g.reshape(-1, 4, 3)
+            # block (a, b) entry (i, j) = -k g_ai g_bj, laid out as 9-vectors per block so
+            # the outer product runs over 9 contiguous entries, not 3 x 3
+            kg = np.repeat(-self.k[:, None, None] * g, 3, axis=2)       # (h, a, 9): g_ai
+            return (kg[:, :, None] * np.tile(g, (1, 1, 3))[:, None]).reshape(-1, 3, 3)
         theta, g, Hth = dihedral_angles(x, self.hinges, order=2)
         s = theta - self.rest_angle
         H = self.k[:, None, None] * (g[:, :, None] * g[:, None, :] + s[:, None, None] * Hth)
-        if exact and self.beta > 0:
+        if self.beta > 0:
             ve = v[self.hinges].reshape(-1, 12)
             Hv = np.einsum("hkl,hl->hk", Hth, ve)
             H = H + (self.beta * self.k)[:, None, None] * (
                 g[:, :, None] * Hv[:, None, :] + self._rate(g, v)[:, None, None] * Hth)
-        elif not exact:
-            H = _psd_project(H, 4)
         return _blocks(-H, 4)
 
     def jacobian_v(self, x, v, t=0.0):

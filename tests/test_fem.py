@@ -7,7 +7,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from solvers.fem import HingeBending, Membrane, continuum_terms, dihedral_angles
+from solvers.fem import (
+    HingeBending,
+    Membrane,
+    _orthotropic_tensor,
+    _positive_part_2x2,
+    _voigt,
+    continuum_terms,
+    dihedral_angles,
+)
 from solvers.forces import AirDrag, Gravity, dense_jacobian
 from solvers.integrators import make_integrator
 from solvers.mesh import grid, interior_hinges, lumped_masses, vertex_areas
@@ -100,6 +108,137 @@ def test_projected_jacobian_is_symmetric_negative_semidefinite(deformed, kind):
     assert np.linalg.eigvalsh(J).max() < 1e-10 * scale
     # the exact Hessian is indefinite here, so the projection did something
     assert np.linalg.eigvalsh(0.5 * (Je + Je.T)).max() > 1e-3 * scale
+
+
+def _folded(rest, angle=np.radians(170.0), squeeze=0.85):
+    """The sheet folded by ``angle`` about the line x = 0.5 (x > 0.5 rotated up about it),
+    squeezed to ``squeeze`` along y and slightly wrinkled: strong folds plus compression."""
+    x = rest.copy()
+    u = x[:, 0] - 0.5
+    up = u > 0
+    x[up, 0], x[up, 2] = 0.5 + u[up] * np.cos(angle), u[up] * np.sin(angle)
+    x[:, 1] *= squeeze
+    return x + 0.01 * RNG.standard_normal(x.shape)
+
+
+STATES = {
+    "compressed": lambda X: X * np.array([0.7, 0.8, 1.0]) + 0.02 * RNG.standard_normal(X.shape),
+    "crumpled": lambda X: 0.85 * X + 0.1 * RNG.standard_normal(X.shape),
+    "folded": _folded,
+}
+
+
+@pytest.mark.parametrize("state", sorted(STATES))
+@pytest.mark.parametrize("kind", ["membrane", "hinge"])
+def test_definite_jacobian_is_negative_semidefinite_in_compression_and_folds(kind, state):
+    mesh = grid((1.0, 0.8), (5, 4))
+    h = len(interior_hinges(mesh.triangles))
+    t = _membrane(mesh) if kind == "membrane" else \
+        _hinges(mesh, rest_angle=0.2 * RNG.standard_normal(h))
+    x, v, n = STATES[state](mesh.rest), RNG.standard_normal(mesh.rest.shape), mesh.n_vertices
+    J = dense_jacobian(t.pattern_x, t.jacobian_x(x, v, 0.0), n)
+    Je = dense_jacobian(t.pattern_x, t.jacobian_x(x, v, 0.0, exact=True), n)
+    scale = np.abs(Je).max()
+    assert np.abs(J - J.T).max() < 1e-10 * scale
+    assert np.linalg.eigvalsh(J).max() < 1e-10 * scale
+    # the state is one where the exact Jacobian has unstable directions
+    assert np.linalg.eigvalsh(0.5 * (Je + Je.T)).max() > 1e-3 * scale
+    if kind == "membrane":
+        S = np.einsum("abcd,mcd->mab", t.C, t.green_strain(x))
+        assert np.linalg.eigvalsh(S).min() < 0           # some triangles are compressed
+
+
+@pytest.mark.parametrize("rotate", [False, True])
+def test_definite_membrane_jacobian_is_exact_in_tension(rotate):
+    """Uniform biaxial stretch (S positive definite everywhere): definite = exact."""
+    mesh = grid((1.0, 0.8), (5, 4))
+    t = _membrane(mesh, damping=0.0)
+    x = mesh.rest * np.array([1.1, 1.05, 1.0])
+    if rotate:
+        x = _rigid(x)
+    S = np.einsum("abcd,mcd->mab", t.C, t.green_strain(x))
+    assert np.linalg.eigvalsh(S).min() > 0
+    n = mesh.n_vertices
+    J = dense_jacobian(t.pattern_x, t.jacobian_x(x, None, 0.0), n)
+    Je = dense_jacobian(t.pattern_x, t.jacobian_x(x, None, 0.0, exact=True), n)
+    assert _rel(J, Je) < 1e-12
+
+
+def test_definite_membrane_jacobian_drops_only_compressive_stress():
+    """Stretched along warp, shortened along weft (S22 < 0 < S11 on every triangle): the
+    definite part differs from the exact one by exactly the geometric stiffness of the
+    compressive stress, ``J - J_exact = Σ A0 (B S₋ Bᵀ) ⊗ I₃``, ``S₋ = diag(0, S22)`` — the
+    continuum form of clamping a compressed spring's transverse stiffness."""
+    mesh = grid((1.0, 0.8), (5, 4))
+    t = _membrane(mesh, damping=0.0)
+    x = mesh.rest * np.array([1.1, 0.9, 1.0])
+    S = np.einsum("abcd,mcd->mab", t.C, t.green_strain(x))
+    assert np.all(S[:, 1, 1] < 0) and np.all(S[:, 0, 0] > 0)
+    np.testing.assert_allclose(S[:, 0, 1], 0.0, atol=1e-12 * np.abs(S).max())
+    n = mesh.n_vertices
+    J = dense_jacobian(t.pattern_x, t.jacobian_x(x, None, 0.0), n)
+    Je = dense_jacobian(t.pattern_x, t.jacobian_x(x, None, 0.0, exact=True), n)
+    neg = np.zeros((n, n))
+    Sm = np.zeros_like(S)
+    Sm[:, 1, 1] = S[:, 1, 1]
+    G = t.area[:, None, None] * np.einsum("maz,mzy,mby->mab", t.B, Sm, t.B)
+    np.add.at(neg, (t.tris[:, :, None], t.tris[:, None, :]), G)
+    assert _rel(J - Je, np.kron(neg, np.eye(3))) < 1e-10
+    assert np.abs(J - Je).max() > 1e-3 * np.abs(Je).max()
+
+
+def test_definite_bending_jacobian_is_exact_at_rest():
+    """A curved rest shape moved rigidly: every hinge at its rest angle, definite = exact."""
+    mesh = grid((1.0, 0.8), (5, 4))
+    rest = mesh.rest.copy()
+    rest[:, 2] = 0.1 * np.sin(3 * rest[:, 0]) + 0.05 * RNG.standard_normal(len(rest))
+    t = HingeBending(interior_hinges(mesh.triangles), rest, 0.01)
+    assert np.abs(t.rest_angle).max() > 0.1
+    x, n = _rigid(rest), mesh.n_vertices
+    J = dense_jacobian(t.pattern_x, t.jacobian_x(x, None, 0.0), n)
+    Je = dense_jacobian(t.pattern_x, t.jacobian_x(x, None, 0.0, exact=True), n)
+    assert _rel(J, Je) < 1e-10
+
+
+def test_dihedral_gradient_closed_form_matches_forward_differentiation():
+    mesh = grid((1.0, 0.8), (5, 4))
+    hinges = interior_hinges(mesh.triangles)
+    for x in (mesh.rest, mesh.rest + 0.15 * RNG.standard_normal(mesh.rest.shape),
+              _folded(mesh.rest)):
+        theta1, g1 = dihedral_angles(x, hinges, order=1)
+        theta2, g2, _ = dihedral_angles(x, hinges, order=2)
+        np.testing.assert_allclose(theta1, theta2, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(dihedral_angles(x, hinges), theta2, rtol=0, atol=1e-13)
+        assert _rel(g1, g2) < 1e-12
+
+
+def test_positive_part_2x2_matches_eigendecomposition():
+    S = RNG.standard_normal((2000, 2, 2))
+    S = S + S.transpose(0, 2, 1)
+    S[:4] = [[[0, 0], [0, 0]], [[1, 0], [0, -2]], [[-1, 3], [3, -1]], [[2, 2], [2, 2]]]
+    S[4:8] = -np.abs(S[4:8]) - 5 * np.eye(2)             # negative definite
+    S[8:12] = np.abs(S[8:12]) + 5 * np.eye(2)            # positive definite
+    w, V = np.linalg.eigh(S)
+    ref = (V * np.maximum(w, 0.0)[:, None, :]) @ V.transpose(0, 2, 1)
+    a, b, c = _positive_part_2x2(S[:, 0, 0], S[:, 0, 1], S[:, 1, 1])
+    got = np.stack([np.stack([a, b], -1), np.stack([b, c], -1)], -2)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13 * np.abs(S).max())
+
+
+@pytest.mark.parametrize("poisson", [0.0, 0.3, 0.99])
+def test_orthotropic_tensor_is_positive_definite_on_strains(poisson):
+    """The material stiffness F C Fᵀ is PSD because C is: E:C:E > 0 for every symmetric E ≠ 0,
+    through the Voigt matrix the definite Jacobian uses."""
+    C = _orthotropic_tensor(1000.0, 400.0, 30.0, poisson)
+    Cv = _voigt(C)
+    assert np.linalg.eigvalsh(Cv).min() > 0
+    E = RNG.standard_normal((50, 2, 2))
+    E = E + E.transpose(0, 2, 1)
+    e = np.stack([E[:, 0, 0], E[:, 1, 1], 2 * E[:, 0, 1]], 1)
+    np.testing.assert_allclose(np.einsum("mab,abcd,mcd->m", E, C, E),
+                               np.einsum("mv,vw,mw->m", e, Cv, e), rtol=1e-12)
+    # on all 2x2 tensors (the antisymmetric part is in the null space)
+    assert np.linalg.eigvalsh(C.reshape(4, 4)).min() > -1e-12 * np.abs(C).max()
 
 
 def _rigid(x):
