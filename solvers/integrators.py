@@ -161,8 +161,9 @@ class ImplicitIntegrator(Integrator):
     on first use so that a model is only analysed by the methods that need it.
 
     Option ``strain_limit`` (dimensionless, 0 = off): after each step, project the structural
-    springs onto ``strain <= strain_limit`` (solvers.strain_limit) and remove the stretching
-    rate of the springs at the limit from the velocities (which never adds energy).
+    springs and the membrane triangles (largest principal stretch) onto
+    ``strain <= strain_limit`` (solvers.strain_limit) and remove the stretching rate of the
+    elements at the limit from the velocities (which never adds energy).
     """
 
     implicit = True
@@ -182,10 +183,11 @@ class ImplicitIntegrator(Integrator):
         self.limiter = None
         if self.opts["strain_limit"] > 0:
             structural = [t for t in model.springs if t.name == "structural"] or model.springs
-            if structural:
+            membranes = [t for t in model.terms if t.name == "membrane" and hasattr(t, "B")]
+            if structural or membranes:
                 inv_mass = np.where(model.free, 1.0 / model.mass, 0.0)
                 self.limiter = StrainLimiter(list(structural), inv_mass,
-                                             self.opts["strain_limit"])
+                                             self.opts["strain_limit"], membranes=membranes)
 
     def _post_step(self, new: State, h: float) -> State:
         if self.limiter is None:

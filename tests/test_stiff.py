@@ -176,3 +176,33 @@ def test_stiffness_bounds():
     lam = np.linalg.eigvals(Minv[:, None] * -K[f][:, f]).real.max()
     w2, _ = stiffness_bounds(sh)
     assert lam <= w2 * (1 + 1e-12) and lam > w2 / 4
+
+
+@pytest.fixture(scope="module")
+def stiff_continuum():
+    """The stiff case with the continuum model: the same 1 m, 33×33, 0.1 kg sheet and pins,
+    an isotropic StVK membrane of 1e6 N/m (shear 3e5 N/m) and hinge bending of 1e-4 N·m."""
+    from solvers.fem import continuum_terms
+    from solvers.forces import Gravity
+    from solvers.mesh import grid, lumped_masses
+    from solvers.model import ClothModel, Pins
+
+    mesh = grid((1.0, 1.0), (N, N))
+    mass = lumped_masses(mesh, 0.1)
+    terms = continuum_terms(mesh, warp=1e6, weft=1e6, shear=3e5, bend=1e-4)
+    terms.append(Gravity(mass, G))
+    return ClothModel(mesh, mass, tuple(terms), Pins(mesh.rest, [PinGroup([0, N - 1])]))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["backward_euler", "bdf2"])
+def test_continuum_with_strain_limit_stays_below_5_percent(stiff_continuum, name):
+    """The core's stiff guarantee for the continuum model: with the triangle strain limiter
+    (largest principal stretch of each membrane triangle <= 1.03) every step stays below 5 %
+    (the monitor measures the same σ₁ - 1); unlimited, one linearized step per frame reaches
+    ~40 % on this sheet (tests/test_fem.py)."""
+    strains, s, integ = _run_strains(stiff_continuum, name, strain_limit=0.03)
+    assert strains.max() < 0.05
+    assert s.x[:, 2].min() < -0.5                     # it falls and hangs below the pins
+    assert integ.limiter.n_projections > 0
+    assert strains[-1] < 0.005                        # and settles to the static stretch

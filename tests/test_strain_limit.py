@@ -66,3 +66,73 @@ def test_pins_pulled_apart_gain_no_energy_from_the_limiter():
         x = lim.project(x)
         v = lim.limit_velocity(x, v)
     assert model.kinetic_energy(v) == pytest.approx(0.0, abs=1e-20)
+
+
+def _membrane_limiter(res=7, limit=0.05, pins=()):
+    from solvers.fem import Membrane
+    from solvers.mesh import grid, lumped_masses
+
+    mesh = grid((1.0, 1.0), (res, res))
+    mass = lumped_masses(mesh, 0.1)
+    membrane = Membrane(mesh.triangles, mesh.rest, 1000.0, 1000.0, 300.0)
+    inv_mass = 1.0 / mass
+    inv_mass[list(pins)] = 0.0
+    return StrainLimiter([], inv_mass, limit, membranes=[membrane]), membrane, mesh, mass
+
+
+def test_triangle_stretch_gradient_matches_finite_differences():
+    """∂σ₁/∂x = (v₁·B_a) u₁, checked by central differences on a random sheared stretch."""
+    lim, membrane, mesh, _ = _membrane_limiter(res=4)
+    rng = np.random.default_rng(5)
+    x = mesh.rest @ np.array([[1.3, 0.2, 0.1], [0.1, 0.9, 0.3], [0, 0, 1.0]]) \
+        + 0.02 * rng.standard_normal(mesh.rest.shape)
+    fam = lim.families[0]
+    idx = np.arange(len(fam.elements))
+    s, g = fam.gradients(x, idx)
+    np.testing.assert_allclose(s[:fam.m], membrane.strain(x) + 1.0, rtol=1e-12)
+    assert np.all(s[fam.m:] <= s[:fam.m])                  # σ₂ rows after the σ₁ rows
+    np.testing.assert_allclose(fam.stretch(x), s, rtol=1e-14)
+    eps = 1e-6
+    for t in (0, 5, 11, fam.m + 3, fam.m + 11):
+        for a in range(3):
+            for c in range(3):
+                xp, xm = x.copy(), x.copy()
+                xp[fam.elements[t, a], c] += eps
+                xm[fam.elements[t, a], c] -= eps
+                fd = (fam.stretch(xp, [t])[0] - fam.stretch(xm, [t])[0]) / (2 * eps)
+                assert g[t, a, c] == pytest.approx(fd, abs=1e-7)
+
+
+def test_triangle_projection_meets_the_limit_and_keeps_pins_and_momentum():
+    lim, membrane, mesh, mass = _membrane_limiter(limit=0.05)
+    rng = np.random.default_rng(3)
+    # 30 % uniform stretch plus a shear: every triangle far over the limit
+    x = mesh.rest @ np.array([[1.3, 0.1, 0.0], [0.0, 1.2, 0.0], [0, 0, 1.0]]) \
+        + 0.005 * rng.standard_normal(mesh.rest.shape)
+    y = lim.project(x)
+    assert membrane.strain(x).min() > 0.15
+    assert membrane.strain(y).max() <= 0.05 + 1.1e-3
+    m = mass[:, None]
+    np.testing.assert_allclose((m * y).sum(0), (m * x).sum(0), atol=1e-12)
+    pinned, _, _, _ = _membrane_limiter(limit=0.05, pins=(0, 6))
+    xp = x.copy()
+    xp[[0, 6]] = mesh.rest[[0, 6]]            # pins where the limit can be met
+    z = pinned.project(xp)
+    np.testing.assert_array_equal(z[[0, 6]], xp[[0, 6]])
+    assert membrane.strain(z).max() <= 0.05 + 1.1e-3
+
+
+def test_triangle_velocity_limit_adds_no_energy_and_stops_stretching():
+    lim, membrane, mesh, mass = _membrane_limiter(limit=0.05)
+    x = lim.project(mesh.rest * 1.2)
+    v = np.random.default_rng(4).standard_normal(x.shape)
+    w = lim.limit_velocity(x, v)
+    ke = lambda u: 0.5 * float(np.sum(mass * np.einsum("ij,ij->i", u, u)))  # noqa: E731
+    assert ke(w) <= ke(v) + 1e-12
+    m = mass[:, None]
+    np.testing.assert_allclose((m * w).sum(0), (m * v).sum(0), atol=1e-10)
+    fam = lim.families[0]
+    at_limit = np.flatnonzero(fam.stretch(x) >= 1.05 * (1 - 1e-3))
+    _, g = fam.gradients(x, at_limit)
+    rate = np.einsum("mak,mak->m", g, w[fam.elements[at_limit]])
+    assert len(at_limit) and rate.max() < 1e-9
