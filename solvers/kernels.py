@@ -140,5 +140,121 @@ def _spring_jacobians(x, v, ei, ej, l0, ks, kd, pos, K, D, with_d):
                     D[pos[s, 3, a] + b] += jv
 
 
+def _membrane_projection_rhs(x, tris, B, wm, hw, bwh, hbw, Fn, Rn, rhs):
+    """Projective local step of every membrane triangle, scattered onto the right-hand side
+    (``solvers.projective``; ``_polar_stacked`` and ``Projective._continuum`` are the numpy
+    versions).
+
+    Per triangle t: ``F = Σ_a x_a ⊗ B_a`` (3×2), R its polar factor (eigenvectors of FᵀF at
+    angle ``½ atan2(2 F₀·F₁, |F₀|² - |F₁|²)``, Gram–Schmidt on ``F v``; a unit vector
+    orthogonal to the others where F is rank-deficient) and, where ``hbw[t] != 0``, the
+    dashpot projection ``P = F - R* sym(R*ᵀ (F - Fₙ))`` with ``Fₙ`` (``Fn``) and the step's
+    dashpot frame ``R*`` (``Rn``) stacked (2m, 3): row ``2t + α`` is column α. Adds
+    ``Σ_α (hw R + hbw P)_{:, α} B_aα`` to ``rhs[tris[t, a]]`` (``hw = h² w``, ``hbw = h β w``)
+    and returns the membrane share of Φ in J,
+    ``Σ ½ wm |F - R|² + ½ bwh |sym(R*ᵀ (F - Fₙ))|²`` (``bwh = β w / h``).
+    """
+    energy = 0.0
+    f = np.empty((2, 3))
+    r = np.empty((2, 3))
+    t3 = np.empty((2, 3))
+    for t in range(tris.shape[0]):
+        for k in range(2):
+            for i in range(3):
+                acc = 0.0
+                for a in range(3):
+                    acc += x[tris[t, a], i] * B[t, a, k]
+                f[k, i] = acc
+        a0 = f[0, 0] * f[0, 0] + f[0, 1] * f[0, 1] + f[0, 2] * f[0, 2]
+        b0 = f[0, 0] * f[1, 0] + f[0, 1] * f[1, 1] + f[0, 2] * f[1, 2]
+        c0 = f[1, 0] * f[1, 0] + f[1, 1] * f[1, 1] + f[1, 2] * f[1, 2]
+        # (cos φ, sin φ) for φ = ½ atan2(2 b0, a0 - c0), by half-angle formulas without
+        # cancellation (a third faster than the trigonometric functions)
+        dd = a0 - c0
+        rr = np.sqrt(dd * dd + 4.0 * b0 * b0)
+        if rr == 0.0:
+            cs = 1.0
+            sn = 0.0
+        elif dd >= 0.0:
+            cs = np.sqrt(0.5 * (1.0 + dd / rr))
+            sn = b0 / (rr * cs)
+        else:
+            sn = np.sqrt(0.5 * (1.0 - dd / rr))
+            if b0 < 0.0:
+                sn = -sn
+            cs = b0 / (rr * sn)
+        g10 = cs * f[0, 0] + sn * f[1, 0]
+        g11 = cs * f[0, 1] + sn * f[1, 1]
+        g12 = cs * f[0, 2] + sn * f[1, 2]
+        g20 = cs * f[1, 0] - sn * f[0, 0]
+        g21 = cs * f[1, 1] - sn * f[0, 1]
+        g22 = cs * f[1, 2] - sn * f[0, 2]
+        n1 = np.sqrt(g10 * g10 + g11 * g11 + g12 * g12)
+        if n1 > 0.0:
+            u10 = g10 / n1
+            u11 = g11 / n1
+            u12 = g12 / n1
+        else:
+            u10, u11, u12 = 1.0, 0.0, 0.0
+        d = u10 * g20 + u11 * g21 + u12 * g22
+        g20 -= d * u10
+        g21 -= d * u11
+        g22 -= d * u12
+        n2 = np.sqrt(g20 * g20 + g21 * g21 + g22 * g22)
+        if n2 > 1e-13 * n1:
+            u20 = g20 / n2
+            u21 = g21 / n2
+            u22 = g22 / n2
+        else:
+            # the coordinate axis least aligned with u1, made orthogonal to it
+            q0, q1, q2 = abs(u10), abs(u11), abs(u12)
+            if q0 <= q1 and q0 <= q2:
+                u20, u21, u22 = 1.0 - u10 * u10, -u10 * u11, -u10 * u12
+            elif q1 <= q2:
+                u20, u21, u22 = -u11 * u10, 1.0 - u11 * u11, -u11 * u12
+            else:
+                u20, u21, u22 = -u12 * u10, -u12 * u11, 1.0 - u12 * u12
+            nn = np.sqrt(u20 * u20 + u21 * u21 + u22 * u22)
+            u20 /= nn
+            u21 /= nn
+            u22 /= nn
+        r[0, 0] = cs * u10 - sn * u20
+        r[0, 1] = cs * u11 - sn * u21
+        r[0, 2] = cs * u12 - sn * u22
+        r[1, 0] = sn * u10 + cs * u20
+        r[1, 1] = sn * u11 + cs * u21
+        r[1, 2] = sn * u12 + cs * u22
+        dev = 0.0
+        for k in range(2):
+            for i in range(3):
+                e = f[k, i] - r[k, i]
+                dev += e * e
+                t3[k, i] = hw[t] * r[k, i]
+        energy += 0.5 * wm[t] * dev
+        if hbw[t] != 0.0:
+            s00 = 0.0
+            s11 = 0.0
+            s01 = 0.0
+            s10 = 0.0
+            for i in range(3):
+                d0 = f[0, i] - Fn[2 * t, i]
+                d1 = f[1, i] - Fn[2 * t + 1, i]
+                s00 += Rn[2 * t, i] * d0
+                s11 += Rn[2 * t + 1, i] * d1
+                s01 += Rn[2 * t, i] * d1
+                s10 += Rn[2 * t + 1, i] * d0
+            s01 = 0.5 * (s01 + s10)
+            energy += 0.5 * bwh[t] * (s00 * s00 + s11 * s11 + 2.0 * s01 * s01)
+            for i in range(3):
+                t3[0, i] += hbw[t] * (f[0, i] - s00 * Rn[2 * t, i] - s01 * Rn[2 * t + 1, i])
+                t3[1, i] += hbw[t] * (f[1, i] - s01 * Rn[2 * t, i] - s11 * Rn[2 * t + 1, i])
+        for a in range(3):
+            v = tris[t, a]
+            for i in range(3):
+                rhs[v, i] += t3[0, i] * B[t, a, 0] + t3[1, i] * B[t, a, 1]
+    return energy
+
+
 spring_projection_rhs = _jit(_spring_projection_rhs)
 spring_jacobians = _jit(_spring_jacobians)
+membrane_projection_rhs = _jit(_membrane_projection_rhs)
