@@ -33,12 +33,16 @@ STIFFNESS = {"structural": 1000.0, "shear": 1000.0, "bend": 100.0}   # N/m
 DAMPING = 0.001                      # N·s/m
 DENSITY = 0.1                        # kg/m² (0.1 kg for the 1 m² sheet)
 GRAVITY = (0.0, 0.0, -9.81)          # m/s²
-# Newton on the definite Jacobian converges linearly; at 1e-7 the final frame of 48 frames at
-# 33² sits 0.006 mm from the 1e-8 one, far below the deviations this sheet measures
-REFERENCE_TOLERANCE = 1e-7
+# Newton on the definite Jacobian converges linearly (17 / 29 / 50 iterations a step at 1e-5 /
+# 1e-6 / 1e-7 on the 33² sheet). Measured there over the full 120 frames, the final frame at
+# 1e-5 sits 0.35 mm from the 1e-7 one (1e-6: 0.21 mm), far below the deviations the methods
+# under test show; at 65², 1e-6 took 21 min on a loaded machine, so 1e-5 it is.
+REFERENCE_TOLERANCE = 1e-5
 REFERENCE_MAX_ITERATIONS = 100
 
-COLUMNS = ("size", "n_vertices", "integrator", "linear_solver", "status", "frames",
+last_warm_up_seconds = 0.0   # of the last run_bench: kernel compile or cache load, libraries
+
+COLUMNS = ("size", "n_vertices", "integrator", "linear_solver", "options", "status", "frames",
            "ms_per_frame", "assembly_ms", "solve_ms", "rms_deviation_m", "max_strain",
            "n_factorizations", "note")
 
@@ -98,7 +102,7 @@ def reference_positions(resolution: int, frames: int, cache_dir: Path | None = N
     """Final positions (n, 3) of converged implicit Euler (Newton), cached as .npy."""
     path = None
     if cache_dir is not None:
-        path = Path(cache_dir) / f"reference_{resolution}_{frames}.npy"
+        path = Path(cache_dir) / f"reference_{resolution}_{frames}_{REFERENCE_TOLERANCE:g}.npy"
         if path.is_file():
             return np.load(path)
     model = reference_sheet(resolution)
@@ -114,29 +118,58 @@ def reference_positions(resolution: int, frames: int, cache_dir: Path | None = N
     return state.x
 
 
-def _runs(integrators, linear_solvers):
+def _runs(integrators, linear_solvers, projective_iterations=(10,)):
+    """(integrator, linear solver or None, extra options) of every run."""
     for name in integrators:
         cls = INTEGRATORS[name]
         if "linear_solver" in cls.options:
             for ls in linear_solvers:
-                yield name, ls
+                yield name, ls, {}
+        elif name == "projective":
+            for k in projective_iterations:
+                yield name, None, {"iterations": int(k)}
         else:
-            yield name, None
+            yield name, None, {}
 
 
 def _warm_up(integrators, linear_solvers):
     """Two steps of each run on a 5 × 5 sheet, so that loading compiled kernels (numba's
-    on-disk cache; compiling on a fresh install) and solver libraries is not timed."""
+    on-disk cache; compiling on a fresh install) and solver libraries is not timed. Returns
+    the seconds it took."""
+    t0 = time.perf_counter()
     model = reference_sheet(5)
-    for name, ls in _runs(integrators, linear_solvers):
-        integ = make_integrator(name, model, **({} if ls is None else {"linear_solver": ls}))
+    for name, ls, opts in _runs(integrators, linear_solvers):
+        if ls is not None:
+            opts = {**opts, "linear_solver": ls}
+        integ = make_integrator(name, model, **opts)
         _simulate(model, integ, 2)
+    return time.perf_counter() - t0
+
+
+def kernel_report() -> str:
+    """How the compiled kernels were obtained in this process: loaded from numba's on-disk
+    cache, or compiled (first run of a fresh install, or after a source change)."""
+    from solvers import kernels
+
+    if not kernels.HAVE_NUMBA:
+        return "compiled kernels: off (numba not installed or MUSLIN_NO_NUMBA set)"
+    loaded, compiled = [], []
+    for name in sorted(dir(kernels)):
+        fn = getattr(kernels, name)
+        stats = getattr(fn, "stats", None)
+        if stats is None or not fn.signatures:
+            continue
+        (compiled if sum(stats.cache_misses.values()) else loaded).append(name)
+    parts = [f"loaded from the disk cache: {', '.join(loaded) or '-'}"]
+    if compiled:
+        parts.append(f"compiled now (cached for next time): {', '.join(compiled)}")
+    return "compiled kernels " + "; ".join(parts)
 
 
 def run_bench(sizes=(33, 65, 129), integrators=None, linear_solvers=None, frames=120,
               out_csv: Path | None = None, reference: bool = True,
               cache_dir: Path | None = None, progress=None,
-              strain_limit: float = 0.1) -> list[dict]:
+              strain_limit: float = 0.1, projective_iterations=(10,)) -> list[dict]:
     """Benchmark rows (one dict per size × integrator × linear solver, keys ``COLUMNS``).
 
     ``integrators`` default to all registered, ``linear_solvers`` to all available.
@@ -145,19 +178,22 @@ def run_bench(sizes=(33, 65, 129), integrators=None, linear_solvers=None, frames
     with each row as it is done. ``strain_limit`` is passed to the implicit integrators, as a
     shot config does by default (0.1): without it the first linearized steps from the flat
     sheet overstretch the springs at 65² and beyond and the monitor stops the run.
+    ``projective_iterations``: one ``projective`` run per iteration count (its work–precision
+    trade-off).
     """
     integrators = list(integrators or INTEGRATORS)
     unknown = [n for n in integrators if n not in INTEGRATORS]
     if unknown:
         raise ValueError(f"unknown integrator(s) {unknown}; expected some of {sorted(INTEGRATORS)}")
     linear_solvers = list(linear_solvers or available_linear_solvers())
-    _warm_up(integrators, linear_solvers)
+    global last_warm_up_seconds
+    last_warm_up_seconds = _warm_up(integrators, linear_solvers)
     rows = []
     for size in sizes:
         ref = reference_positions(size, frames, cache_dir) if reference else None
-        for name, ls in _runs(integrators, linear_solvers):
+        for name, ls, extra in _runs(integrators, linear_solvers, projective_iterations):
             model = reference_sheet(size)
-            opts = {"strain_limit": strain_limit}
+            opts = {"strain_limit": strain_limit, **extra}
             if ls is not None:
                 opts["linear_solver"] = ls
             integ = make_integrator(name, model, StabilityMonitor(model), **opts)
@@ -169,6 +205,7 @@ def run_bench(sizes=(33, 65, 129), integrators=None, linear_solvers=None, frames
             row = dict.fromkeys(COLUMNS, "")
             row.update(size=size, n_vertices=model.n, integrator=name,
                        linear_solver=ls or "", frames=done,
+                       options=" ".join(f"{k}={v}" for k, v in extra.items()),
                        n_factorizations=getattr(integ, "n_factorizations", ""))
             # timings cover the steps completed, so a run that diverges late still shows
             # its cost (the diverging step itself is included in the wall time)
@@ -219,9 +256,9 @@ def _fmt(key, value):
 
 def format_table(rows) -> str:
     """A plain-text table of bench rows."""
-    keys = ("size", "integrator", "linear_solver", "status", "ms_per_frame", "assembly_ms",
-            "solve_ms", "rms_deviation_m", "max_strain", "note")
-    heads = ("size", "integrator", "solver", "status", "ms/frame", "asm ms/step",
+    keys = ("size", "integrator", "linear_solver", "options", "status", "ms_per_frame",
+            "assembly_ms", "solve_ms", "rms_deviation_m", "max_strain", "note")
+    heads = ("size", "integrator", "solver", "options", "status", "ms/frame", "asm ms/step",
              "solve ms/step", "RMS dev", "max strain", "note")
     cells = [heads] + [tuple(_fmt(k, r.get(k, "")) for k in keys) for r in rows]
     widths = [max(len(c[i]) for c in cells) for i in range(len(keys))]
@@ -231,14 +268,16 @@ def format_table(rows) -> str:
 
 
 def main(sizes=(33, 65), frames=120, out_dir: Path = Path("outputs/bench"), integrators=None,
-         linear_solvers=None, reference: bool = True) -> list[dict]:
+         linear_solvers=None, reference: bool = True, projective_iterations=(10,)) -> list[dict]:
     """Run the bench, print the table, write ``<out_dir>/bench.csv`` (references are cached
     in ``out_dir`` too). For the CLI's ``muslin bench``."""
     out_dir = Path(out_dir)
     rows = run_bench(sizes, integrators, linear_solvers, frames, out_dir / "bench.csv",
-                     reference=reference, cache_dir=out_dir)
+                     reference=reference, cache_dir=out_dir,
+                     projective_iterations=projective_iterations)
     print(f"reference sheet, dt = 1/24 s, {frames} frames; RMS deviation of the last frame "
           f"from implicit_euler_newton at newton_tolerance {REFERENCE_TOLERANCE:g}")
     print(format_table(rows))
+    print(f"warm-up (untimed above): {last_warm_up_seconds:.2f} s; {kernel_report()}")
     print(f"wrote {out_dir / 'bench.csv'}")
     return rows

@@ -120,7 +120,9 @@ def schema():
               help="Skip the converged implicit-Euler reference (no RMS deviation column).")
 @click.option("--out", "out", type=click.Path(file_okay=False), default="outputs/bench",
               show_default=True)
-def bench(sizes, frames, integrators, linear_solvers, no_reference, out):
+@click.option("--projective-iterations", default="10", show_default=True,
+              help="Comma-separated iteration counts: one projective run each.")
+def bench(sizes, frames, integrators, linear_solvers, no_reference, out, projective_iterations):
     """Benchmark the reference sheet (1 m, two corners pinned, k = 1000/1000/100 N/m, 0.1 kg,
     one step per frame): ms per frame for each integrator and linear solver, and the RMS
     deviation of the last frame from converged implicit Euler. Writes OUT/bench.csv."""
@@ -130,7 +132,8 @@ def bench(sizes, frames, integrators, linear_solvers, no_reference, out):
         return text.split(",") if text else None
 
     bench_main([int(s) for s in sizes.split(",")], frames, Path(out), names(integrators),
-               names(linear_solvers), reference=not no_reference)
+               names(linear_solvers), reference=not no_reference,
+               projective_iterations=[int(k) for k in projective_iterations.split(",")])
 
 
 @main.command()
