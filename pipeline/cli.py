@@ -45,6 +45,9 @@ out_option = click.option("--out", "out", type=click.Path(file_okay=False), defa
 @click.version_option(__version__, prog_name="muslin")
 def main():
     """Muslin: offline batch cloth simulation. YAML shots in; USD, PC2, Rerun and NPZ out."""
+    from .threads import single_threaded_blas
+
+    single_threaded_blas()
 
 
 @main.command()

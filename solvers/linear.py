@@ -157,7 +157,10 @@ class PardisoSolver(LinearSolver):
 
         self._ps = pypardiso.PyPardisoSolver(mtype=2)
         self._ps.set_iparm(1, 1)    # use the iparm values given here, not the defaults
-        self._ps.set_iparm(2, 2)    # nested dissection ordering (METIS)
+        # minimum-degree ordering (AMD); measured per step on the reference sheet (factor +
+        # solve, 2 threads): 26 vs 38 ms at 65², 4 vs 7 ms at 33², 230 vs 240 ms at 129²
+        # against METIS nested dissection (iparm 2 = 2)
+        self._ps.set_iparm(2, 0)
         self._ps.set_iparm(10, 8)   # pivot perturbation 1e-8
 
     def _analyse(self, A):
