@@ -97,6 +97,7 @@ def validate(configs, overrides):
         cfg = _load(path, overrides)
         try:
             scene = build_scene(cfg, path)
+            scene.make_integrator()           # integrator options and scene support
         except ConfigError as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(EXIT_INVALID)

@@ -66,15 +66,17 @@ def _frame_stats(scene: Scene, state, integ, iterations: int, residual: float, w
     }
 
 
-def simulate(scene: Scene, on_frame=None, progress: bool = False):
+def simulate(scene: Scene, on_frame=None, progress: bool = False, integ=None):
     """Run the shot's frames; call ``on_frame(frame, state, stats)`` for each, the start frame
-    (the initial state) included. Returns the integrator (for its work counters).
+    (the initial state) included. Returns the integrator (for its work counters); ``integ``
+    is one made by ``scene.make_integrator()`` already, else one is made here.
 
     Raises DivergenceError with ``frame`` set on the exception.
     """
     cfg = scene.config
     model = scene.model
-    integ = scene.make_integrator()
+    if integ is None:
+        integ = scene.make_integrator()
     h = scene.dt
     state = model.initial_state(t=0.0)
     start, end = cfg.frames.start, cfg.frames.end
@@ -127,6 +129,7 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
     out_dir = Path(out_root) / cfg.shot
     t_start = time.perf_counter()
     scene = build_scene(cfg, source)
+    integ = scene.make_integrator()   # a ConfigError here, before anything is written
     t_built = time.perf_counter()
     exporters = [make_exporter(kind, out_dir) for kind in cfg.outputs]
     per_frame: list[dict] = []
@@ -152,12 +155,12 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
         for e in exporters:
             e.write_frame(data)
 
-    status, message, integ = "ok", "", None
+    status, message = "ok", ""
     written: list[str] = []
     try:
         for e in exporters:
             e.begin(info)
-        integ = simulate(scene, on_frame, progress)
+        integ = simulate(scene, on_frame, progress, integ)
         t_sim = time.perf_counter()
         for e in exporters:
             written += [str(p) for p in e.close()]

@@ -43,6 +43,7 @@ class Scene:
     garments: tuple[GarmentPart, ...]
     wind: object | None
     colliders: tuple = ()   # ColliderInfo per rigid collider, for the exporters
+    source: str = "<config>"   # the config file, for error messages
 
     @property
     def term_names(self) -> list[str]:
@@ -76,7 +77,12 @@ class Scene:
         monitor = (StabilityMonitor(self.model, mon.max_strain, mon.max_speed)
                    if mon is not None else None)
         opts = cfg.integrator.model_dump(exclude={"name"})
-        return make_integrator(cfg.integrator.name, self.model, monitor, **opts)
+        try:
+            return make_integrator(cfg.integrator.name, self.model, monitor, **opts)
+        except (ValueError, TypeError) as exc:
+            # an integrator that cannot run this scene (projective with bending plasticity)
+            raise ConfigError(self.source, None, "integrator.name",
+                              f"{cfg.integrator.name} cannot run this shot: {exc}") from exc
 
 
 def _garment_mesh(g: GarmentConfig, key: str, source: str) -> TriMesh:
@@ -226,7 +232,7 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
                                                             source)
         terms.extend(extra)
     model = ClothModel(merged, mass, tuple(terms), pin_set, projections)
-    return Scene(cfg, model, tuple(parts), wind, collider_infos)
+    return Scene(cfg, model, tuple(parts), wind, collider_infos, str(source))
 
 
 __all__ = ["Scene", "GarmentPart", "build_scene"]

@@ -74,6 +74,19 @@ def test_bad_input_exits_2_names_key_and_writes_nothing(small, tmp_path, overrid
     assert not out.exists()
 
 
+def test_integrator_that_cannot_run_the_scene_is_a_config_error(tmp_path):
+    """projective has no plastic bending: refused by validate and by run (exit 2, the key
+    named, nothing written), not a traceback mid-shot."""
+    cfg = str(ROOT / "configs" / "draped_fem.yaml")
+    out = tmp_path / "out"
+    for args in (("validate", cfg), ("run", cfg, "--out", str(out))):
+        r = muslin(*args, "--set", "integrator.name=projective", "--set", "frames.end=3")
+        assert r.returncode == 2, r.stderr
+        assert "integrator.name" in r.stderr and "plasticity" in r.stderr
+        assert "Traceback" not in r.stderr
+    assert not out.exists()
+
+
 def test_missing_mesh_file_is_a_config_error(tmp_path):
     p = tmp_path / "m.yaml"
     corners = "      - corner: [x_min, y_min]\n      - corner: [x_max, y_min]\n"
