@@ -100,14 +100,19 @@ def test_exact_jacobians_match_finite_differences(deformed, kind):
 @pytest.mark.parametrize("kind", ["membrane", "hinge"])
 def test_projected_jacobian_is_symmetric_negative_semidefinite(deformed, kind):
     mesh, terms, x, v = deformed
-    t, n = terms[kind], mesh.n_vertices
+    _assert_definite_where_exact_is_not(terms[kind], x, v, mesh.n_vertices)
+
+
+def _assert_definite_where_exact_is_not(t, x, v, n):
+    """The definite Jacobian is symmetric negative semi-definite while the exact one has
+    unstable directions (so the definite part did something); returns both, dense."""
     J = dense_jacobian(t.pattern_x, t.jacobian_x(x, v, 0.0), n)
     Je = dense_jacobian(t.pattern_x, t.jacobian_x(x, v, 0.0, exact=True), n)
     scale = np.abs(Je).max()
     assert np.abs(J - J.T).max() < 1e-10 * scale
     assert np.linalg.eigvalsh(J).max() < 1e-10 * scale
-    # the exact Hessian is indefinite here, so the projection did something
     assert np.linalg.eigvalsh(0.5 * (Je + Je.T)).max() > 1e-3 * scale
+    return J, Je
 
 
 def _folded(rest, angle=np.radians(170.0), squeeze=0.85):
@@ -136,13 +141,7 @@ def test_definite_jacobian_is_negative_semidefinite_in_compression_and_folds(kin
     t = _membrane(mesh) if kind == "membrane" else \
         _hinges(mesh, rest_angle=0.2 * RNG.standard_normal(h))
     x, v, n = STATES[state](mesh.rest), RNG.standard_normal(mesh.rest.shape), mesh.n_vertices
-    J = dense_jacobian(t.pattern_x, t.jacobian_x(x, v, 0.0), n)
-    Je = dense_jacobian(t.pattern_x, t.jacobian_x(x, v, 0.0, exact=True), n)
-    scale = np.abs(Je).max()
-    assert np.abs(J - J.T).max() < 1e-10 * scale
-    assert np.linalg.eigvalsh(J).max() < 1e-10 * scale
-    # the state is one where the exact Jacobian has unstable directions
-    assert np.linalg.eigvalsh(0.5 * (Je + Je.T)).max() > 1e-3 * scale
+    J, Je = _assert_definite_where_exact_is_not(t, x, v, n)
     if kind == "membrane":
         S = np.einsum("abcd,mcd->mab", t.C, t.green_strain(x))
         assert np.linalg.eigvalsh(S).min() < 0           # some triangles are compressed

@@ -65,11 +65,15 @@ def test_registered_and_configurable():
         Projective(model, acceleration="anderson")
 
 
+@pytest.mark.parametrize("kind", ["springs", "continuum"])
 @pytest.mark.parametrize("acceleration", ["none", "lbfgs"])
-def test_potential_decreases_monotonically(acceleration):
-    # plain local/global is block coordinate descent on g(x, d) with Φ(x) = min_d g(x, d);
-    # L-BFGS backtracks until Φ decreases (Armijo). Either way Φ never rises.
-    model = sheet(9, drag=0.02)
+def test_potential_decreases_monotonically(kind, acceleration):
+    # plain local/global is block coordinate descent on g(x, d) with Φ(x) = min_d g(x, d)
+    # (the local step minimizes over the spring directions, the triangles' rotations and the
+    # dashpot projections exactly); L-BFGS backtracks until Φ decreases (Armijo). Either way
+    # Φ never rises.
+    model = sheet(9, drag=0.02) if kind == "springs" else \
+        continuum_sheet(9, damping=0.01, drag=0.02)
     s = swinging_state(model)
     integ = Projective(model, iterations=15, acceleration=acceleration)
     for _ in range(5):
@@ -124,16 +128,23 @@ def test_pins_exact_and_moving():
         np.testing.assert_array_equal(s.x[model.pins.indices], model.pins.positions(s.t))
 
 
-@pytest.mark.parametrize("acceleration", ["lbfgs", "chebyshev", "none"])
-def test_stable_and_bounded_at_high_stiffness(acceleration):
-    model = sheet(9, k=(1e7, 1e7, 1e6))
+def _stiff_run(model, acceleration, strain, steps=48):
+    """``steps`` projective steps of 10 iterations from rest, all finite; the max strain of
+    each (``strain(x)``) and the last state."""
     integ = Projective(model, iterations=10, acceleration=acceleration)
     s = model.initial_state()
     strains = []
-    for _ in range(48):
+    for _ in range(steps):
         s = integ.step(s, H)
         assert np.all(np.isfinite(s.x)) and np.all(np.isfinite(s.v))
-        strains.append(model.max_strain(s.x))
+        strains.append(strain(s.x))
+    return np.array(strains), s
+
+
+@pytest.mark.parametrize("acceleration", ["lbfgs", "chebyshev", "none"])
+def test_stable_and_bounded_at_high_stiffness(acceleration):
+    model = sheet(9, k=(1e7, 1e7, 1e6))
+    strains, s = _stiff_run(model, acceleration, model.max_strain)
     # ten iterations do not reach inextensibility (measured: up to 3.6 % in the first
     # steps, 1-3 % later), but the strain stays bounded and does not grow
     assert max(strains) < 0.1
@@ -145,9 +156,11 @@ def test_stable_and_bounded_at_high_stiffness(acceleration):
 
 
 @needs_numba
+@pytest.mark.parametrize("kind", ["springs", "continuum"])
 @pytest.mark.parametrize("acceleration", ["lbfgs", "none"])
-def test_compiled_projective_matches_numpy(acceleration):
-    model = sheet(9, drag=0.02)
+def test_compiled_projective_matches_numpy(kind, acceleration):
+    model = sheet(9, drag=0.02) if kind == "springs" else \
+        continuum_sheet(9, warp=1000.0, weft=400.0, poisson=0.3, damping=0.01, drag=0.02)
     s0 = swinging_state(model)
     out = []
     for compiled in (True, False):
@@ -267,23 +280,6 @@ def test_gradient_identity(kind, compiled):
              ((1e-3, 0.0), (0.0, 0.01))]
     for other in parts:
         assert abs(Projective(other).incremental_potential(x, s, H) - phi) > 1e-6 * abs(phi)
-
-
-@pytest.mark.parametrize("acceleration", ["none", "lbfgs"])
-def test_continuum_potential_decreases_monotonically(acceleration):
-    # local/global on the continuum terms is block coordinate descent as for springs: the
-    # local step minimizes over the rotations / dashpot projections exactly
-    model = continuum_sheet(9, damping=0.01, drag=0.02)
-    s = swinging_state(model)
-    integ = Projective(model, iterations=15, acceleration=acceleration)
-    for _ in range(5):
-        s_new = integ.step(s, H)
-        phis = np.array(integ.last_potentials)
-        assert len(phis) >= 10
-        assert np.all(np.diff(phis) <= 1e-12 * abs(phis[0])), np.diff(phis)
-        assert phis[-1] < phis[0]
-        assert integ.incremental_potential(s_new.x, s, H) <= phis[-1] * (1 + 1e-12)
-        s = s_new
 
 
 def test_closest_rotation_is_the_polar_factor():
@@ -472,13 +468,7 @@ def test_continuum_damping_matches_fem_decay(mode):
 def test_continuum_stable_and_bounded_at_high_stiffness(acceleration):
     model = continuum_sheet(9, warp=1e7, weft=1e7, shear=1e7, bend=1e-4)
     membrane = model.terms[0]
-    integ = Projective(model, iterations=10, acceleration=acceleration)
-    s = model.initial_state()
-    strains = []
-    for _ in range(48):
-        s = integ.step(s, H)
-        assert np.all(np.isfinite(s.x)) and np.all(np.isfinite(s.v))
-        strains.append(membrane.strain(s.x).max())
+    strains, s = _stiff_run(model, acceleration, lambda x: membrane.strain(x).max())
     # measured: 1.7 % (L-BFGS) to 4.5 % (plain) in the first steps, about half that later
     assert max(strains) < 0.1
     assert max(strains[-12:]) <= max(strains[:12])
@@ -580,19 +570,3 @@ def test_continuum_limits_are_errors():
     contact = Contact([Plane((0.0, 0.0, -1.0), (0.0, 0.0, 1.0))], 0.01, 0.3, 100.0,
                       mesh.n_vertices)
     Projective(model_of(contact, Gravity(mass, (0.0, 0.0, -9.81))))
-
-
-@needs_numba
-@pytest.mark.parametrize("acceleration", ["lbfgs", "none"])
-def test_compiled_membrane_matches_numpy(acceleration):
-    model = continuum_sheet(9, warp=1000.0, weft=400.0, poisson=0.3, damping=0.01, drag=0.02)
-    s0 = swinging_state(model)
-    out = []
-    for compiled in (True, False):
-        integ = Projective(model, iterations=8, acceleration=acceleration, compiled=compiled)
-        s = s0
-        for _ in range(3):
-            s = integ.step(s, H)
-        out.append((s.x, integ.last_potentials))
-    np.testing.assert_allclose(out[0][0], out[1][0], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(out[0][1], out[1][1], rtol=1e-10)
