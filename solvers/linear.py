@@ -156,6 +156,9 @@ class PardisoSolver(LinearSolver):
         import pypardiso  # optional dependency: `pip install muslin[fast]`
 
         self._ps = pypardiso.PyPardisoSolver(mtype=2)
+        # pypardiso searches sys.prefix for mkl_rt on every construction (0.3-0.8 s, more
+        # than a whole small shot): later solvers in this process load the library found
+        os.environ.setdefault("PYPARDISO_MKL_RT", self._ps.libmkl._name)
         self._ps.set_iparm(1, 1)    # use the iparm values given here, not the defaults
         # minimum-degree ordering (AMD); measured per step on the reference sheet (factor +
         # solve, 2 threads): 26 vs 38 ms at 65², 4 vs 7 ms at 33², 230 vs 240 ms at 129²
@@ -187,12 +190,13 @@ LINEAR_SOLVERS: dict[str, type[LinearSolver]] = {
 }
 
 
-@cache  # constructing a PyPardisoSolver globs sys.prefix for mkl_rt: ~0.7 s a call
+@cache
 def pardiso_available() -> bool:
     try:
         import pypardiso
 
-        pypardiso.PyPardisoSolver()
+        ps = pypardiso.PyPardisoSolver()
+        os.environ.setdefault("PYPARDISO_MKL_RT", ps.libmkl._name)   # see PardisoSolver
     except (ImportError, OSError):
         return False
     return True
