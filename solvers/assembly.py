@@ -15,7 +15,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .forces import SpringSet
-from .kernels import spring_jacobians, use_compiled
+from .kernels import spring_jacobians, system_values, use_compiled
 from .model import ClothModel
 
 _I3 = np.arange(3)
@@ -157,6 +157,11 @@ class SystemAssembler:
 
     def system(self, K, D, a: float, b: float):
         """Full data of ``A = M - a D - b K`` (pass the arrays from ``jacobians``)."""
+        if self.compiled:
+            A = np.empty(self.nnz)
+            system_values(self._mass_data, D if D is not None and a else _NO_DATA,
+                          K if K is not None and b else _NO_DATA, float(a), float(b), A)
+            return A
         A = self._mass_data.copy()
         if D is not None and a:
             A -= a * D

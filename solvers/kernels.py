@@ -255,6 +255,22 @@ def _membrane_projection_rhs(x, tris, B, wm, hw, bwh, hbw, Fn, Rn, rhs):
     return energy
 
 
+def _system_values(mass, D, K, a, b, out):
+    """``out = (mass - a D) - b K`` entrywise in one pass (the implicit matrix's CSR data),
+    the same operations in the same order as the numpy version; ``D`` or ``K`` of length 0
+    stand for an absent term."""
+    with_d = D.shape[0] > 0
+    with_k = K.shape[0] > 0
+    for i in range(out.shape[0]):
+        value = mass[i]
+        if with_d:
+            value = value - a * D[i]
+        if with_k:
+            value = value - b * K[i]
+        out[i] = value
+
+
 spring_projection_rhs = _jit(_spring_projection_rhs)
 spring_jacobians = _jit(_spring_jacobians)
 membrane_projection_rhs = _jit(_membrane_projection_rhs)
+system_values = _jit(_system_values)

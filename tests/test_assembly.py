@@ -111,3 +111,8 @@ def test_compiled_assembly_matches_numpy_oracle():
     # same blocks, only the order of floating-point sums may differ
     np.testing.assert_allclose(Kc, Kn, rtol=0, atol=1e-13 * np.max(np.abs(Kn)))
     np.testing.assert_allclose(Dc, Dn, rtol=0, atol=1e-13 * np.max(np.abs(Dn)))
+    # the compiled system combination is the numpy one, bit for bit, with and without terms
+    an, ac = SystemAssembler(model, False), SystemAssembler(model, True)
+    for K, D, a, b in ((Kn, Dn, 0.04, 0.0016), (Kn, None, 0.04, 0.0016), (None, Dn, 0.04, 0.0),
+                       (None, None, 0.1, 0.01)):
+        np.testing.assert_array_equal(ac.system(K, D, a, b), an.system(K, D, a, b))
