@@ -22,7 +22,10 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from . import kernels
+
 _EYE = np.eye(3)
+_NO_V = np.zeros((0, 3))
 
 
 @dataclass(frozen=True)
@@ -120,11 +123,13 @@ class SpringSet(ForceTerm):
     stiffness : (k,) or scalar, N/m.
     damping : (k,) or scalar, N·s/m.
     n : vertex count.
+    compiled : None, True or False: forces by the numba kernel (None: where available;
+        the vectorized numpy version is the oracle, equal to round-off).
     """
 
     conservative = True
 
-    def __init__(self, name, edges, rest_length, stiffness, damping, n):
+    def __init__(self, name, edges, rest_length, stiffness, damping, n, compiled=None):
         self.name = name
         self.edges = np.ascontiguousarray(edges, dtype=np.int64).reshape(-1, 2)
         k = len(self.edges)
@@ -136,17 +141,19 @@ class SpringSet(ForceTerm):
         if np.any(self.ks < 0) or np.any(self.kd < 0):
             raise ValueError(f"{name}: stiffness and damping must be non-negative")
         self.n = n
-        self._i, self._j = self.edges[:, 0], self.edges[:, 1]
+        self.compiled = kernels.use_compiled(compiled)
+        self._i = np.ascontiguousarray(self.edges[:, 0])
+        self._j = np.ascontiguousarray(self.edges[:, 1])
         self._C = _scatter_matrix(n, self._i, self._j)
         self.pattern_x = _pair_pattern(self.edges)
         self.pattern_v = self.pattern_x if np.any(self.kd > 0) else None
 
     @classmethod
-    def at_rest(cls, name, edges, rest_positions, stiffness, damping):
+    def at_rest(cls, name, edges, rest_positions, stiffness, damping, compiled=None):
         """Springs whose rest lengths are the distances in ``rest_positions`` (n, 3)."""
         edges = np.asarray(edges, np.int64).reshape(-1, 2)
         l0 = np.linalg.norm(rest_positions[edges[:, 0]] - rest_positions[edges[:, 1]], axis=1)
-        return cls(name, edges, l0, stiffness, damping, len(rest_positions))
+        return cls(name, edges, l0, stiffness, damping, len(rest_positions), compiled)
 
     def _geometry(self, x):
         x12 = x[self._i] - x[self._j]
@@ -158,6 +165,13 @@ class SpringSet(ForceTerm):
         return self._geometry(x)[1] / self.l0 - 1.0
 
     def forces(self, x, v, t=0.0):
+        if self.compiled:
+            out = np.zeros((self.n, 3))
+            with_d = self.pattern_v is not None
+            kernels.spring_forces(np.ascontiguousarray(x, np.float64),
+                                  np.ascontiguousarray(v, np.float64) if with_d else _NO_V,
+                                  self._i, self._j, self.l0, self.ks, self.kd, with_d, out)
+            return out
         d, length = self._geometry(x)
         s = self.ks * (length - self.l0)
         if self.pattern_v is not None:

@@ -255,6 +255,31 @@ def _membrane_projection_rhs(x, tris, B, wm, hw, bwh, hbw, Fn, Rn, rhs):
     return energy
 
 
+def _spring_forces(x, v, ei, ej, l0, ks, kd, with_d, out):
+    """Spring-damper forces ``f_i = -[k_s (l - l0) + k_d ((v_i - v_j)·d)] d``, ``f_j = -f_i``,
+    accumulated into ``out`` (n, 3) (``SpringSet.forces``; ``v`` is read only if ``with_d``)."""
+    for s in range(ei.shape[0]):
+        i = ei[s]
+        j = ej[s]
+        e0 = x[i, 0] - x[j, 0]
+        e1 = x[i, 1] - x[j, 1]
+        e2 = x[i, 2] - x[j, 2]
+        length = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        d0 = e0 / length
+        d1 = e1 / length
+        d2 = e2 / length
+        mag = ks[s] * (length - l0[s])
+        if with_d:
+            mag += kd[s] * ((v[i, 0] - v[j, 0]) * d0 + (v[i, 1] - v[j, 1]) * d1
+                            + (v[i, 2] - v[j, 2]) * d2)
+        out[i, 0] -= mag * d0
+        out[i, 1] -= mag * d1
+        out[i, 2] -= mag * d2
+        out[j, 0] += mag * d0
+        out[j, 1] += mag * d1
+        out[j, 2] += mag * d2
+
+
 def _system_values(mass, D, K, a, b, out):
     """``out = (mass - a D) - b K`` entrywise in one pass (the implicit matrix's CSR data),
     the same operations in the same order as the numpy version; ``D`` or ``K`` of length 0
@@ -274,3 +299,4 @@ spring_projection_rhs = _jit(_spring_projection_rhs)
 spring_jacobians = _jit(_spring_jacobians)
 membrane_projection_rhs = _jit(_membrane_projection_rhs)
 system_values = _jit(_system_values)
+spring_forces = _jit(_spring_forces)

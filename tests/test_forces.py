@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from solvers import kernels
 from solvers.forces import AirDrag, Gravity, SpringSet, Wind, dense_jacobian
 from solvers.mesh import grid, grid_springs, vertex_areas
 
@@ -209,3 +210,17 @@ def test_wind_jacobians_match_finite_differences():
     assert rel_err(J, fd_jacobian(lambda z: wind.forces(z, v, t), x)) < RTOL
     # the implicit matrix leaves wind's position dependence out
     assert wind.pattern_x is None and wind.jacobian_x(x, v, t) is None
+
+
+@pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="numba not available")
+@pytest.mark.parametrize("kd", [0.0, 0.3])
+def test_compiled_spring_forces_match_numpy(kd):
+    mesh = grid((1.0, 1.0), (6, 5))
+    edges = np.concatenate(list(grid_springs(6, 5).values()))
+    rng = np.random.default_rng(7)
+    x = mesh.rest * 1.1 + 0.02 * rng.standard_normal(mesh.rest.shape)
+    v = rng.standard_normal(x.shape)
+    f = [SpringSet.at_rest("s", edges, mesh.rest, 50.0, kd, compiled=c).forces(x, v)
+         for c in (False, True)]
+    # the same forces; only the order of the per-vertex sums differs
+    np.testing.assert_allclose(f[1], f[0], rtol=0, atol=1e-13 * np.abs(f[0]).max())
