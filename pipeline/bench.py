@@ -154,7 +154,7 @@ def kernel_report() -> str:
     if not kernels.HAVE_NUMBA:
         return "compiled kernels: off (numba not installed or MUSLIN_NO_NUMBA set)"
     loaded, compiled = [], []
-    for name in sorted(dir(kernels)):
+    for name in sorted(n for n in dir(kernels) if not n.startswith("_")):
         fn = getattr(kernels, name)
         stats = getattr(fn, "stats", None)
         if stats is None or not fn.signatures:

@@ -48,6 +48,19 @@ def _jit(fn):
     return numba.njit(cache=True, fastmath=False, nogil=True)(fn) if HAVE_NUMBA else None
 
 
+def _edge_vector(x, i, j):
+    """``e = x_i - x_j`` (three components) and ``|e|``: where every spring kernel starts."""
+    e0 = x[i, 0] - x[j, 0]
+    e1 = x[i, 1] - x[j, 1]
+    e2 = x[i, 2] - x[j, 2]
+    return e0, e1, e2, np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+
+
+# compiled first: the kernels below call it (numba inlines it into each)
+_edge = numba.njit(cache=True, fastmath=False, nogil=True, inline="always")(_edge_vector) \
+    if HAVE_NUMBA else _edge_vector
+
+
 def _spring_projection_rhs(x, x0, ei, ej, l0, ks, kdh, w, wd, rhs):
     """Projective local step of every spring, scattered onto the global right-hand side.
 
@@ -62,10 +75,7 @@ def _spring_projection_rhs(x, x0, ei, ej, l0, ks, kdh, w, wd, rhs):
     for s in range(ei.shape[0]):
         i = ei[s]
         j = ej[s]
-        e0 = x[i, 0] - x[j, 0]
-        e1 = x[i, 1] - x[j, 1]
-        e2 = x[i, 2] - x[j, 2]
-        length = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        e0, e1, e2, length = _edge(x, i, j)
         stretch = length - l0[s]
         energy += 0.5 * ks[s] * stretch * stretch
         c = w[s] * l0[s] / length if length > 0.0 else 0.0
@@ -113,10 +123,7 @@ def _spring_jacobians(x, v, ei, ej, l0, ks, kd, pos, K, D, with_d):
     for s in range(ei.shape[0]):
         i = ei[s]
         j = ej[s]
-        e0 = x[i, 0] - x[j, 0]
-        e1 = x[i, 1] - x[j, 1]
-        e2 = x[i, 2] - x[j, 2]
-        length = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        e0, e1, e2, length = _edge(x, i, j)
         d = (e0 / length, e1 / length, e2 / length)
         geo = 1.0 - l0[s] / length
         if geo < 0.0:
@@ -261,10 +268,7 @@ def _spring_forces(x, v, ei, ej, l0, ks, kd, with_d, out):
     for s in range(ei.shape[0]):
         i = ei[s]
         j = ej[s]
-        e0 = x[i, 0] - x[j, 0]
-        e1 = x[i, 1] - x[j, 1]
-        e2 = x[i, 2] - x[j, 2]
-        length = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        e0, e1, e2, length = _edge(x, i, j)
         d0 = e0 / length
         d1 = e1 / length
         d2 = e2 / length
