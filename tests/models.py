@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from solvers.forces import AirDrag, Gravity, SpringSet, Wind
+from solvers.forces import AirDrag, Gravity, SpringSet, Wind, dense_jacobian
 from solvers.mesh import TriMesh, grid, grid_springs, lumped_masses, vertex_areas
 from solvers.model import ClothModel, PinGroup, Pins
 
@@ -98,3 +98,15 @@ def run(integrator, state, h: float, n_steps: int, each=None):
 # Options that make implicit methods solve tightly (direct solver, converged Newton), so the
 # observed error is the time discretization's; make_integrator drops what a method lacks.
 TIGHT = {"linear_solver": "direct", "tolerance": 1e-12, "newton_tolerance": 1e-12}
+
+
+def dense_terms(model, x, v, t):
+    """Σ of the terms' dense df/dx (definite part, as assembled) and df/dv."""
+    n = model.n
+    K, D = np.zeros((3 * n, 3 * n)), np.zeros((3 * n, 3 * n))
+    for term in model.terms:
+        if term.pattern_x is not None:
+            K += dense_jacobian(term.pattern_x, term.jacobian_x(x, v, t), n)
+        if term.pattern_v is not None:
+            D += dense_jacobian(term.pattern_v, term.jacobian_v(x, v, t), n)
+    return K, D

@@ -6,10 +6,9 @@ import inspect
 
 import numpy as np
 import pytest
-from models import G, perturbed, sheet
+from models import G, dense_terms, perturbed, sheet
 
 from solvers.assembly import SystemAssembler
-from solvers.forces import dense_jacobian
 from solvers.model import PinGroup
 
 _HAS_COMPILED = "compiled" in inspect.signature(SystemAssembler).parameters
@@ -33,18 +32,6 @@ def full_model():
     return sheet(res=5, k=800.0, kd=0.5, gravity=G, drag=0.4,
                  wind=lambda t: np.array([1.0, 0.5, 2.0 * t]), wind_coefficient=0.9,
                  pins=[PinGroup([0, 4])])
-
-
-def dense_terms(model, x, v, t):
-    """Σ of the terms' dense df/dx (definite part, as assembled) and df/dv."""
-    n = model.n
-    K, D = np.zeros((3 * n, 3 * n)), np.zeros((3 * n, 3 * n))
-    for term in model.terms:
-        if term.pattern_x is not None:
-            K += dense_jacobian(term.pattern_x, term.jacobian_x(x, v, t), n)
-        if term.pattern_v is not None:
-            D += dense_jacobian(term.pattern_v, term.jacobian_v(x, v, t), n)
-    return K, D
 
 
 @pytest.mark.parametrize("compiled", _compiled_variants())

@@ -10,9 +10,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from models import TIGHT, damped_oscillator, particles, perturbed, run, sheet, spring_mass
+from models import (
+    TIGHT,
+    damped_oscillator,
+    dense_terms,
+    particles,
+    perturbed,
+    run,
+    sheet,
+    spring_mass,
+)
 
-from solvers.forces import dense_jacobian
 from solvers.integrators import INTEGRATORS, make_integrator
 from solvers.model import PinGroup, State
 from solvers.monitor import stiffness_bounds
@@ -146,13 +154,7 @@ def _solve_pinned(A, rhs, model, dv_pinned):
 
 
 def _system(model, x, v, t, a, b, xhat_minus_x, vhat_minus_v):
-    n = model.n
-    K, D = np.zeros((3 * n, 3 * n)), np.zeros((3 * n, 3 * n))
-    for term in model.terms:
-        if term.pattern_x is not None:
-            K += dense_jacobian(term.pattern_x, term.jacobian_x(x, v, t), n)
-        if term.pattern_v is not None:
-            D += dense_jacobian(term.pattern_v, term.jacobian_v(x, v, t), n)
+    K, D = dense_terms(model, x, v, t)
     M = np.diag(np.repeat(model.mass, 3))
     rhs = M @ vhat_minus_v.ravel() + a * (model.forces(x, v, t).ravel()
                                           + K @ (xhat_minus_x + a * v).ravel())
