@@ -110,3 +110,27 @@ def dense_terms(model, x, v, t):
         if term.pattern_v is not None:
             D += dense_jacobian(term.pattern_v, term.jacobian_v(x, v, t), n)
     return K, D
+
+
+def sheet_shot(shot: str, resolution: int) -> str:
+    """The YAML text of a small shot: a 1 m sheet of ``resolution``² vertices hanging from two
+    corners, 1000/1000/100 N/m springs, backward Euler, frames 1-6, NPZ out."""
+    return f"""\
+shot: {shot}
+fps: 24
+frames: {{start: 1, end: 6}}
+integrator: {{name: backward_euler}}
+garments:
+  - name: sheet
+    grid: {{size: [1.0, 1.0], resolution: [{resolution}, {resolution}], origin: [0, 0, 1]}}
+    material:
+      mass: 0.1
+      springs:
+        structural: {{stiffness: 1000, damping: 0.001}}
+        shear: {{stiffness: 1000, damping: 0.001}}
+        bend: {{stiffness: 100, damping: 0.001}}
+    pins:
+      - corner: [x_min, y_min]
+      - corner: [x_max, y_min]
+outputs: [npz]
+"""

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from models import sheet_shot
 
 from pipeline import golden
 from pipeline.batch import THREAD_ENV
@@ -20,25 +21,7 @@ from pipeline.scene import build_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = str(ROOT / "configs" / "hanging_sheet.yaml")
-TINY = """\
-shot: tiny
-fps: 24
-frames: {start: 1, end: 6}
-integrator: {name: backward_euler}
-garments:
-  - name: sheet
-    grid: {size: [1.0, 1.0], resolution: [5, 5], origin: [0, 0, 1]}
-    material:
-      mass: 0.1
-      springs:
-        structural: {stiffness: 1000, damping: 0.001}
-        shear:      {stiffness: 1000, damping: 0.001}
-        bend:       {stiffness: 100,  damping: 0.001}
-    pins:
-      - corner: [x_min, y_min]
-      - corner: [x_max, y_min]
-outputs: [npz]
-"""
+TINY = sheet_shot("tiny", 5)
 
 
 @pytest.fixture

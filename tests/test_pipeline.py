@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from models import sheet_shot
 
 from pipeline.config import load_config
 from pipeline.runner import run_shot, simulate
@@ -21,25 +22,7 @@ from pipeline.scene import build_scene
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = sorted((ROOT / "configs").glob("*.yaml"))
 
-SMALL = """\
-shot: small
-fps: 24
-frames: {start: 1, end: 6}
-integrator: {name: backward_euler}
-garments:
-  - name: sheet
-    grid: {size: [1.0, 1.0], resolution: [9, 9], origin: [0, 0, 1]}
-    material:
-      mass: 0.1
-      springs:
-        structural: {stiffness: 1000, damping: 0.001}
-        shear: {stiffness: 1000, damping: 0.001}
-        bend: {stiffness: 100, damping: 0.001}
-    pins:
-      - corner: [x_min, y_min]
-      - corner: [x_max, y_min]
-outputs: [npz]
-"""
+SMALL = sheet_shot("small", 9)
 
 
 def muslin(*args, cwd=ROOT, timeout=300):
