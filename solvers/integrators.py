@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from .assembly import SystemAssembler
+from .fem import Membrane
 from .linear import LinearSolver, make_linear_solver
 from .model import ClothModel, State
 from .monitor import StabilityMonitor, stiffness_bounds
@@ -183,7 +184,7 @@ class ImplicitIntegrator(Integrator):
         self.limiter = None
         if self.opts["strain_limit"] > 0:
             structural = [t for t in model.springs if t.name == "structural"] or model.springs
-            membranes = [t for t in model.terms if t.name == "membrane" and hasattr(t, "B")]
+            membranes = [t for t in model.terms if isinstance(t, Membrane)]
             if structural or membranes:
                 inv_mass = np.where(model.free, 1.0 / model.mass, 0.0)
                 self.limiter = StrainLimiter(list(structural), inv_mass,

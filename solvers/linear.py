@@ -143,6 +143,14 @@ class CGSolver(LinearSolver):
         return x, it
 
 
+def _remember_mkl(ps):
+    """pypardiso searches sys.prefix for mkl_rt on every construction (0.3-0.8 s, more than a
+    whole small shot): point later constructions in this process at the library ``ps``
+    loaded. Returns ``ps``."""
+    os.environ.setdefault("PYPARDISO_MKL_RT", ps.libmkl._name)
+    return ps
+
+
 class PardisoSolver(LinearSolver):
     """Intel MKL PARDISO (through pypardiso) for real SPD matrices: the analysis (ordering and
     symbolic factorization, phase 11) runs once per pattern, each solve does the numerical
@@ -155,10 +163,7 @@ class PardisoSolver(LinearSolver):
         super().__init__(tolerance, max_iterations)
         import pypardiso  # optional dependency: `pip install muslin[fast]`
 
-        self._ps = pypardiso.PyPardisoSolver(mtype=2)
-        # pypardiso searches sys.prefix for mkl_rt on every construction (0.3-0.8 s, more
-        # than a whole small shot): later solvers in this process load the library found
-        os.environ.setdefault("PYPARDISO_MKL_RT", self._ps.libmkl._name)
+        self._ps = _remember_mkl(pypardiso.PyPardisoSolver(mtype=2))
         self._ps.set_iparm(1, 1)    # use the iparm values given here, not the defaults
         # minimum-degree ordering (AMD); measured per step on the reference sheet (factor +
         # solve, 2 threads): 26 vs 38 ms at 65², 4 vs 7 ms at 33², 230 vs 240 ms at 129²
@@ -195,8 +200,7 @@ def pardiso_available() -> bool:
     try:
         import pypardiso
 
-        ps = pypardiso.PyPardisoSolver()
-        os.environ.setdefault("PYPARDISO_MKL_RT", ps.libmkl._name)   # see PardisoSolver
+        _remember_mkl(pypardiso.PyPardisoSolver())
     except (ImportError, OSError):
         return False
     return True
