@@ -213,8 +213,9 @@ class IntegratorConfig(_Model):
     )
     strain_limit: NonNegativeFloat = Field(
         0.1, description="Implicit integrators: after each step, project structural springs "
-        "onto strain <= this (dimensionless; 0.1 = 10 % stretch, Provot 1995 / Goldenthal et al. "
-        "2007 fast projection); 0 = off."
+        "and membrane triangles (largest principal stretch) onto strain <= this "
+        "(dimensionless; 0.1 = 10 % stretch, Provot 1995 / Goldenthal et al. 2007 fast "
+        "projection); 0 = off."
     )
     iterations: Annotated[int, Strict(), Field(ge=1)] = Field(
         10, description="Iterations per step for iterative-in-time integrators, e.g. "
