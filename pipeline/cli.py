@@ -9,14 +9,14 @@ from pathlib import Path
 
 import click
 
-from . import __version__
+from pipeline import __version__
 
 EXIT_FAILED = 1     # a shot diverged or failed
 EXIT_INVALID = 2    # bad input (config errors), as click does for bad usage
 
 
 def _load(config: str, overrides: tuple[str, ...]):
-    from .config import ConfigError, load_config
+    from pipeline.config import ConfigError, load_config
 
     try:
         return load_config(config, overrides)
@@ -45,7 +45,7 @@ out_option = click.option("--out", "out", type=click.Path(file_okay=False), defa
 @click.version_option(__version__, prog_name="muslin")
 def main():
     """Muslin: offline batch cloth simulation. YAML shots in; USD, PC2, Rerun and NPZ out."""
-    from .threads import single_threaded_blas
+    from pipeline.run.threads import single_threaded_blas
 
     single_threaded_blas()
 
@@ -60,8 +60,8 @@ def run(configs, out, overrides, quiet):
 
     Exits 2 on an invalid config (before anything is simulated), 1 if a shot diverged.
     """
-    from .config import ConfigError
-    from .runner import run_shot
+    from pipeline.config import ConfigError
+    from pipeline.run.runner import run_shot
 
     cfgs = [(c, _load(c, overrides)) for c in configs]
     _terminate_as_interrupt()
@@ -90,8 +90,8 @@ def run(configs, out, overrides, quiet):
 @set_option
 def validate(configs, overrides):
     """Check each CONFIG without simulating; exit 2 on the first invalid one."""
-    from .config import ConfigError
-    from .scene import build_scene
+    from pipeline.config import ConfigError
+    from pipeline.scene.build import build_scene
 
     for path in configs:
         cfg = _load(path, overrides)
@@ -108,7 +108,7 @@ def validate(configs, overrides):
 @main.command()
 def schema():
     """Print the JSON Schema of shot configs (for editors)."""
-    from .config import config_schema
+    from pipeline.config import config_schema
 
     click.echo(json.dumps(config_schema(), indent=2))
 
@@ -148,7 +148,7 @@ def bench(sizes, frames, integrators, linear_solvers, no_reference, out, project
     one step per frame): ms per frame for each integrator and linear solver, and the RMS
     deviation from converged implicit Euler, of the last frame and the worst over the shot.
     Writes OUT/bench.csv and, with the reference, OUT/bench_deviation.csv (every frame)."""
-    from .bench import main as bench_main
+    from pipeline.checks.bench import main as bench_main
 
     def names(text):
         return text.split(",") if text else None
@@ -175,7 +175,7 @@ def batch(paths, jobs, scheduler, out, overrides, quiet):
 
     A shot that is invalid, fails or diverges does not stop the others. Exits 1 if any did.
     """
-    from .batch import collect_configs, run_batch, summary_table
+    from pipeline.run.batch import collect_configs, run_batch, summary_table
 
     configs = collect_configs(paths)
     if not configs:
@@ -214,8 +214,8 @@ def golden():
               help="Where goldens live (default: tests/golden of the checkout).")
 def golden_record(configs, frames, tolerance, golden_dir):
     """Simulate each CONFIG and store its golden frames as <golden-dir>/<shot>.npz."""
-    from . import golden as g
-    from .config import ConfigError
+    from pipeline.checks import golden as g
+    from pipeline.config import ConfigError
 
     frame_list = None
     if frames:
@@ -255,8 +255,8 @@ def golden_record(configs, frames, tolerance, golden_dir):
 def golden_check(configs, overrides, review, out, golden_dir):
     """Re-simulate each CONFIG (default: every configs/*.yaml of the checkout) in memory and
     compare with its golden. Exits 1 on any mismatch or missing golden."""
-    from . import golden as g
-    from .config import ConfigError
+    from pipeline.checks import golden as g
+    from pipeline.config import ConfigError
 
     gdir = Path(golden_dir) if golden_dir else g.GOLDEN_DIR
     paths = list(configs) or [str(p) for p in sorted(g.CONFIG_DIR.glob("*.yaml"))]
@@ -275,7 +275,7 @@ def golden_check(configs, overrides, review, out, golden_dir):
         click.echo(res.summary(), err=not res.ok)
         failed |= not res.ok
         if review and res.golden is not None and res.new is not None:
-            from .exporters.golden_review import write_review
+            from pipeline.checks.golden_review import write_review
 
             dest = write_review(Path(out) / f"{cfg.shot}_golden_review.rrd", res)
             click.echo(f"  review: {dest}")
@@ -313,9 +313,9 @@ def _int_list(text: str, option: str) -> list[int]:
 def study_accuracy(config, integrators, substeps, repeat, frames, out, overrides):
     """Work–precision of every integrator on CONFIG (default configs/studies/accuracy.yaml):
     error against solve_ivp and wall time at each step; writes accuracy.csv/.md/.png."""
-    from .config import ConfigError
-    from .studies import ACCURACY_CONFIG, accuracy_study, study_config
-    from .study_report import write_accuracy
+    from pipeline.checks.accuracy import ACCURACY_CONFIG, accuracy_study, study_config
+    from pipeline.checks.study_report import write_accuracy
+    from pipeline.config import ConfigError
 
     path = config or str(ACCURACY_CONFIG)
     subs = _int_list(substeps, "--substeps")
@@ -348,9 +348,9 @@ def study_stability(config, integrators, quick, out, overrides):
     """Classify every integrator over spring stiffness × step and extreme inputs on CONFIG
     (default configs/studies/stability.yaml); writes stability.csv/.md and a heatmap PNG per
     integrator."""
-    from .config import ConfigError
-    from .studies import STABILITY_CONFIG, quick_settings, stability_study
-    from .study_report import write_stability
+    from pipeline.checks.stability import STABILITY_CONFIG, quick_settings, stability_study
+    from pipeline.checks.study_report import write_stability
+    from pipeline.config import ConfigError
 
     path = config or str(STABILITY_CONFIG)
     names = integrators.split(",") if integrators else None

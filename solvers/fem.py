@@ -12,7 +12,7 @@ stiffness, see ``Membrane.jacobian_x``), the hinges keep the Gauss–Newton part
 vanishes: a membrane in tension, a hinge at its rest angle.
 
 Strain limiting is not a force term: the implicit integrators' ``strain_limit`` option
-projects each membrane triangle's principal stretches (solvers.strain_limit). Without it
+projects each membrane triangle's principal stretches (solvers.integrators.strain_limit). Without it
 large strains are only resisted by the StVK energy, which stiffens in tension; compression of
 StVK softens and can invert, which cloth tolerates since bending carries out-of-plane
 compression.

@@ -149,8 +149,8 @@ def _spring_jacobians(x, v, ei, ej, l0, ks, kd, pos, K, D, with_d):
 
 def _membrane_projection_rhs(x, tris, B, wm, hw, bwh, hbw, Fn, Rn, rhs):
     """Projective local step of every membrane triangle, scattered onto the right-hand side
-    (``solvers.projective``; ``_polar_stacked`` and ``Projective._continuum`` are the numpy
-    versions).
+    (``solvers.integrators.projective``; ``_polar_stacked`` and ``Projective._continuum`` are
+    the numpy versions).
 
     Per triangle t: ``F = Σ_a x_a ⊗ B_a`` (3×2), R its polar factor (eigenvectors of FᵀF at
     angle ``½ atan2(2 F₀·F₁, |F₀|² - |F₁|²)``, Gram–Schmidt on ``F v``; a unit vector

@@ -102,7 +102,7 @@ class ClothModel:
     pins : the pinned vertices.
     projections : post-step corrections, each with ``project(old, new, h) -> State``, applied
         in order by every integrator after its step and before the pins (contact's
-        continuous collision check, self-contact impulses; see solvers.collisions).
+        continuous collision check, self-contact impulses; see solvers.contact).
     """
 
     mesh: TriMesh

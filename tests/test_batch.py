@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from pipeline.batch import THREAD_ENV, collect_configs, run_batch
 from pipeline.cli import main
+from pipeline.run.batch import collect_configs, run_batch
+from pipeline.run.threads import THREAD_ENV
 
 SHOT = """\
 shot: {shot}
@@ -137,13 +138,13 @@ def test_dask_local_cluster_sets_thread_env(shots, tmp_path):
 
 
 def test_batch_module_imports_neither_numpy_nor_dask():
-    """Spawned pool workers import pipeline.batch before the initializer pins the threads, so
+    """Spawned pool workers import pipeline.run.batch before the initializer pins the threads, so
     it must not load numpy (whose BLAS reads the thread variables once, on load)."""
     import subprocess
     import sys
 
     root = Path(__file__).resolve().parents[1]
-    code = ("import sys; sys.path.insert(0, %r); import pipeline.batch, pipeline.cli; "
+    code = ("import sys; sys.path.insert(0, %r); import pipeline.run.batch, pipeline.cli; "
             "print(sorted({m.split('.')[0] for m in sys.modules} & "
             "{'numpy', 'dask', 'distributed', 'scipy'}))" % str(root))
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

@@ -7,7 +7,7 @@ import csv
 import numpy as np
 import pytest
 
-from pipeline import bench
+from pipeline.checks import bench
 
 
 def test_bench_rows_csv_and_reference(tmp_path):

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from pipeline.config import load_config
-from pipeline.runner import run_shot
+from pipeline.run.runner import run_shot
 
 ROOT = Path(__file__).resolve().parents[1]
 BLENDER_PYTHON = os.environ.get("MUSLIN_BLENDER_PYTHON")

@@ -1,4 +1,4 @@
-"""Colliders and contact (solvers.collisions): geometry and Jacobians against finite
+"""Colliders and contact (solvers.colliders, solvers.contact): geometry and Jacobians against finite
 differences, closed-form friction on an incline, resting contact, no tunnelling, no energy
 gain, self-contact, and the stiff-cloth guarantees with contact on."""
 
@@ -9,16 +9,8 @@ import pytest
 from models import G, particles, sheet
 from scipy.spatial.transform import Rotation
 
-from solvers.collisions import (
-    Box,
-    Capsule,
-    Contact,
-    ContactProjection,
-    Plane,
-    SelfContact,
-    Sphere,
-    TriangleMeshCollider,
-)
+from solvers.colliders import Box, Capsule, Plane, Sphere, TriangleMeshCollider
+from solvers.contact import Contact, ContactProjection, SelfContact
 from solvers.forces import Gravity, SpringSet, dense_jacobian
 from solvers.integrators import make_integrator
 from solvers.mesh import grid, grid_springs, lumped_masses
@@ -49,7 +41,7 @@ KINDS = ["plane", "sphere", "capsule", "box", "mesh"]
 
 def with_contact(model: ClothModel, colliders, h, thickness=0.01, friction=0.0, ratio=100.0,
                  self_contact=None, projection=True) -> ClothModel:
-    """``model`` plus contact with the pipeline's default constants (pipeline.colliders):
+    """``model`` plus contact with the pipeline's default constants (pipeline.scene.colliders):
     ``k_c = m/h² + 10 Σ k_s``, ``η = ratio · m / h``."""
     n, m = model.n, model.mass
     ks = np.zeros(n)

@@ -20,9 +20,9 @@ from pipeline.config import (
     dump_config,
     load_config,
 )
-from pipeline.curves import make_translation, make_wind
-from pipeline.meshes import MeshError, load_mesh
-from pipeline.presets import PRESETS
+from pipeline.config.curves import make_translation, make_wind
+from pipeline.config.presets import PRESETS
+from pipeline.io.meshes import MeshError, load_mesh
 
 DATA = Path(__file__).parent / "data"
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from pipeline.curves import Curve, Gusts, WindField, make_translation
+from pipeline.config.curves import Curve, Gusts, WindField, make_translation
 
 
 def curve(keys, interpolation="linear") -> Curve:

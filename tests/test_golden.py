@@ -13,11 +13,11 @@ import pytest
 from click.testing import CliRunner
 from models import sheet_shot
 
-from pipeline import golden
-from pipeline.batch import THREAD_ENV
+from pipeline.checks import golden
 from pipeline.cli import main
 from pipeline.config import load_config
-from pipeline.scene import build_scene
+from pipeline.run.threads import THREAD_ENV
+from pipeline.scene.build import build_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = str(ROOT / "configs" / "hanging_sheet.yaml")

@@ -16,8 +16,8 @@ import pytest
 from models import sheet_shot
 
 from pipeline.config import load_config
-from pipeline.runner import run_shot, simulate
-from pipeline.scene import build_scene
+from pipeline.run.runner import run_shot, simulate
+from pipeline.scene.build import build_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = sorted((ROOT / "configs").glob("*.yaml"))

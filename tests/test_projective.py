@@ -1,5 +1,5 @@
-"""Projective dynamics (solvers/projective.py) and the compiled kernels (solvers/kernels.py),
-for springs and for the continuum terms of solvers/fem.py."""
+"""Projective dynamics (solvers/integrators/projective.py) and the compiled kernels
+(solvers/kernels.py), for springs and for the continuum terms of solvers/fem.py."""
 
 from __future__ import annotations
 
@@ -13,13 +13,19 @@ import pytest
 
 from solvers import kernels
 from solvers.assembly import SystemAssembler
-from solvers.collisions import Contact, Plane
+from solvers.colliders import Plane
+from solvers.contact import Contact
 from solvers.fem import HingeBending, Membrane, continuum_terms, dihedral_angles
 from solvers.forces import AirDrag, BlockPattern, ForceTerm, Gravity, SpringSet
 from solvers.integrators import INTEGRATORS, make_integrator
+from solvers.integrators.projective import (
+    Projective,
+    closest_rotation,
+    hinge_weights,
+    membrane_modulus,
+)
 from solvers.mesh import grid, grid_springs, interior_hinges, lumped_masses, vertex_areas
 from solvers.model import ClothModel, PinGroup, Pins
-from solvers.projective import Projective, closest_rotation, hinge_weights, membrane_modulus
 
 H = 1.0 / 24.0
 REPO = Path(__file__).resolve().parents[1]
@@ -516,7 +522,7 @@ def test_hanging_sheet_fem_config_is_stable():
     # the reference continuum config went NaN within 5 steps when the continuum terms were
     # explicit external forces
     from pipeline.config import load_config
-    from pipeline.scene import build_scene
+    from pipeline.scene.build import build_scene
 
     path = REPO / "configs" / "hanging_sheet_fem.yaml"
     model = build_scene(load_config(path), str(path)).model

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from models import sheet
 
+from solvers.integrators.strain_limit import StrainLimiter
 from solvers.model import PinGroup
-from solvers.strain_limit import StrainLimiter
 
 
 def _limiter(model, limit=0.1):

@@ -1,6 +1,6 @@
-"""The integrator studies (pipeline.studies): observed orders, the reference solver, the
-stability classifier and the extreme inputs. Small systems only: the file runs in well under
-a minute."""
+"""The integrator studies (pipeline.checks.accuracy, pipeline.checks.stability): observed
+orders, the reference solver, the stability classifier and the extreme inputs. Small systems
+only: the file runs in well under a minute."""
 
 from __future__ import annotations
 
@@ -11,16 +11,10 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from pipeline.checks.accuracy import fit_order, reference_solution, work_precision
+from pipeline.checks.stability import DIVERGED, STABLE, stability_study
+from pipeline.checks.study_runs import run_integrator
 from pipeline.cli import main
-from pipeline.studies import (
-    DIVERGED,
-    STABLE,
-    fit_order,
-    reference_solution,
-    run_integrator,
-    stability_study,
-    work_precision,
-)
 from solvers.forces import Gravity, SpringSet
 from solvers.integrators import INTEGRATORS
 from solvers.mesh import TriMesh

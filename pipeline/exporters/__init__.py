@@ -24,13 +24,8 @@ import importlib
 from pathlib import Path
 from typing import Any
 
-from pipeline.exporters.base import (
-    ColliderInfo,
-    Exporter,
-    FrameData,
-    GarmentTopology,
-    ShotInfo,
-)
+from pipeline.exporters.base import Exporter, FrameData
+from pipeline.scene.info import ColliderInfo, GarmentTopology, ShotInfo
 
 # kind -> (module, class). Strings, not classes, so that nothing is imported until asked for.
 _BACKENDS: dict[str, tuple[str, str]] = {

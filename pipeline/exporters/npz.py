@@ -36,7 +36,8 @@ from typing import IO
 import numpy as np
 from numpy.lib import format as npy_format
 
-from pipeline.exporters.base import FileExporter, FrameData, ShotInfo, merge_topology
+from pipeline.exporters.base import FileExporter, FrameData, merge_topology
+from pipeline.scene.info import ShotInfo
 
 _ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
 

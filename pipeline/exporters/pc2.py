@@ -18,7 +18,8 @@ from typing import IO
 
 import numpy as np
 
-from pipeline.exporters.base import FileExporter, FrameData, ShotInfo, merge_topology
+from pipeline.exporters.base import FileExporter, FrameData, merge_topology
+from pipeline.scene.info import ShotInfo
 
 PC2_HEADER = np.dtype(
     [

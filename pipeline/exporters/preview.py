@@ -22,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.exporters.base import FileExporter, FrameData, ShotInfo, face_normals, merge_topology
+from pipeline.exporters.base import FileExporter, FrameData, face_normals, merge_topology
+from pipeline.scene.info import ShotInfo
 
 _GARMENT_RGB = np.array(
     [(0.85, 0.50, 0.40), (0.40, 0.58, 0.85), (0.50, 0.75, 0.45), (0.90, 0.78, 0.40)]

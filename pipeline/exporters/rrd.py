@@ -28,7 +28,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pipeline.exporters.base import FileExporter, FrameData, ShotInfo, vertex_normals
+from pipeline.exporters.base import FileExporter, FrameData, vertex_normals
+from pipeline.scene.info import ShotInfo
 
 if TYPE_CHECKING:
     import rerun as rr

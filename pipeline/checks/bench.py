@@ -24,14 +24,13 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.io.atomic import atomic_path
 from solvers.forces import Gravity, SpringSet
 from solvers.integrators import INTEGRATORS, make_integrator
 from solvers.linear import LINEAR_SOLVERS, pardiso_available
 from solvers.mesh import grid, grid_springs, lumped_masses
 from solvers.model import ClothModel, PinGroup, Pins
 from solvers.monitor import DivergenceError, StabilityMonitor
-
-from .atomic import atomic_path
 
 DT = 1.0 / 24.0                      # s
 STIFFNESS = {"structural": 1000.0, "shear": 1000.0, "bend": 100.0}   # N/m

@@ -21,10 +21,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pipeline.atomic import atomic_path
+from pipeline.io.atomic import atomic_path
 
 if TYPE_CHECKING:
-    from pipeline.golden import CheckResult
+    from pipeline.checks.golden import CheckResult
 
 _NAMESPACE = uuid.UUID("6d75736c-696e-4d75-736c-696e676f6c64")  # fixed: ids must not drift
 

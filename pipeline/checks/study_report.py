@@ -1,7 +1,8 @@
 """Files of the integrator studies: CSV, a Markdown table and figures (matplotlib, Agg).
 
-I/O only; the numbers come from ``pipeline.studies``. NaN never reaches a file: a missing
-value is an empty CSV cell and a "—" in Markdown.
+I/O only; the numbers come from ``pipeline.checks.accuracy`` and
+``pipeline.checks.stability``. NaN never reaches a file: a missing value is an empty CSV
+cell and a "—" in Markdown.
 """
 
 from __future__ import annotations
@@ -10,8 +11,9 @@ import csv
 import math
 from pathlib import Path
 
-from .atomic import write_text_atomic
-from .studies import CLASSES, AccuracyStudy, StabilityRow
+from pipeline.checks.accuracy import AccuracyStudy
+from pipeline.checks.stability import CLASSES, StabilityRow
+from pipeline.io.atomic import write_text_atomic
 
 
 def _num(x, fmt=".3g") -> str:

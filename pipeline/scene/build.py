@@ -11,15 +11,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.config import ConfigError, ContinuumConfig, GarmentConfig, ShotConfig
+from pipeline.config.curves import make_translation, make_wind
+from pipeline.scene.info import GarmentTopology, ShotInfo
 from solvers.forces import AirDrag, ForceTerm, Gravity, SpringSet, Wind
 from solvers.integrators import Integrator, make_integrator
 from solvers.mesh import TriMesh, grid, mesh_springs, vertex_areas
 from solvers.model import ClothModel, PinGroup, Pins
 from solvers.monitor import StabilityMonitor
-
-from .config import ConfigError, GarmentConfig, ShotConfig
-from .curves import make_translation, make_wind
-from .exporters.base import GarmentTopology, ShotInfo
 
 SPRING_SETS = ("structural", "shear", "bend")
 
@@ -89,7 +88,7 @@ def _garment_mesh(g: GarmentConfig, key: str, source: str) -> TriMesh:
     if g.grid is not None:
         gr = g.grid
         return grid(gr.size, gr.resolution, gr.origin, gr.plane)
-    from .meshes import MeshError, load_mesh
+    from pipeline.io.meshes import MeshError, load_mesh
 
     try:
         m = load_mesh(g.mesh.path, g.mesh.prim, g.mesh.scale)
@@ -184,9 +183,8 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
         if g.material.model == "continuum":
             from solvers.fem import continuum_terms
 
-            from .presets import continuum_parameters
-            continuum.extend(continuum_terms(mesh, **continuum_parameters(g.material),
-                                             offset=offset))
+            params = (g.material.continuum or ContinuumConfig()).parameters(g.material.moduli)
+            continuum.extend(continuum_terms(mesh, **params, offset=offset))
         else:
             edges = mesh_springs(mesh)
             for name, (k, kd) in _spring_constants(g, mesh, edges, mass).items():
@@ -224,7 +222,7 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
     pin_set = Pins(rest, pins)
     projections, collider_infos = (), ()
     if cfg.colliders or cfg.contact.self_collision is not None:
-        from .colliders import contact_setup
+        from pipeline.scene.colliders import contact_setup
 
         free = np.ones(n, bool)
         free[pin_set.indices] = False

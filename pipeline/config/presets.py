@@ -154,12 +154,4 @@ PRESETS: dict[str, MaterialPreset] = {
     )
 }
 
-def continuum_parameters(material) -> dict:
-    """Keyword arguments of ``solvers.fem.continuum_terms`` for a validated
-    ``MaterialConfig`` with ``model: continuum`` (see ``ContinuumConfig.parameters``)."""
-    from pipeline.config import ContinuumConfig  # config imports this module
-
-    return (material.continuum or ContinuumConfig()).parameters(material.moduli)
-
-
-__all__ = ["PRESETS", "MaterialPreset", "continuum_parameters"]
+__all__ = ["PRESETS", "MaterialPreset"]

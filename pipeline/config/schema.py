@@ -1,9 +1,9 @@
-"""The YAML shot config: parsed once into frozen, typed, unit-documented objects.
+"""The typed models of a shot config: frozen, unit-documented pydantic models.
 
-``load_config`` is the only entry point the rest of the pipeline should use: it reads the YAML,
-applies ``--set`` overrides, validates everything (including mesh files and pin ranges) and
-returns a frozen ``ShotConfig``. Every problem becomes a ``ConfigError`` that names the file,
-the line and the key path, e.g.::
+``pipeline.config.load_config`` is the only entry point the rest of the pipeline should use:
+it reads the YAML, applies ``--set`` overrides, validates against these models and returns a
+frozen ``ShotConfig``. Every problem becomes a ``ConfigError`` that names the file, the line
+and the key path, e.g.::
 
     shot.yaml:14: garments.0.material.springs.bend.stiffness: Input should be greater than 0
 
@@ -21,19 +21,12 @@ first axis and ``y`` for the second, whatever the plane. Vertex ``(i, j)`` has i
 
 from __future__ import annotations
 
-import difflib
-import hashlib
-import json
-import math
 import os
-import re
-import types
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Annotated, Any, Literal, Union, get_args, get_origin
+from typing import Annotated, Any, Literal, Union
 
 import numpy as np
-import yaml
 from pydantic import (
     AfterValidator,
     BaseModel,
@@ -41,7 +34,6 @@ from pydantic import (
     Field,
     GetJsonSchemaHandler,
     Strict,
-    ValidationError,
     ValidationInfo,
     field_validator,
     model_validator,
@@ -49,92 +41,10 @@ from pydantic import (
 from pydantic.json_schema import JsonSchemaValue
 from pydantic_core import core_schema as cs
 
-from pipeline.curves import Curve, Gusts
-from pipeline.meshes import USD_SUFFIXES, MeshError, load_mesh
-from pipeline.presets import PRESETS
-
-# --------------------------------------------------------------------------- errors
-KeyPath = tuple[str | int, ...]
-
-
-class ConfigError(Exception):
-    """An invalid shot config.
-
-    Attributes
-    ----------
-    file : str
-        The config file as given to ``load_config``.
-    line : int or None
-        1-based line in ``file``, or None when unknown or when the value came from ``--set``.
-    key_path : str
-        Dotted path of the offending key, e.g. ``garments.0.material.density`` (empty for
-        file-level problems such as YAML syntax errors).
-    message : str
-        What is wrong.
-    from_override : bool
-        Whether the offending value came from a ``--set`` override.
-    errors : list of ConfigError
-        All problems found (this error first); ``[self]`` for a single one. ``str()`` shows
-        each on its own line as ``<file>:<line>: <key_path>: <message>``.
-    """
-
-    def __init__(
-        self,
-        file: str,
-        line: int | None,
-        key_path: str,
-        message: str,
-        *,
-        from_override: bool = False,
-        errors: Sequence[ConfigError] | None = None,
-    ) -> None:
-        self.file = str(file)
-        self.line = line
-        self.key_path = key_path
-        self.message = message
-        self.from_override = from_override
-        self.errors: list[ConfigError] = list(errors) if errors else [self]
-        super().__init__(self.file, line, key_path, message)
-
-    def __reduce__(self):  # picklable despite the keyword-only arguments (dask workers)
-        state = {"from_override": self.from_override, "errors": self.errors}
-        return (type(self), (self.file, self.line, self.key_path, self.message), state)
-
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)
-
-    def one_line(self) -> str:
-        """This error alone, formatted as ``<file>:<line>: <key_path>: <message>``."""
-        head = self.file if self.line is None else f"{self.file}:{self.line}"
-        text = f"{head}: {self.key_path}: {self.message}" if self.key_path else \
-            f"{head}: {self.message}"
-        return text + " (from --set)" if self.from_override else text
-
-    def __str__(self) -> str:
-        return "\n".join(e.one_line() for e in self.errors)
-
-    @classmethod
-    def collect(cls, errors: Sequence[ConfigError]) -> ConfigError:
-        """One error carrying all of ``errors`` (sorted by line), headed by the first."""
-        errors = sorted(errors, key=lambda e: (e.line is None, e.line or 0))
-        first = errors[0]
-        return cls(first.file, first.line, first.key_path, first.message,
-                   from_override=first.from_override, errors=errors)
-
-
-class _At(ValueError):
-    """A validation failure located ``where`` below the model whose validator raised it."""
-
-    def __init__(self, where: KeyPath, message: str) -> None:
-        super().__init__(message)
-        self.where = tuple(where)
-
-
-def _unknown(kind: str, name: str, known: Sequence[str]) -> str:
-    close = difflib.get_close_matches(name, list(known), n=1)
-    hint = f" (did you mean '{close[0]}'?)" if close else f"; known: {', '.join(sorted(known))}"
-    return f"unknown {kind} '{name}'{hint}"
-
+from pipeline.config.curves import Curve, Gusts
+from pipeline.config.errors import KeyPath, _At, _unknown
+from pipeline.config.presets import PRESETS
+from pipeline.io.meshes import USD_SUFFIXES
 
 # --------------------------------------------------------------------------- field types
 Float = Annotated[float, Strict()]
@@ -344,7 +254,7 @@ class PinMotion(_Model):
 
     translate: Vec3Curve = Field(
         description="Offset in m: a 3-vector or {keys: [[frame, [x, y, z]], ...], "
-        "interpolation}. Use pipeline.curves.make_translation to evaluate it in seconds."
+        "interpolation}. Use pipeline.config.curves.make_translation to evaluate it in seconds."
     )
 
 
@@ -553,7 +463,7 @@ class MaterialConfig(_Model):
     """
 
     preset: str | None = Field(None, description="Preset the material came from (see "
-                               "pipeline.presets.PRESETS), or None.")
+                               "pipeline.config.presets.PRESETS), or None.")
     model: Literal["springs", "continuum"] = Field("springs", description="Cloth force model.")
     mass: PositiveFloat | None = Field(None, description="Total garment mass in kg.")
     density: PositiveFloat | None = Field(None, description="Areal density in kg/m^2.")
@@ -640,7 +550,7 @@ class GarmentConfig(_Model):
 
 # --------------------------------------------------------------------------- wind
 class WindConfig(_Model):
-    """Spatially uniform wind; see pipeline.curves.make_wind."""
+    """Spatially uniform wind; see pipeline.config.curves.make_wind."""
 
     direction: Vec3Curve = Field(
         description="Wind direction (dimensionless, any nonzero length): a 3-vector or a "
@@ -686,7 +596,7 @@ class WindConfig(_Model):
 class ColliderMotion(_Model):
     """Rigid motion of a collider: a translation and a rotation (Euler XYZ, degrees) about the
     collider's pivot (sphere/box centre, capsule midpoint, plane point, mesh bounding-box
-    centre), both keyframed by frame (see pipeline.curves.Curve)."""
+    centre), both keyframed by frame (see pipeline.config.curves.Curve)."""
 
     translate: Vec3Curve | None = Field(None, description="Offset in m: a 3-vector or "
                                         "{keys: [[frame, [x, y, z]], ...], interpolation}.")
@@ -769,7 +679,7 @@ class SelfCollisionConfig(_Model):
 
 
 class ContactConfig(_Model):
-    """Contact parameters shared by all colliders (see solvers.collisions)."""
+    """Contact parameters shared by all colliders (see solvers.contact)."""
 
     stiffness: PositiveFloat | None = Field(None, description="Penalty stiffness k_c in N/m; "
                                             "default m_i / dt^2 + 10 * (sum of spring "
@@ -855,340 +765,3 @@ class ShotConfig(_Model):
     def dt(self) -> float:
         """Solver time step in s: ``1 / (fps * substeps)``."""
         return 1.0 / (self.fps * self.substeps)
-
-
-# --------------------------------------------------------------------------- YAML + lines
-class _Loader(yaml.SafeLoader):
-    """SafeLoader that also reads ``1e-6`` as a float (YAML 1.1 wants ``1.0e-6``)."""
-
-
-_Loader.add_implicit_resolver(
-    "tag:yaml.org,2002:float",
-    re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
-    list("-+0123456789"),
-)
-
-
-class _Source:
-    """Where values came from: YAML line numbers per key path, and the ``--set`` paths."""
-
-    def __init__(self, file: str, lines: dict[KeyPath, int]) -> None:
-        self.file = file
-        self.lines = lines
-        self.overridden: set[KeyPath] = set()
-
-    def is_override(self, path: KeyPath) -> bool:
-        return any(path[:k] in self.overridden for k in range(len(path) + 1))
-
-    def line(self, path: KeyPath) -> int | None:
-        for k in range(len(path), 0, -1):
-            if path[:k] in self.lines:
-                return self.lines[path[:k]]
-        return None
-
-    def error(self, path: KeyPath, message: str) -> ConfigError:
-        over = self.is_override(path)
-        return ConfigError(self.file, None if over else self.line(path),
-                           ".".join(str(p) for p in path), message, from_override=over)
-
-
-def _index_node(node: yaml.Node, path: KeyPath, lines: dict[KeyPath, int],
-                problems: list[tuple[KeyPath, int, str]]) -> None:
-    """Record the line of every key path below ``node``; report duplicate mapping keys."""
-    lines.setdefault(path, node.start_mark.line + 1)
-    if isinstance(node, yaml.MappingNode):
-        first: dict[Any, int] = {}
-        for key_node, value_node in node.value:
-            if key_node.tag == "tag:yaml.org,2002:merge":
-                merged = value_node.value if isinstance(value_node, yaml.SequenceNode) \
-                    else [value_node]
-                for m in merged:
-                    _index_node(m, path, lines, problems)
-                continue
-            key = key_node.value if isinstance(key_node, yaml.ScalarNode) else id(key_node)
-            line = key_node.start_mark.line + 1
-            if key in first:
-                problems.append((path + (key,), line, f"duplicate key '{key}' (first given on "
-                                 f"line {first[key]})"))
-                continue
-            first[key] = line
-            lines[path + (key,)] = line
-            _index_node(value_node, path + (key,), lines, problems)
-    elif isinstance(node, yaml.SequenceNode):
-        for k, item in enumerate(node.value):
-            _index_node(item, path + (k,), lines, problems)
-
-
-def _parse_yaml(file: str, text: str) -> tuple[Any, _Source]:
-    loader = _Loader(text)
-    try:
-        node = loader.get_single_node()
-        data = loader.construct_document(node) if node is not None else None
-    except yaml.MarkedYAMLError as exc:
-        mark = exc.problem_mark or exc.context_mark
-        detail = exc.problem or "invalid YAML"
-        if exc.context:
-            detail = f"{detail} ({exc.context})"
-        raise ConfigError(file, mark.line + 1 if mark else None, "",
-                          f"YAML syntax error: {detail}") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(file, None, "", f"YAML error: {exc}") from None
-    finally:
-        loader.dispose()
-    lines: dict[KeyPath, int] = {}
-    problems: list[tuple[KeyPath, int, str]] = []
-    if node is not None:
-        _index_node(node, (), lines, problems)
-    if problems:
-        raise ConfigError.collect([
-            ConfigError(file, line, ".".join(map(str, p)), msg) for p, line, msg in problems
-        ])
-    return data, _Source(file, lines)
-
-
-# --------------------------------------------------------------------------- overrides
-def _apply_override(data: dict, text: str, source: _Source) -> None:
-    """Apply one ``key.path=value`` override in place (value parsed as YAML)."""
-
-    def fail(message: str) -> ConfigError:
-        return ConfigError(source.file, None, key.strip(), f"bad override '{text}': {message}",
-                           from_override=True)
-
-    key, eq, raw = text.partition("=")
-    if not eq:
-        raise fail("expected key.path=value")
-    parts = key.strip().split(".")
-    if not key.strip() or any(not p.strip() for p in parts):
-        raise fail("empty key in the key path")
-    try:
-        value = yaml.load(raw, Loader=_Loader)
-    except yaml.YAMLError as exc:
-        raise fail(f"the value is not valid YAML ({getattr(exc, 'problem', exc)})") from None
-
-    node: Any = data
-    path: KeyPath = ()
-    for depth, part in enumerate(p.strip() for p in parts):
-        if isinstance(node, list):
-            if not part.isdigit():
-                raise fail(f"'{'.'.join(map(str, path))}' is a list: '{part}' is not an index")
-            step: str | int = int(part)
-            if step >= len(node):
-                raise fail(f"index {step} out of range: "
-                           f"'{'.'.join(map(str, path))}' has {len(node)} item(s)")
-        elif isinstance(node, dict):
-            step = part
-        else:
-            raise fail(f"'{'.'.join(map(str, path))}' is a {type(node).__name__}, not a "
-                       "mapping or list")
-        path += (step,)
-        if depth == len(parts) - 1:
-            node[step] = value
-            source.overridden.add(path)
-        else:
-            if isinstance(node, dict) and node.get(step) is None:
-                node[step] = {}  # creating missing mappings is allowed; validation follows
-                source.overridden.add(path)
-            node = node[step]
-
-
-# --------------------------------------------------------------------------- error mapping
-def _non_finite(data: Any, path: KeyPath = ()) -> list[tuple[KeyPath, float]]:
-    if isinstance(data, float) and not math.isfinite(data):
-        return [(path, data)]
-    if isinstance(data, dict):
-        return [hit for k, v in data.items() for hit in _non_finite(v, path + (k,))]
-    if isinstance(data, list):
-        return [hit for k, v in enumerate(data) for hit in _non_finite(v, path + (k,))]
-    return []
-
-
-def _fields_at(ann: Any, loc: KeyPath) -> list[str] | None:
-    """Field names of the model reached by following ``loc`` from annotation ``ann``."""
-    origin = get_origin(ann)
-    if origin is Annotated:
-        return _fields_at(get_args(ann)[0], loc)
-    if origin in (Union, types.UnionType):
-        for arg in get_args(ann):
-            found = _fields_at(arg, loc)
-            if found:
-                return found
-        return None
-    if isinstance(ann, type) and issubclass(ann, BaseModel):
-        if not loc:
-            return list(ann.model_fields)
-        field = ann.model_fields.get(loc[0]) if isinstance(loc[0], str) else None
-        return _fields_at(field.annotation, loc[1:]) if field is not None else None
-    if origin is tuple and loc and isinstance(loc[0], int):
-        args = get_args(ann)
-        if len(args) == 2 and args[1] is Ellipsis:
-            return _fields_at(args[0], loc[1:])
-        return _fields_at(args[loc[0]], loc[1:]) if loc[0] < len(args) else None
-    return None
-
-
-def _short(value: Any) -> str:
-    text = repr(value)
-    return text if len(text) <= 60 else text[:57] + "..."
-
-
-def _map_errors(exc: ValidationError, source: _Source) -> list[ConfigError]:
-    out: list[ConfigError] = []
-    raw = exc.errors(include_url=False)
-    for e in raw:
-        loc: KeyPath = tuple(e["loc"])
-        kind = e["type"]
-        tagged = None   # a collider's discriminator tag is not a YAML key: drop it
-        if len(loc) > 2 and loc[0] == "colliders" and loc[2] in _COLLIDER_TYPES:
-            tagged = _COLLIDER_TYPES[loc[2]]
-            loc = loc[:2] + loc[3:]
-        if kind == "too_short" and any(
-            len(o["loc"]) > len(loc) and tuple(o["loc"][: len(loc)]) == loc for o in raw
-        ):
-            continue  # pydantic re-counts a container whose items failed: noise
-        cause = (e.get("ctx") or {}).get("error")
-        if isinstance(cause, ValueError) and hasattr(cause, "where"):  # _At or a curve's
-            loc += tuple(cause.where)
-            message = str(cause)
-        elif kind == "value_error" and cause is not None:
-            message = str(cause)
-        elif kind == "extra_forbidden":
-            valid = (list(tagged.model_fields) if tagged is not None and len(loc) == 3
-                     else _fields_at(ShotConfig, loc[:-1]) or [])
-            name = str(loc[-1])
-            close = difflib.get_close_matches(name, valid, n=1)
-            hint = f" (did you mean '{close[0]}'?)" if close else \
-                (f" (valid keys: {', '.join(valid)})" if valid else "")
-            message = f"unknown key '{name}'{hint}"
-        elif kind == "missing":
-            message = f"required key '{loc[-1]}' is missing"
-        else:
-            message = e["msg"]
-            if not isinstance(e.get("input"), dict | list):
-                message += f" (got {_short(e.get('input'))})"
-        out.append(source.error(loc, message))
-    return out
-
-
-def _check_mesh_garments(cfg: ShotConfig, source: _Source) -> list[ConfigError]:
-    """Load every mesh garment once to check that it reads and that its pins fit it."""
-    errors = []
-    for k, g in enumerate(cfg.garments):
-        if g.mesh is None:
-            continue
-        try:
-            mesh = load_mesh(g.mesh.path, g.mesh.prim, g.mesh.scale)
-        except MeshError as exc:
-            errors.append(source.error(("garments", k, "mesh", "path"), str(exc)))
-            continue
-        for where, message in _pin_problems(g.pins, mesh.vertices, None):
-            errors.append(source.error(("garments", k, "pins") + where, message))
-    return errors
-
-
-# --------------------------------------------------------------------------- public API
-def load_config(path: str | Path, overrides: Sequence[str] = ()) -> ShotConfig:
-    """Read, override and validate a shot config.
-
-    Parameters
-    ----------
-    path : str or Path
-        The YAML file. Relative mesh paths inside it resolve against its directory.
-    overrides : sequence of str
-        ``--set`` style overrides ``"key.path=value"``; the value is parsed as YAML, integer
-        path parts index lists (``garments.0.grid.resolution=[65,65]``), missing mapping keys
-        are created. Applied in order, before validation.
-
-    Returns
-    -------
-    ShotConfig
-        The frozen, validated config.
-
-    Raises
-    ------
-    ConfigError
-        For every problem found (``ConfigError.errors`` lists them all).
-    """
-    file = str(path)
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(file, None, "", "config file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(file, None, "", f"cannot read config file: {exc}") from None
-
-    data, source = _parse_yaml(file, text)
-    if data is None:
-        raise ConfigError(file, None, "", "the config file is empty")
-    if not isinstance(data, dict):
-        raise ConfigError(file, 1, "", f"the top level must be a mapping, not a "
-                          f"{type(data).__name__}")
-    for text_override in overrides:
-        _apply_override(data, text_override, source)
-
-    non_finite = _non_finite(data)
-    if non_finite:
-        raise ConfigError.collect([
-            source.error(p, f"non-finite number {v} is not allowed") for p, v in non_finite
-        ])
-    try:
-        cfg = ShotConfig.model_validate(data, context={"base_dir": path.resolve().parent})
-    except ValidationError as exc:
-        raise ConfigError.collect(_map_errors(exc, source)) from None
-    errors = _check_mesh_garments(cfg, source)
-    if errors:
-        raise ConfigError.collect(errors)
-    return cfg
-
-
-def config_schema() -> dict:
-    """JSON Schema (draft 2020-12) of ``ShotConfig``, for editor completion and checks."""
-    schema = ShotConfig.model_json_schema()
-    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
-    return schema
-
-
-def dump_config(cfg: ShotConfig) -> dict:
-    """The validated config as a plain JSON-able dict (paths as strings, tuples as lists)."""
-    return cfg.model_dump(mode="json")
-
-
-def config_hash(cfg: ShotConfig) -> str:
-    """Hex sha256 of a canonical JSON dump of the validated config.
-
-    Mesh paths are replaced by the sha256 of the mesh file's bytes, so the hash does not depend
-    on where the checkout lives but does change when a mesh changes.
-    """
-    data = dump_config(cfg)
-    for g_dump, g in zip(data["garments"], cfg.garments, strict=True):
-        if g.mesh is not None:
-            digest = hashlib.sha256(g.mesh.path.read_bytes()).hexdigest()
-            g_dump["mesh"]["path"] = f"sha256:{digest}"
-    text = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()
-
-
-__all__ = [
-    "Box",
-    "ConfigError",
-    "ContinuumConfig",
-    "FrameRange",
-    "GarmentConfig",
-    "GridConfig",
-    "IntegratorConfig",
-    "MaterialConfig",
-    "MeshConfig",
-    "ModuliConfig",
-    "MonitorConfig",
-    "PinConfig",
-    "PinMotion",
-    "PlasticityConfig",
-    "ShotConfig",
-    "SpringSet",
-    "SpringsConfig",
-    "WindConfig",
-    "config_hash",
-    "config_schema",
-    "dump_config",
-    "load_config",
-]

@@ -29,24 +29,14 @@ from collections.abc import Callable
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from solvers.collisions import (
-    Box,
-    Capsule,
-    Collider,
-    Contact,
-    ContactProjection,
-    Plane,
-    SelfContact,
-    Sphere,
-    TriangleMeshCollider,
-)
+from pipeline.config import ConfigError, ShotConfig
+from pipeline.config.curves import make_translation
+from pipeline.scene.info import ColliderInfo
+from solvers.colliders import Box, Capsule, Collider, Plane, Sphere, TriangleMeshCollider
+from solvers.contact import Contact, ContactProjection, SelfContact
 from solvers.forces import SpringSet
 from solvers.integrators import INTEGRATORS
 from solvers.mesh import TriMesh, mesh_springs
-
-from .config import ConfigError, ShotConfig
-from .curves import make_translation
-from .exporters.base import ColliderInfo
 
 PLANE_DISPLAY_SIZE = 4.0   # m, side of the square that stands for an infinite plane
 
@@ -152,7 +142,7 @@ def _collider(c, key: str, frame_start: float, fps: float, source: str) -> Colli
         pivot, cls = 0.5 * (a + b), Capsule
         geom = dict(a=a, b=b, radius=c.radius)
     else:
-        from .meshes import MeshError, load_mesh
+        from pipeline.io.meshes import MeshError, load_mesh
 
         try:
             m = load_mesh(c.path, c.prim, c.scale)

@@ -19,12 +19,13 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from . import kernels
-from .collisions import Contact
-from .fem import HingeBending, Membrane
-from .forces import AirDrag, SpringSet, Wind
-from .integrators import INTEGRATORS, Integrator
-from .model import State
+from solvers import kernels
+from solvers.contact import Contact
+from solvers.fem import HingeBending, Membrane
+from solvers.forces import AirDrag, SpringSet, Wind
+from solvers.model import State
+
+from .base import Integrator
 
 _ACCELERATIONS = ("lbfgs", "chebyshev", "none")
 # terms with a Jacobian that projective dynamics deliberately keeps explicit (see the class)
@@ -221,7 +222,7 @@ class Projective(Integrator):
       end), which keeps the damping terms quadratic and the matrix constant;
     - the continuum terms are replaced by the PD energies above (same minimizers only for
       the isotropic, Poisson-free membrane at small strain and small folds);
-    - gravity, wind, self-contact and rigid contact (``solvers.collisions.Contact``, whose
+    - gravity, wind, self-contact and rigid contact (``solvers.contact.Contact``, whose
       penalty is meant for ``m/h²``-scale stiffness and is backed by its post-step projection)
       are external forces evaluated once per step at ``(xₙ, vₙ, tₙ + h)`` and folded into
       ``y``: explicit in position and velocity. Any other term with a Jacobian (a stiffness or
@@ -704,6 +705,3 @@ def _dot(a: np.ndarray, b: np.ndarray) -> float:
     """Inner product of two (n, 3) arrays; einsum, not BLAS, whose threads thrash on shared
     cores (np.vdot measured 2 ms for 12,669 entries under load, einsum 10 µs)."""
     return float(np.einsum("ij,ij->", a, b))
-
-
-INTEGRATORS[Projective.name] = Projective

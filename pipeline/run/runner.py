@@ -17,14 +17,13 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline import __version__
+from pipeline.config import ShotConfig, config_hash, dump_config
+from pipeline.exporters import make_exporter
+from pipeline.exporters.base import FrameData
+from pipeline.io.atomic import write_text_atomic
+from pipeline.scene.build import Scene, build_scene
 from solvers.monitor import DivergenceError
-
-from . import __version__
-from .atomic import write_text_atomic
-from .config import ShotConfig, config_hash, dump_config
-from .exporters import make_exporter
-from .exporters.base import FrameData
-from .scene import Scene, build_scene
 
 
 @dataclass

@@ -1,6 +1,6 @@
 """Batch runs: many shots in parallel, on a local process pool or a Dask cluster.
 
-Each shot runs in its own worker process through :func:`pipeline.runner.run_shot`, with the
+Each shot runs in its own worker process through :func:`pipeline.run.runner.run_shot`, with the
 BLAS/OpenMP thread pools pinned to one thread (``OMP_NUM_THREADS``, ``MKL_NUM_THREADS``,
 ``OPENBLAS_NUM_THREADS`` = 1): parallelism comes from running shots side by side, and one thread
 per solve also keeps every reduction in a fixed order, so a shot gives the same arrays whichever
@@ -23,13 +23,12 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+from pipeline.run.threads import THREAD_ENV, pin_threads, set_thread_env
 
 STATUSES = ("ok", "diverged", "failed", "invalid")
 DEFAULT_RETRIES = 1   # Dask only: re-run a shot whose worker died (not one that raised)
@@ -89,38 +88,6 @@ def collect_configs(paths: Iterable[str | Path]) -> list[str]:
 
 
 # --------------------------------------------------------------------------- worker side
-def set_thread_env() -> dict:
-    """Pin the BLAS/OpenMP pools of this process to one thread.
-
-    Returns the variables as they were before (``before``), whether numpy was already loaded
-    (then OpenBLAS/MKL have read their setting already and only ``before`` counts) and
-    ``effective``: whether one thread really applies to the BLAS numpy uses.
-    """
-    before = {k: os.environ.get(k) for k in THREAD_ENV}
-    preloaded = "numpy" in sys.modules
-    os.environ.update(THREAD_ENV)
-    effective = not preloaded or before == THREAD_ENV
-    return {"before": before, "numpy_preloaded": preloaded, "effective": effective}
-
-
-def pin_threads() -> dict:
-    """:func:`set_thread_env`, and if MKL is loaded already (pypardiso imports it), set its
-    thread count at run time too.
-
-    Multithreaded MKL PARDISO does not reduce in a fixed order: on this machine two runs of
-    ``configs/stiff_sheet.yaml`` differ by up to 2e-7 m after 120 frames with MKL's default
-    thread count, and are bit-identical with one thread. Golden checks and batch workers
-    therefore always run with one MKL thread.
-    """
-    info = set_thread_env()
-    if "pypardiso" in sys.modules:
-        import pypardiso
-
-        pypardiso.ps.libmkl.MKL_Set_Num_Threads(1)
-        info["mkl_set_at_runtime"] = True
-    return info
-
-
 _WORKER_ENV: dict = {}
 
 
@@ -136,8 +103,8 @@ def run_job(job: ShotJob) -> BatchResult:
     worker = f"{os.uname().nodename}:{os.getpid()}"
     base = dict(index=job.index, config=job.config, worker=worker, thread_env=env)
 
-    from .config import ConfigError, load_config
-    from .runner import run_shot
+    from pipeline.config import ConfigError, load_config
+    from pipeline.run.runner import run_shot
 
     t0 = time.perf_counter()
     try:
@@ -179,7 +146,7 @@ def _shot_name(config: str) -> str:
 def _validate(jobs: Sequence[ShotJob]) -> tuple[list[ShotJob], list[BatchResult]]:
     """Validate every config up front: invalid ones (and a second config reusing a shot name,
     which would overwrite the first one's outputs) become results, the rest run."""
-    from .config import ConfigError, load_config
+    from pipeline.config import ConfigError, load_config
 
     runnable: list[ShotJob] = []
     invalid: list[BatchResult] = []
@@ -283,7 +250,7 @@ def run_batch(configs: Sequence[str], out: Path, *, jobs: int | None = None,
     on_done : callable, optional
         Called with each :class:`BatchResult` as it completes (invalid ones first).
     """
-    from .atomic import write_text_atomic
+    from pipeline.io.atomic import write_text_atomic
 
     out = Path(out)
     n_jobs = jobs or os.cpu_count() or 1

@@ -20,7 +20,7 @@ positions : (k, N, 3) float64 [m]
 config_hash : () unicode
     ``pipeline.config.config_hash`` of the recorded config.
 versions : () unicode
-    JSON of ``pipeline.runner.versions()`` at record time.
+    JSON of ``pipeline.run.runner.versions()`` at record time.
 golden_tolerance : () float64 [m]
 """
 
@@ -33,16 +33,15 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.config import ShotConfig, config_hash
+from pipeline.exporters.npz import write_member
+from pipeline.io.atomic import atomic_path
+from pipeline.run.runner import simulate, versions
+from pipeline.run.threads import pin_threads
+from pipeline.scene.build import build_scene
 from solvers.monitor import DivergenceError
 
-from .atomic import atomic_path
-from .batch import pin_threads
-from .config import ShotConfig, config_hash
-from .exporters.npz import write_member
-from .runner import simulate, versions
-from .scene import build_scene
-
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 GOLDEN_DIR = ROOT / "tests" / "golden"
 CONFIG_DIR = ROOT / "configs"
 DEFAULT_TOLERANCE = 1e-6   # m
@@ -116,8 +115,9 @@ def default_frames(start: int, end: int) -> list[int]:
 def capture(scene, frames: list[int]) -> np.ndarray:
     """Simulate the scene in memory; positions of ``frames``, shape (k, N, 3) float64 in m.
 
-    Pins this process's BLAS/MKL pools to one thread first (:func:`pipeline.batch.pin_threads`):
-    multithreaded PARDISO is not bit-reproducible. Raises SimulationFailed if the shot diverges.
+    Pins this process's BLAS/MKL pools to one thread first
+    (:func:`pipeline.run.threads.pin_threads`): multithreaded PARDISO is not bit-reproducible.
+    Raises SimulationFailed if the shot diverges.
     """
     pin_threads()
     wanted = {f: i for i, f in enumerate(frames)}

@@ -1,157 +1,17 @@
-"""Time integrators, after SciPy's ``OdeSolver``: one class each, a declared ``order``, work
-counters as attributes, and a registry that config names map to.
-
-``step(state, h) -> State`` owns the bookkeeping (pins set exactly, counters, the divergence
-check); each method implements ``_step_impl``. The model is frozen; integrators keep only
-what they may reuse (an assembler with its sparsity pattern, a linear solver with its
-symbolic analysis, BDF2's previous step).
-"""
+"""Implicit integrators on the assembled sparse system: Baraff–Witkin backward Euler, BDF2
+(Choi–Ko) and backward Euler solved to a tolerance by Newton's method."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from .assembly import SystemAssembler
-from .fem import Membrane
-from .linear import LinearSolver, make_linear_solver
-from .model import ClothModel, State
-from .monitor import StabilityMonitor, stiffness_bounds
+from solvers.assembly import SystemAssembler
+from solvers.fem import Membrane
+from solvers.linear import LinearSolver, make_linear_solver
+from solvers.model import State
+
+from .base import Integrator
 from .strain_limit import StrainLimiter
-
-
-class Integrator:
-    """Base class.
-
-    Parameters
-    ----------
-    model : the frozen cloth model.
-    monitor : a StabilityMonitor run after every step, or None.
-    options : method options (see each class's ``options``); unknown names are errors.
-
-    Work counters: ``n_steps``, ``n_force_evals``; implicit methods add ``n_linear_solves``,
-    ``linear_iterations`` (total), ``n_unconverged`` (solves or Newton loops that missed their
-    tolerance), ``n_newton``; ``last_iterations`` and ``last_residual`` describe the last step.
-    """
-
-    name = "base"
-    order = 0
-    implicit = False
-    options: dict = {}
-
-    def __init__(self, model: ClothModel, monitor: StabilityMonitor | None = None, **options):
-        unknown = set(options) - set(self.options)
-        if unknown:
-            raise TypeError(f"{self.name}: unknown option(s) {sorted(unknown)}; "
-                            f"expected {sorted(self.options)}")
-        self.model = model
-        self.monitor = monitor
-        self.opts = {**self.options, **options}
-        self.n_steps = 0
-        self.n_force_evals = 0
-        self.last_iterations = 0
-        self.last_residual = 0.0
-        self.n_unconverged = 0
-        self._plastic = [t for t in model.terms if hasattr(t, "update_plasticity")]
-
-    def step(self, state: State, h: float) -> State:
-        """Advance ``state`` by ``h`` seconds; raises DivergenceError from the monitor."""
-        new = self._post_step(self._step_impl(state, float(h)), float(h))
-        for projection in self.model.projections:   # e.g. contact's continuous check
-            new = projection.project(state, new, float(h))
-        self.model.pins.apply(new.x, new.v, new.t)
-        for term in self._plastic:   # stateful rest shapes (bending plasticity) creep
-            term.update_plasticity(new.x, float(h))
-        if self.monitor is not None:
-            self.monitor.check(new, self.n_steps, h, self)
-        self.n_steps += 1
-        return new
-
-    def _step_impl(self, state: State, h: float) -> State:
-        raise NotImplementedError
-
-    def _post_step(self, new: State, h: float) -> State:
-        """A correction applied to every step's result before pins and the monitor."""
-        return new
-
-    def _acc(self, x, v, t):
-        self.n_force_evals += 1
-        return self.model.acceleration(x, v, t)
-
-    # largest stable step as a multiple of 1/ω_max (imaginary-axis extent of the method)
-    stability_extent: float | None = None
-
-    def suggest_step(self, h: float) -> tuple[float | None, str]:
-        """A step that should be stable for this model and method, and a word of advice."""
-        if self.implicit:
-            return h / 4.0, "reduce the step or raise substeps; check pins and material values"
-        w2, gamma = stiffness_bounds(self.model)
-        if w2 <= 0:
-            return h / 4.0, ""
-        if self.stability_extent is None:
-            # explicit Euler: |1 + hλ| < 1 for λ = -γ/2 ± iω needs h < γ/ω²
-            if gamma <= 0:
-                return None, ("explicit_euler is unstable at any step on undamped springs: "
-                              "use symplectic_euler, verlet or an implicit integrator")
-            return 0.9 * gamma / w2, "or use an implicit integrator (backward_euler)"
-        return 0.9 * self.stability_extent / np.sqrt(w2), \
-            "or use an implicit integrator (backward_euler)"
-
-
-class ExplicitEuler(Integrator):
-    """Forward Euler: ``x' = x + h v``, ``v' = v + h a(x, v, t)``."""
-
-    name, order = "explicit_euler", 1
-
-    def _step_impl(self, s, h):
-        a = self._acc(s.x, s.v, s.t)
-        return State(s.x + h * s.v, s.v + h * a, s.t + h)
-
-
-class SymplecticEuler(Integrator):
-    """Semi-implicit (symplectic) Euler: ``v' = v + h a(x, v, t)``, ``x' = x + h v'``."""
-
-    name, order = "symplectic_euler", 1
-    stability_extent = 2.0
-
-    def _step_impl(self, s, h):
-        v = s.v + h * self._acc(s.x, s.v, s.t)
-        return State(s.x + h * v, v, s.t + h)
-
-
-class Verlet(Integrator):
-    """Velocity Verlet. For velocity-dependent forces the closing acceleration is taken at the
-    predicted velocity ``v + h a0`` (error O(h²), so the step stays second order); without
-    damping this is exactly the symplectic, time-reversible velocity Verlet."""
-
-    name, order = "verlet", 2
-    stability_extent = 2.0
-
-    def _step_impl(self, s, h):
-        a0 = self._acc(s.x, s.v, s.t)
-        v_half = s.v + 0.5 * h * a0
-        x = s.x + h * v_half
-        a1 = self._acc(x, s.v + h * a0, s.t + h)
-        return State(x, v_half + 0.5 * h * a1, s.t + h)
-
-
-class RK4(Integrator):
-    """The classical fourth-order Runge–Kutta method on ``(x, v)``."""
-
-    name, order = "rk4", 4
-    stability_extent = 2.0 * np.sqrt(2.0)
-
-    def _step_impl(self, s, h):
-        x, v, t = s.x, s.v, s.t
-        k1x, k1v = v, self._acc(x, v, t)
-        k2x = v + 0.5 * h * k1v
-        k2v = self._acc(x + 0.5 * h * k1x, k2x, t + 0.5 * h)
-        k3x = v + 0.5 * h * k2v
-        k3v = self._acc(x + 0.5 * h * k2x, k3x, t + 0.5 * h)
-        k4x = v + h * k3v
-        k4v = self._acc(x + h * k3x, k4x, t + h)
-        return State(x + h / 6 * (k1x + 2 * k2x + 2 * k3x + k4x),
-                     v + h / 6 * (k1v + 2 * k2v + 2 * k3v + k4v), t + h)
-
 
 _SOLVER_OPTIONS = {"linear_solver": "auto", "tolerance": 1e-6, "max_iterations": 1000,
                    "strain_limit": 0.0}
@@ -163,8 +23,8 @@ class ImplicitIntegrator(Integrator):
 
     Option ``strain_limit`` (dimensionless, 0 = off): after each step, project the structural
     springs and the membrane triangles (largest principal stretch) onto
-    ``strain <= strain_limit`` (solvers.strain_limit) and remove the stretching rate of the
-    elements at the limit from the velocities (which never adds energy).
+    ``strain <= strain_limit`` (``solvers.integrators.strain_limit``) and remove the stretching
+    rate of the elements at the limit from the velocities (which never adds energy).
     """
 
     implicit = True
@@ -389,27 +249,3 @@ class ImplicitEulerNewton(ImplicitIntegrator):
             self.n_unconverged += 1
         self.last_iterations = lin_iters
         return State(x + h * v_new, v_new, t_new)
-
-
-INTEGRATORS: dict[str, type[Integrator]] = {
-    cls.name: cls for cls in (ExplicitEuler, SymplecticEuler, Verlet, RK4, BackwardEuler,
-                              ImplicitEulerNewton, BDF2)
-}
-
-
-def make_integrator(name: str, model: ClothModel, monitor: StabilityMonitor | None = None,
-                    **options) -> Integrator:
-    """The integrator registered under ``name``. Options an integrator does not take (such as
-    linear-solver settings for an explicit method) are dropped here, so one config section
-    serves every method."""
-    try:
-        cls = INTEGRATORS[name]
-    except KeyError:
-        raise ValueError(f"unknown integrator {name!r}; expected one of {sorted(INTEGRATORS)}") \
-            from None
-    return cls(model, monitor, **{k: v for k, v in options.items() if k in cls.options})
-
-
-# projective.py subclasses Integrator, so it is imported after it and registers itself in
-# INTEGRATORS (whichever of the two modules is imported first)
-from . import projective  # noqa: E402,F401

@@ -1,0 +1,1 @@
+"""Checks on results: golden frames, integrator studies and the benchmark."""

@@ -1,0 +1,343 @@
+"""Reading a shot config: YAML with line numbers, ``--set`` overrides, validation into
+``ShotConfig`` and the mapping of every validation error to file, line and key path."""
+
+from __future__ import annotations
+
+import difflib
+import hashlib
+import json
+import math
+import re
+import types
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Annotated, Any, Union, get_args, get_origin
+
+import yaml
+from pydantic import (
+    BaseModel,
+    ValidationError,
+)
+
+from pipeline.config.errors import ConfigError, KeyPath
+from pipeline.config.schema import _COLLIDER_TYPES, ShotConfig, _pin_problems
+from pipeline.io.meshes import MeshError, load_mesh
+
+
+# --------------------------------------------------------------------------- YAML + lines
+class _Loader(yaml.SafeLoader):
+    """SafeLoader that also reads ``1e-6`` as a float (YAML 1.1 wants ``1.0e-6``)."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+    list("-+0123456789"),
+)
+
+
+class _Source:
+    """Where values came from: YAML line numbers per key path, and the ``--set`` paths."""
+
+    def __init__(self, file: str, lines: dict[KeyPath, int]) -> None:
+        self.file = file
+        self.lines = lines
+        self.overridden: set[KeyPath] = set()
+
+    def is_override(self, path: KeyPath) -> bool:
+        return any(path[:k] in self.overridden for k in range(len(path) + 1))
+
+    def line(self, path: KeyPath) -> int | None:
+        for k in range(len(path), 0, -1):
+            if path[:k] in self.lines:
+                return self.lines[path[:k]]
+        return None
+
+    def error(self, path: KeyPath, message: str) -> ConfigError:
+        over = self.is_override(path)
+        return ConfigError(self.file, None if over else self.line(path),
+                           ".".join(str(p) for p in path), message, from_override=over)
+
+
+def _index_node(node: yaml.Node, path: KeyPath, lines: dict[KeyPath, int],
+                problems: list[tuple[KeyPath, int, str]]) -> None:
+    """Record the line of every key path below ``node``; report duplicate mapping keys."""
+    lines.setdefault(path, node.start_mark.line + 1)
+    if isinstance(node, yaml.MappingNode):
+        first: dict[Any, int] = {}
+        for key_node, value_node in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                merged = value_node.value if isinstance(value_node, yaml.SequenceNode) \
+                    else [value_node]
+                for m in merged:
+                    _index_node(m, path, lines, problems)
+                continue
+            key = key_node.value if isinstance(key_node, yaml.ScalarNode) else id(key_node)
+            line = key_node.start_mark.line + 1
+            if key in first:
+                problems.append((path + (key,), line, f"duplicate key '{key}' (first given on "
+                                 f"line {first[key]})"))
+                continue
+            first[key] = line
+            lines[path + (key,)] = line
+            _index_node(value_node, path + (key,), lines, problems)
+    elif isinstance(node, yaml.SequenceNode):
+        for k, item in enumerate(node.value):
+            _index_node(item, path + (k,), lines, problems)
+
+
+def _parse_yaml(file: str, text: str) -> tuple[Any, _Source]:
+    loader = _Loader(text)
+    try:
+        node = loader.get_single_node()
+        data = loader.construct_document(node) if node is not None else None
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        detail = exc.problem or "invalid YAML"
+        if exc.context:
+            detail = f"{detail} ({exc.context})"
+        raise ConfigError(file, mark.line + 1 if mark else None, "",
+                          f"YAML syntax error: {detail}") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(file, None, "", f"YAML error: {exc}") from None
+    finally:
+        loader.dispose()
+    lines: dict[KeyPath, int] = {}
+    problems: list[tuple[KeyPath, int, str]] = []
+    if node is not None:
+        _index_node(node, (), lines, problems)
+    if problems:
+        raise ConfigError.collect([
+            ConfigError(file, line, ".".join(map(str, p)), msg) for p, line, msg in problems
+        ])
+    return data, _Source(file, lines)
+
+
+# --------------------------------------------------------------------------- overrides
+def _apply_override(data: dict, text: str, source: _Source) -> None:
+    """Apply one ``key.path=value`` override in place (value parsed as YAML)."""
+
+    def fail(message: str) -> ConfigError:
+        return ConfigError(source.file, None, key.strip(), f"bad override '{text}': {message}",
+                           from_override=True)
+
+    key, eq, raw = text.partition("=")
+    if not eq:
+        raise fail("expected key.path=value")
+    parts = key.strip().split(".")
+    if not key.strip() or any(not p.strip() for p in parts):
+        raise fail("empty key in the key path")
+    try:
+        value = yaml.load(raw, Loader=_Loader)
+    except yaml.YAMLError as exc:
+        raise fail(f"the value is not valid YAML ({getattr(exc, 'problem', exc)})") from None
+
+    node: Any = data
+    path: KeyPath = ()
+    for depth, part in enumerate(p.strip() for p in parts):
+        if isinstance(node, list):
+            if not part.isdigit():
+                raise fail(f"'{'.'.join(map(str, path))}' is a list: '{part}' is not an index")
+            step: str | int = int(part)
+            if step >= len(node):
+                raise fail(f"index {step} out of range: "
+                           f"'{'.'.join(map(str, path))}' has {len(node)} item(s)")
+        elif isinstance(node, dict):
+            step = part
+        else:
+            raise fail(f"'{'.'.join(map(str, path))}' is a {type(node).__name__}, not a "
+                       "mapping or list")
+        path += (step,)
+        if depth == len(parts) - 1:
+            node[step] = value
+            source.overridden.add(path)
+        else:
+            if isinstance(node, dict) and node.get(step) is None:
+                node[step] = {}  # creating missing mappings is allowed; validation follows
+                source.overridden.add(path)
+            node = node[step]
+
+
+# --------------------------------------------------------------------------- error mapping
+def _non_finite(data: Any, path: KeyPath = ()) -> list[tuple[KeyPath, float]]:
+    if isinstance(data, float) and not math.isfinite(data):
+        return [(path, data)]
+    if isinstance(data, dict):
+        return [hit for k, v in data.items() for hit in _non_finite(v, path + (k,))]
+    if isinstance(data, list):
+        return [hit for k, v in enumerate(data) for hit in _non_finite(v, path + (k,))]
+    return []
+
+
+def _fields_at(ann: Any, loc: KeyPath) -> list[str] | None:
+    """Field names of the model reached by following ``loc`` from annotation ``ann``."""
+    origin = get_origin(ann)
+    if origin is Annotated:
+        return _fields_at(get_args(ann)[0], loc)
+    if origin in (Union, types.UnionType):
+        for arg in get_args(ann):
+            found = _fields_at(arg, loc)
+            if found:
+                return found
+        return None
+    if isinstance(ann, type) and issubclass(ann, BaseModel):
+        if not loc:
+            return list(ann.model_fields)
+        field = ann.model_fields.get(loc[0]) if isinstance(loc[0], str) else None
+        return _fields_at(field.annotation, loc[1:]) if field is not None else None
+    if origin is tuple and loc and isinstance(loc[0], int):
+        args = get_args(ann)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return _fields_at(args[0], loc[1:])
+        return _fields_at(args[loc[0]], loc[1:]) if loc[0] < len(args) else None
+    return None
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _map_errors(exc: ValidationError, source: _Source) -> list[ConfigError]:
+    out: list[ConfigError] = []
+    raw = exc.errors(include_url=False)
+    for e in raw:
+        loc: KeyPath = tuple(e["loc"])
+        kind = e["type"]
+        tagged = None   # a collider's discriminator tag is not a YAML key: drop it
+        if len(loc) > 2 and loc[0] == "colliders" and loc[2] in _COLLIDER_TYPES:
+            tagged = _COLLIDER_TYPES[loc[2]]
+            loc = loc[:2] + loc[3:]
+        if kind == "too_short" and any(
+            len(o["loc"]) > len(loc) and tuple(o["loc"][: len(loc)]) == loc for o in raw
+        ):
+            continue  # pydantic re-counts a container whose items failed: noise
+        cause = (e.get("ctx") or {}).get("error")
+        if isinstance(cause, ValueError) and hasattr(cause, "where"):  # _At or a curve's
+            loc += tuple(cause.where)
+            message = str(cause)
+        elif kind == "value_error" and cause is not None:
+            message = str(cause)
+        elif kind == "extra_forbidden":
+            valid = (list(tagged.model_fields) if tagged is not None and len(loc) == 3
+                     else _fields_at(ShotConfig, loc[:-1]) or [])
+            name = str(loc[-1])
+            close = difflib.get_close_matches(name, valid, n=1)
+            hint = f" (did you mean '{close[0]}'?)" if close else \
+                (f" (valid keys: {', '.join(valid)})" if valid else "")
+            message = f"unknown key '{name}'{hint}"
+        elif kind == "missing":
+            message = f"required key '{loc[-1]}' is missing"
+        else:
+            message = e["msg"]
+            if not isinstance(e.get("input"), dict | list):
+                message += f" (got {_short(e.get('input'))})"
+        out.append(source.error(loc, message))
+    return out
+
+
+def _check_mesh_garments(cfg: ShotConfig, source: _Source) -> list[ConfigError]:
+    """Load every mesh garment once to check that it reads and that its pins fit it."""
+    errors = []
+    for k, g in enumerate(cfg.garments):
+        if g.mesh is None:
+            continue
+        try:
+            mesh = load_mesh(g.mesh.path, g.mesh.prim, g.mesh.scale)
+        except MeshError as exc:
+            errors.append(source.error(("garments", k, "mesh", "path"), str(exc)))
+            continue
+        for where, message in _pin_problems(g.pins, mesh.vertices, None):
+            errors.append(source.error(("garments", k, "pins") + where, message))
+    return errors
+
+
+# --------------------------------------------------------------------------- public API
+def load_config(path: str | Path, overrides: Sequence[str] = ()) -> ShotConfig:
+    """Read, override and validate a shot config.
+
+    Parameters
+    ----------
+    path : str or Path
+        The YAML file. Relative mesh paths inside it resolve against its directory.
+    overrides : sequence of str
+        ``--set`` style overrides ``"key.path=value"``; the value is parsed as YAML, integer
+        path parts index lists (``garments.0.grid.resolution=[65,65]``), missing mapping keys
+        are created. Applied in order, before validation.
+
+    Returns
+    -------
+    ShotConfig
+        The frozen, validated config.
+
+    Raises
+    ------
+    ConfigError
+        For every problem found (``ConfigError.errors`` lists them all).
+    """
+    file = str(path)
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(file, None, "", "config file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(file, None, "", f"cannot read config file: {exc}") from None
+
+    data, source = _parse_yaml(file, text)
+    if data is None:
+        raise ConfigError(file, None, "", "the config file is empty")
+    if not isinstance(data, dict):
+        raise ConfigError(file, 1, "", f"the top level must be a mapping, not a "
+                          f"{type(data).__name__}")
+    for text_override in overrides:
+        _apply_override(data, text_override, source)
+
+    non_finite = _non_finite(data)
+    if non_finite:
+        raise ConfigError.collect([
+            source.error(p, f"non-finite number {v} is not allowed") for p, v in non_finite
+        ])
+    try:
+        cfg = ShotConfig.model_validate(data, context={"base_dir": path.resolve().parent})
+    except ValidationError as exc:
+        raise ConfigError.collect(_map_errors(exc, source)) from None
+    errors = _check_mesh_garments(cfg, source)
+    if errors:
+        raise ConfigError.collect(errors)
+    return cfg
+
+
+def config_schema() -> dict:
+    """JSON Schema (draft 2020-12) of ``ShotConfig``, for editor completion and checks."""
+    schema = ShotConfig.model_json_schema()
+    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    return schema
+
+
+def dump_config(cfg: ShotConfig) -> dict:
+    """The validated config as a plain JSON-able dict (paths as strings, tuples as lists)."""
+    return cfg.model_dump(mode="json")
+
+
+def config_hash(cfg: ShotConfig) -> str:
+    """Hex sha256 of a canonical JSON dump of the validated config.
+
+    Mesh paths are replaced by the sha256 of the mesh file's bytes, so the hash does not depend
+    on where the checkout lives but does change when a mesh changes.
+    """
+    data = dump_config(cfg)
+    for g_dump, g in zip(data["garments"], cfg.garments, strict=True):
+        if g.mesh is not None:
+            digest = hashlib.sha256(g.mesh.path.read_bytes()).hexdigest()
+            g_dump["mesh"]["path"] = f"sha256:{digest}"
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+__all__ = [
+    "config_hash",
+    "config_schema",
+    "dump_config",
+    "load_config",
+]

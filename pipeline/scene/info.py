@@ -1,0 +1,115 @@
+"""What a built scene tells its consumers (exporters, review): the garments' topology, the
+colliders' display geometry and motion, and the shot's timing."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class GarmentTopology:
+    """The fixed topology and rest state of one garment.
+
+    Attributes
+    ----------
+    name : str
+        Garment name, unique within a shot (exporters sanitize it where a format needs to).
+    faces : ndarray, shape (m, 3), int32
+        Triangles, vertex indices local to this garment, counter-clockwise seen from the front.
+    rest_positions : ndarray, shape (n, 3), float64
+        Rest (initial) vertex positions [m].
+    uvs : ndarray, shape (n, 2), float, or None
+        Per-vertex texture coordinates [dimensionless], or None if the garment has none.
+    pinned : ndarray, shape (k,), int
+        Local indices of the pinned vertices; may be empty.
+    """
+
+    name: str
+    faces: np.ndarray
+    rest_positions: np.ndarray
+    uvs: np.ndarray | None
+    pinned: np.ndarray
+
+
+@dataclass(frozen=True)
+class ColliderInfo:
+    """A rigid collider in the shot, for display.
+
+    Attributes
+    ----------
+    name : str
+        Collider name.
+    kind : str
+        One of ``"plane"``, ``"sphere"``, ``"box"``, ``"capsule"``, ``"mesh"``.
+    vertices : ndarray, shape (k, 3), float64
+        A display triangulation in the collider's own frame [m] (a finite square for a plane).
+    faces : ndarray, shape (m, 3), int32
+        Its triangles.
+    params : dict
+        The shape in the collider frame [m]: ``center``/``radius`` (sphere), ``center``/
+        ``half_extents``/``rotation`` (box, rotation (3, 3)), ``a``/``b``/``radius``
+        (capsule), ``point``/``normal`` (plane); empty for a mesh.
+    transform : callable or None
+        ``t [s since frame_start] -> (R (3, 3), p (3,) [m])``, world = R @ local + p; None
+        for a static collider.
+    """
+
+    name: str
+    kind: str
+    vertices: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int32))
+    params: dict = field(default_factory=dict)
+    transform: Callable[[float], tuple[np.ndarray, np.ndarray]] | None = None
+
+    def pose(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(R, p) at time t [s]; the identity for a static collider."""
+        if self.transform is None:
+            return np.eye(3), np.zeros(3)
+        R, p = self.transform(t)
+        return np.asarray(R, np.float64), np.asarray(p, np.float64)
+
+    def world_vertices(self, t: float) -> np.ndarray:
+        """The display vertices (k, 3) placed at time t [s]."""
+        R, p = self.pose(t)
+        return np.asarray(self.vertices, np.float64) @ R.T + p
+
+
+@dataclass(frozen=True)
+class ShotInfo:
+    """What an exporter needs to know before the first frame.
+
+    Attributes
+    ----------
+    shot : str
+        Shot name; the base name of every output file.
+    fps : float
+        Frames per second [1/s].
+    frame_start, frame_end : int
+        Frame range, both inclusive: the runner writes frames ``frame_start..frame_end``, one
+        ``write_frame`` call each, in order.
+    garments : tuple of GarmentTopology
+        The garments, in the order their positions appear in :class:`FrameData`.
+    up_axis : str
+        ``"Z"`` or ``"Y"``.
+    meters_per_unit : float
+        Scene unit [m]; positions are always given in metres, this is metadata for viewers.
+    colliders : tuple of ColliderInfo
+        Rigid colliders to display (may be empty); frame f is at ``t = (f - frame_start) /
+        fps`` of their ``transform``.
+    """
+
+    shot: str
+    fps: float
+    frame_start: int
+    frame_end: int
+    garments: tuple[GarmentTopology, ...]
+    up_axis: str = "Z"
+    meters_per_unit: float = 1.0
+    colliders: tuple[ColliderInfo, ...] = ()
+
+    def time_of(self, frame: int) -> float:
+        """Time [s] of a frame, 0 at ``frame_start``."""
+        return (frame - self.frame_start) / self.fps
