@@ -86,10 +86,47 @@ def _index_node(node: yaml.Node, path: KeyPath, lines: dict[KeyPath, int],
             _index_node(item, path + (k,), lines, problems)
 
 
+# Aliases let a few lines stand for exponentially many values ("billion laughs"); the
+# validators walk the expanded tree. A config may expand to at most this many values, or to
+# ALIAS_EXPANSION times the nodes it is written with, whichever is larger.
+MAX_VALUES = 10_000
+ALIAS_EXPANSION = 16
+
+
+def _expanded_size(root: yaml.Node) -> tuple[int, int]:
+    """(values the document expands to with every alias followed, distinct nodes), counting
+    each node once per place it is used. Linear in the number of distinct nodes: a shared
+    (aliased) node is sized once."""
+    size: dict[int, int] = {}
+    stack: list[tuple[yaml.Node, bool]] = [(root, False)]
+    while stack:
+        node, done = stack.pop()
+        if id(node) in size:
+            continue
+        children = []
+        if isinstance(node, yaml.MappingNode):
+            children = [c for pair in node.value for c in pair]
+        elif isinstance(node, yaml.SequenceNode):
+            children = list(node.value)
+        if done:
+            size[id(node)] = 1 + sum(size[id(c)] for c in children)
+        else:
+            stack.append((node, True))
+            stack.extend((c, False) for c in children if id(c) not in size)
+    return size[id(root)], len(size)
+
+
 def _parse_yaml(file: str, text: str) -> tuple[Any, _Source]:
     loader = _Loader(text)
     try:
         node = loader.get_single_node()
+        if node is not None:
+            expanded, distinct = _expanded_size(node)
+            limit = max(MAX_VALUES, ALIAS_EXPANSION * distinct)
+            if expanded > limit:
+                raise ConfigError(file, None, "", f"the YAML expands to {expanded} values "
+                                  f"through aliases (&anchor / *alias), more than the "
+                                  f"{limit} a config may have")
         data = loader.construct_document(node) if node is not None else None
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark

@@ -22,6 +22,7 @@ first axis and ``y`` for the second, whatever the plane. Vertex ``(i, j)`` has i
 from __future__ import annotations
 
 import os
+import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
@@ -52,7 +53,19 @@ Int = Annotated[int, Strict()]
 PositiveFloat = Annotated[float, Strict(), Field(gt=0.0)]
 NonNegativeFloat = Annotated[float, Strict(), Field(ge=0.0)]
 Vec3 = tuple[Float, Float, Float]
-Identifier = Annotated[str, Strict(), Field(pattern=r"^[A-Za-z0-9_.-]+$")]
+NAME_PATTERN = r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$"
+
+
+def _name(value: str) -> str:
+    # names become file and folder names: a leading dot (".", "..", hidden files) is refused
+    if not re.fullmatch(NAME_PATTERN, value):
+        raise ValueError("a name is letters, digits, '_', '.' and '-', not starting with a "
+                         "dot (it names files and folders)")
+    return value
+
+
+Identifier = Annotated[str, Strict(), AfterValidator(_name),
+                       Field(json_schema_extra={"pattern": NAME_PATTERN})]
 OutputFormat = Literal["npz", "usd", "usda", "pc2", "rerun", "preview"]
 Edge = Literal["x_min", "x_max", "y_min", "y_max"]
 
@@ -527,7 +540,8 @@ class MaterialConfig(_Model):
 class GarmentConfig(_Model):
     """One piece of cloth: its rest shape (grid or mesh), material and pins."""
 
-    name: Identifier = Field(description="Unique garment name, [A-Za-z0-9_.-]+.")
+    name: Identifier = Field(description="Unique garment name: letters, digits, _ . -, not "
+                             "starting with a dot.")
     grid: GridConfig | None = Field(None, description="Generated rectangular grid.")
     mesh: MeshConfig | None = Field(None, description="Rest mesh read from a file.")
     material: MaterialConfig = Field(description="Preset name or material mapping.")
@@ -605,7 +619,8 @@ class ColliderMotion(_Model):
 
 
 class _ColliderBase(_Model):
-    name: Identifier = Field(description="Collider name, [A-Za-z0-9_.-]+, unique in the shot.")
+    name: Identifier = Field(description="Collider name, unique in the shot: letters, digits, "
+                             "_ . -, not starting with a dot.")
     thickness: PositiveFloat = Field(0.005, description="Contact layer in m: the cloth is "
                                      "kept this far from the surface.")
     friction: NonNegativeFloat = Field(0.3, description="Coulomb friction coefficient "
@@ -696,7 +711,8 @@ class ContactConfig(_Model):
 class ShotConfig(_Model):
     """A whole shot: timing, global forces, solver, garments, wind and outputs."""
 
-    shot: Identifier = Field(description="Shot name, [A-Za-z0-9_.-]+.")
+    shot: Identifier = Field(description="Shot name, the output folder's and files' name: "
+                             "letters, digits, _ . -, not starting with a dot.")
     fps: PositiveFloat = Field(24.0, description="Frames per second (1/s), > 0.")
     frames: FrameRange = Field(description="Frame range (frames), end > start.")
     substeps: Annotated[int, Strict(), Field(ge=1)] = Field(

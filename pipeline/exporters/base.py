@@ -25,7 +25,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from pipeline.io.atomic import temp_path
+from pipeline.io.atomic import inside, temp_path
 from pipeline.scene.info import ColliderInfo, GarmentTopology, ShotInfo  # noqa: F401
 
 
@@ -302,7 +302,7 @@ class FileExporter(abc.ABC):
         check_shot(info)
         self.info = info
         self._next_frame = info.frame_start
-        self._finals = self._outputs(info)
+        self._finals = [inside(self.out_dir, f) for f in self._outputs(info)]
         self._state = "open"
         self._guarded(lambda: self.out_dir.mkdir(parents=True, exist_ok=True))
         self._guarded(self._begin, info)

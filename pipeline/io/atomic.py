@@ -8,6 +8,18 @@ from collections.abc import Iterator
 from pathlib import Path
 
 
+def inside(root: Path, path: Path) -> Path:
+    """``path``, after checking that it resolves inside the folder ``root`` (links followed).
+
+    Raises ValueError naming both otherwise: every file the pipeline writes is checked this
+    way, so that no name from a config can place a file outside the output folder.
+    """
+    root_r, path_r = Path(root).resolve(), Path(path).resolve()
+    if not path_r.is_relative_to(root_r) or path_r == root_r:
+        raise ValueError(f"refusing to write {path}: it is not inside the output folder {root}")
+    return Path(path)
+
+
 def temp_path(final: Path) -> Path:
     """A temporary sibling of ``final`` that keeps its extension (some writers pick the format
     from it) and is unique per process."""

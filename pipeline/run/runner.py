@@ -21,7 +21,7 @@ from pipeline import __version__
 from pipeline.config import ShotConfig, config_hash, dump_config
 from pipeline.exporters import make_exporter
 from pipeline.exporters.base import FrameData
-from pipeline.io.atomic import write_text_atomic
+from pipeline.io.atomic import inside, write_text_atomic
 from pipeline.scene.build import Scene, build_scene
 from solvers.monitor import DivergenceError
 
@@ -125,7 +125,7 @@ def _counters(integ) -> dict:
 def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
              progress: bool = False) -> ShotResult:
     """Simulate one shot and write its outputs and report under ``out_root/<shot>/``."""
-    out_dir = Path(out_root) / cfg.shot
+    out_dir = inside(out_root, Path(out_root) / cfg.shot)
     t_start = time.perf_counter()
     scene = build_scene(cfg, source)
     integ = scene.make_integrator()   # a ConfigError here, before anything is written
