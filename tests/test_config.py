@@ -253,7 +253,7 @@ REJECTED = [
      "non-finite"),
     ("missing mesh file", 6, "mesh: {path: missing.obj}", 6, "garments.0.mesh.path",
      "mesh file not found"),
-    ("bad garment name", 5, "- name: my sheet", 5, "garments.0.name", "should match pattern"),
+    ("bad garment name", 5, "- name: my sheet", 5, "garments.0.name", "a name is letters, digits"),
     ("bool is not a number", 2, "fps: true", 2, "fps", "valid number"),
     ("output format", 1, "shot: s\noutputs: [npz, mp4]", 2, "outputs.1", "'npz'"),
     ("duplicate output", 1, "shot: s\noutputs: [npz, usd, npz]", 2, "outputs.2",
