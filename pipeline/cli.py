@@ -199,6 +199,18 @@ def batch(paths, jobs, scheduler, out, overrides, quiet):
     sys.exit(0 if report["ok"] else EXIT_FAILED)
 
 
+project_option = click.option(
+    "--project", "project", type=click.Path(file_okay=False, exists=True), default=".",
+    show_default=True,
+    help="The project folder whose configs/, configs/studies/ and tests/golden/ are used by "
+         "default (never the installed package's location).")
+
+
+def _nothing_to_check(message: str) -> None:
+    click.echo(f"error: {message}", err=True)
+    sys.exit(EXIT_INVALID)
+
+
 @main.group()
 def golden():
     """Golden frames: record reference positions, check re-simulations against them."""
@@ -211,8 +223,9 @@ def golden():
 @click.option("--tolerance", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Absolute tolerance in m stored in the golden (default 1e-6).")
 @click.option("--golden-dir", type=click.Path(file_okay=False), default=None,
-              help="Where goldens live (default: tests/golden of the checkout).")
-def golden_record(configs, frames, tolerance, golden_dir):
+              help="Where goldens live (default: PROJECT/tests/golden).")
+@project_option
+def golden_record(configs, frames, tolerance, golden_dir, project):
     """Simulate each CONFIG and store its golden frames as <golden-dir>/<shot>.npz."""
     from pipeline.checks import golden as g
     from pipeline.config import ConfigError
@@ -224,7 +237,7 @@ def golden_record(configs, frames, tolerance, golden_dir):
         except ValueError:
             raise click.BadParameter(f"not a comma-separated list of integers: {frames}",
                                      param_hint="--frames") from None
-    gdir = Path(golden_dir) if golden_dir else g.GOLDEN_DIR
+    gdir = Path(golden_dir) if golden_dir else Path(project) / g.GOLDEN_SUBDIR
     failed = False
     for path in configs:
         cfg = _load(path, ())
@@ -251,15 +264,21 @@ def golden_record(configs, frames, tolerance, golden_dir):
 @click.option("--out", "out", type=click.Path(file_okay=False), default="outputs",
               show_default=True, help="Folder for --review recordings.")
 @click.option("--golden-dir", type=click.Path(file_okay=False), default=None,
-              help="Where goldens live (default: tests/golden of the checkout).")
-def golden_check(configs, overrides, review, out, golden_dir):
-    """Re-simulate each CONFIG (default: every configs/*.yaml of the checkout) in memory and
-    compare with its golden. Exits 1 on any mismatch or missing golden."""
+              help="Where goldens live (default: PROJECT/tests/golden).")
+@project_option
+def golden_check(configs, overrides, review, out, golden_dir, project):
+    """Re-simulate each CONFIG (default: every PROJECT/configs/*.yaml) in memory and compare
+    with its golden. Exits 1 on any mismatch or missing golden, 2 if there is nothing to
+    check."""
     from pipeline.checks import golden as g
     from pipeline.config import ConfigError
 
-    gdir = Path(golden_dir) if golden_dir else g.GOLDEN_DIR
-    paths = list(configs) or [str(p) for p in sorted(g.CONFIG_DIR.glob("*.yaml"))]
+    gdir = Path(golden_dir) if golden_dir else Path(project) / g.GOLDEN_SUBDIR
+    config_dir = Path(project) / g.CONFIG_SUBDIR
+    paths = list(configs) or [str(p) for p in sorted(config_dir.glob("*.yaml"))]
+    if not paths:
+        _nothing_to_check(f"nothing to check: no CONFIG given and no {config_dir}/*.yaml "
+                          "(run from the project folder or give --project)")
     failed = False
     for path in paths:
         cfg = _load(path, overrides)
@@ -287,6 +306,14 @@ def study():
     """Integrator studies: work–precision against a SciPy reference, and stability sweeps."""
 
 
+def _study_default(project: str, relative: Path) -> str:
+    path = Path(project) / relative
+    if not path.is_file():
+        _nothing_to_check(f"no CONFIG given and no {path} (run from the project folder or "
+                          "give --project)")
+    return str(path)
+
+
 def _int_list(text: str, option: str) -> list[int]:
     try:
         values = [int(s) for s in text.split(",") if s.strip()]
@@ -310,14 +337,16 @@ def _int_list(text: str, option: str) -> list[int]:
 @click.option("--out", "out", type=click.Path(file_okay=False), default="outputs/study",
               show_default=True)
 @set_option
-def study_accuracy(config, integrators, substeps, repeat, frames, out, overrides):
-    """Work–precision of every integrator on CONFIG (default configs/studies/accuracy.yaml):
-    error against solve_ivp and wall time at each step; writes accuracy.csv/.md/.png."""
+@project_option
+def study_accuracy(config, integrators, substeps, repeat, frames, out, overrides, project):
+    """Work–precision of every integrator on CONFIG (default
+    PROJECT/configs/studies/accuracy.yaml): error against solve_ivp and wall time at each
+    step; writes accuracy.csv/.md/.png."""
     from pipeline.checks.accuracy import ACCURACY_CONFIG, accuracy_study, study_config
     from pipeline.checks.study_report import write_accuracy
     from pipeline.config import ConfigError
 
-    path = config or str(ACCURACY_CONFIG)
+    path = config or _study_default(project, ACCURACY_CONFIG)
     subs = _int_list(substeps, "--substeps")
     try:
         cfg, notes = study_config(path, overrides, frames)
@@ -344,15 +373,16 @@ def study_accuracy(config, integrators, substeps, repeat, frames, out, overrides
 @click.option("--out", "out", type=click.Path(file_okay=False), default="outputs/study",
               show_default=True)
 @set_option
-def study_stability(config, integrators, quick, out, overrides):
+@project_option
+def study_stability(config, integrators, quick, out, overrides, project):
     """Classify every integrator over spring stiffness × step and extreme inputs on CONFIG
-    (default configs/studies/stability.yaml); writes stability.csv/.md and a heatmap PNG per
-    integrator."""
+    (default PROJECT/configs/studies/stability.yaml); writes stability.csv/.md and a heatmap
+    PNG per integrator."""
     from pipeline.checks.stability import STABILITY_CONFIG, quick_settings, stability_study
     from pipeline.checks.study_report import write_stability
     from pipeline.config import ConfigError
 
-    path = config or str(STABILITY_CONFIG)
+    path = config or _study_default(project, STABILITY_CONFIG)
     names = integrators.split(",") if integrators else None
     try:
         rows = stability_study(path, overrides, names, **(quick_settings() if quick else {}),

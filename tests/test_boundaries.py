@@ -16,7 +16,7 @@ ALLOWED = {"numpy", "scipy", "numba", "pypardiso", "__future__", "collections", 
 
 
 def test_solvers_import_only_numerics():
-    for path in sorted((ROOT / "solvers").glob("*.py")):
+    for path in sorted((ROOT / "solvers").rglob("*.py")):
         tree = ast.parse(path.read_text())
         for node in ast.walk(tree):
             if isinstance(node, ast.Import):

@@ -21,6 +21,7 @@ from pipeline.scene.build import build_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = str(ROOT / "configs" / "hanging_sheet.yaml")
+GOLDEN_DIR = ROOT / golden.GOLDEN_SUBDIR
 TINY = sheet_shot("tiny", 5)
 
 
@@ -37,18 +38,18 @@ def invoke(*args):
 
 # --------------------------------------------------------------------------- goldens
 def test_committed_golden_is_compact_and_complete():
-    g = golden.load(golden.golden_path("hanging_sheet"))
+    g = golden.load(golden.golden_path("hanging_sheet", GOLDEN_DIR))
     assert g.shot == "hanging_sheet" and g.frames == (1, 60, 120)
     assert g.positions.dtype == np.float64 and g.positions.shape == (3, 33 * 33, 3)
     # (not compared with the current hash: any new config field with a default changes it)
     assert len(g.config_hash) == 64 and int(g.config_hash, 16) >= 0
     assert {"muslin", "numpy", "scipy"} <= set(g.versions)
     assert g.tolerance == golden.DEFAULT_TOLERANCE
-    assert golden.golden_path("hanging_sheet").stat().st_size < 200_000
+    assert golden.golden_path("hanging_sheet", GOLDEN_DIR).stat().st_size < 200_000
 
 
 def test_golden_check_passes_on_a_small_config():
-    r = invoke("golden", "check", SMALL)
+    r = invoke("golden", "check", SMALL, "--project", ROOT)
     assert r.exit_code == 0, r.output
     assert "hanging_sheet: ok" in r.output
 
@@ -57,12 +58,13 @@ def test_golden_check_passes_on_a_small_config():
 def test_golden_check_all_configs():
     """The CI-wide check: every configs/*.yaml against its committed golden (about 35 s of CPU
     for the eight configs present when this was written)."""
-    r = invoke("golden", "check")
+    r = invoke("golden", "check", "--project", ROOT)
     assert r.exit_code == 0, r.output
+    assert r.output.count(": ok,") == len(list((ROOT / "configs").glob("*.yaml")))
 
 
 def test_golden_check_fails_when_a_material_value_changes():
-    r = invoke("golden", "check", SMALL, "--set",
+    r = invoke("golden", "check", SMALL, "--project", ROOT, "--set",
                "garments.0.material.springs.structural.stiffness=1100")
     assert r.exit_code == 1, r.output
     lines = [ln for ln in r.output.splitlines() if "MISMATCH" in ln]

@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import csv
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
 
 from pipeline.checks.accuracy import fit_order, reference_solution, work_precision
-from pipeline.checks.stability import DIVERGED, STABLE, stability_study
+from pipeline.checks.stability import DIVERGED, STABILITY_CONFIG, STABLE, stability_study
 from pipeline.checks.study_runs import run_integrator
 from pipeline.cli import main
 from solvers.forces import Gravity, SpringSet
@@ -20,6 +21,7 @@ from solvers.integrators import INTEGRATORS
 from solvers.mesh import TriMesh
 from solvers.model import ClothModel, PinGroup, Pins
 
+ROOT = Path(__file__).resolve().parents[1]
 G = np.array([0.0, 0.0, -9.81])
 
 
@@ -82,7 +84,8 @@ def test_observed_order_matches_declared(name, chain_reference):
 @pytest.fixture(scope="module")
 def stiff_sweep():
     # the known cases: a 1e7 N/m sheet at 1/24 s, explicit Euler vs backward Euler
-    return stability_study(integrators=["explicit_euler", "backward_euler"],
+    return stability_study(ROOT / STABILITY_CONFIG,
+                           integrators=["explicit_euler", "backward_euler"],
                            stiffness=(1e7,), steps=(1 / 24,), horizon=0.5, cases=())
 
 
@@ -92,7 +95,8 @@ def test_classifier_flags_explicit_euler_on_a_stiff_sheet(stiff_sweep):
 
 
 def test_classifier_passes_backward_euler_on_a_stiff_sheet():
-    rows = stability_study(integrators=["implicit_euler_newton", "backward_euler"],
+    rows = stability_study(ROOT / STABILITY_CONFIG,
+                           integrators=["implicit_euler_newton", "backward_euler"],
                            stiffness=(1e5,), steps=(1 / 24,), horizon=0.5, cases=())
     assert [r.status for r in rows] == [STABLE, STABLE], [r.detail for r in rows]
 
@@ -100,6 +104,7 @@ def test_classifier_passes_backward_euler_on_a_stiff_sheet():
 def test_extreme_inputs_give_a_classification_never_a_crash(tmp_path):
     runner = CliRunner()
     res = runner.invoke(main, ["study", "stability", "--quick", "--out", str(tmp_path),
+                               "--project", str(ROOT),
                                "--integrators", "symplectic_euler,backward_euler",
                                "--set", "garments.0.grid.resolution=[7,7]"])
     assert res.exit_code == 0, res.output
@@ -125,6 +130,7 @@ def test_extreme_inputs_give_a_classification_never_a_crash(tmp_path):
 def test_accuracy_cli_writes_table_and_figure(tmp_path):
     runner = CliRunner()
     res = runner.invoke(main, ["study", "accuracy", "--out", str(tmp_path), "--frames", "6",
+                               "--project", str(ROOT),
                                "--integrators", "explicit_euler,rk4", "--substeps", "1,8,16",
                                "--repeat", "1"])
     assert res.exit_code == 0, res.output

@@ -29,8 +29,9 @@ from pipeline.scene.build import build_scene
 from solvers.integrators import INTEGRATORS
 from solvers.model import ClothModel
 
-STUDY_DIR = Path(__file__).resolve().parents[2] / "configs" / "studies"
-ACCURACY_CONFIG = STUDY_DIR / "accuracy.yaml"
+# the studies' default shots, relative to the project folder
+STUDY_SUBDIR = Path("configs") / "studies"
+ACCURACY_CONFIG = STUDY_SUBDIR / "accuracy.yaml"
 
 # m: errors below this are at the reference's noise floor (rtol = atol = 1e-12 over ~0.1 m)
 # and are left out of the order fits.

@@ -41,9 +41,10 @@ from pipeline.run.threads import pin_threads
 from pipeline.scene.build import build_scene
 from solvers.monitor import DivergenceError
 
-ROOT = Path(__file__).resolve().parents[2]
-GOLDEN_DIR = ROOT / "tests" / "golden"
-CONFIG_DIR = ROOT / "configs"
+# where a project keeps its shots and their goldens, relative to the project folder (the
+# current directory by default: never the installed package's location)
+CONFIG_SUBDIR = Path("configs")
+GOLDEN_SUBDIR = Path("tests") / "golden"
 DEFAULT_TOLERANCE = 1e-6   # m
 
 
@@ -151,11 +152,11 @@ def record(cfg: ShotConfig, source: str, frames: list[int] | None = None,
                   float(tolerance))
 
 
-def golden_path(shot: str, golden_dir: Path = GOLDEN_DIR) -> Path:
+def golden_path(shot: str, golden_dir: Path) -> Path:
     return Path(golden_dir) / f"{shot}.npz"
 
 
-def save(golden: Golden, golden_dir: Path = GOLDEN_DIR) -> Path:
+def save(golden: Golden, golden_dir: Path) -> Path:
     """Write ``<golden_dir>/<shot>.npz`` atomically, byte-deterministic for equal contents."""
     dest = golden_path(golden.shot, golden_dir)
     with atomic_path(dest) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED) as zf:
@@ -188,13 +189,13 @@ def compare(golden: Golden, new: np.ndarray) -> tuple[list[FrameMismatch], float
     return mismatches, float(dev.max()) if dev.size else 0.0
 
 
-def check(cfg: ShotConfig, source: str, golden_dir: Path = GOLDEN_DIR) -> CheckResult:
+def check(cfg: ShotConfig, source: str, golden_dir: Path) -> CheckResult:
     """Re-simulate ``cfg`` in memory and compare with its golden."""
     res = CheckResult(cfg.shot, source)
     path = golden_path(cfg.shot, golden_dir)
     if not path.is_file():
         res.problems.append(f"missing golden {path} (record it with `muslin golden record "
-                            f"{source}`)")
+                            f"{source} --golden-dir {Path(golden_dir)}`)")
         return res
     gold = res.golden = load(path)
     res.config_changed = gold.config_hash != config_hash(cfg)
@@ -219,6 +220,6 @@ def check(cfg: ShotConfig, source: str, golden_dir: Path = GOLDEN_DIR) -> CheckR
     return res
 
 
-__all__ = ["CONFIG_DIR", "DEFAULT_TOLERANCE", "GOLDEN_DIR", "CheckResult", "FrameMismatch",
+__all__ = ["CONFIG_SUBDIR", "DEFAULT_TOLERANCE", "GOLDEN_SUBDIR", "CheckResult", "FrameMismatch",
            "Golden", "SimulationFailed", "capture", "check", "compare", "default_frames",
            "golden_path", "load", "record", "save"]

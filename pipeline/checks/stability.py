@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.checks.accuracy import STUDY_DIR
+from pipeline.checks.accuracy import STUDY_SUBDIR
 from pipeline.checks.study_runs import Run, integrator_options, run_integrator
 from pipeline.config import ConfigError, ShotConfig, load_config
 from pipeline.scene.build import build_scene
@@ -25,7 +25,7 @@ from solvers.mesh import TriMesh
 from solvers.model import ClothModel, Pins
 from solvers.monitor import StabilityMonitor
 
-STABILITY_CONFIG = STUDY_DIR / "stability.yaml"
+STABILITY_CONFIG = STUDY_SUBDIR / "stability.yaml"
 
 # --------------------------------------------------------------------------- stability
 STABLE, DIVERGED, ENERGY, STRAIN, REJECTED, FAILED = (
@@ -222,7 +222,7 @@ def _material_overrides(cfg: ShotConfig) -> None:
                           "needs an explicit springs material")
 
 
-def stability_study(path: str | Path = STABILITY_CONFIG, overrides: Sequence[str] = (),
+def stability_study(path: str | Path, overrides: Sequence[str] = (),
                     integrators: Sequence[str] | None = None,
                     stiffness: Sequence[float] = STIFFNESS, steps: Sequence[float] = STEPS,
                     extreme_steps: Sequence[float] = EXTREME_STEPS,
