@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-ALLOWED = {"numpy", "scipy", "numba", "pypardiso", "__future__", "collections", "dataclasses",
-           "typing", "math", "os", "functools", "itertools", "warnings", "abc"}
+ALLOWED = {"solvers", "numpy", "scipy", "numba", "pypardiso", "__future__", "collections",
+           "dataclasses", "typing", "math", "os", "functools", "itertools", "warnings", "abc"}
 
 
 def test_solvers_import_only_numerics():
