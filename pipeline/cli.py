@@ -222,10 +222,12 @@ def golden():
               help="Comma-separated frame numbers (default: start, middle and end frame).")
 @click.option("--tolerance", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Absolute tolerance in m stored in the golden (default 1e-6).")
+@click.option("--reason", default="",
+              help="Why the shot needs a tolerance above the default (required with one).")
 @click.option("--golden-dir", type=click.Path(file_okay=False), default=None,
               help="Where goldens live (default: PROJECT/tests/golden).")
 @project_option
-def golden_record(configs, frames, tolerance, golden_dir, project):
+def golden_record(configs, frames, tolerance, reason, golden_dir, project):
     """Simulate each CONFIG and store its golden frames as <golden-dir>/<shot>.npz."""
     from pipeline.checks import golden as g
     from pipeline.config import ConfigError
@@ -242,7 +244,7 @@ def golden_record(configs, frames, tolerance, golden_dir, project):
     for path in configs:
         cfg = _load(path, ())
         try:
-            gold = g.record(cfg, path, frame_list, tolerance or g.DEFAULT_TOLERANCE)
+            gold = g.record(cfg, path, frame_list, tolerance or g.DEFAULT_TOLERANCE, reason)
         except ConfigError as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(EXIT_INVALID)

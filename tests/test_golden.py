@@ -128,3 +128,30 @@ def test_same_shot_in_two_processes_gives_identical_npz_bytes(tmp_path):
                        cwd=ROOT, env=env, check=True, timeout=300)
         outs.append((out / "hanging_sheet" / "hanging_sheet.npz").read_bytes())
     assert outs[0] == outs[1]
+
+
+def test_a_larger_tolerance_needs_a_reason_that_every_check_prints(tiny, tmp_path):
+    gdir = tmp_path / "golden"
+    r = invoke("golden", "record", tiny, "--tolerance", "0.01", "--golden-dir", gdir)
+    assert r.exit_code == 1 and "needs a reason" in r.output
+    assert not (gdir / "tiny.npz").exists()
+    reason = "it buckles either way"
+    r = invoke("golden", "record", tiny, "--tolerance", "0.01", "--reason", reason,
+               "--golden-dir", gdir)
+    assert r.exit_code == 0, r.output
+    g = golden.load(gdir / "tiny.npz")
+    assert (g.tolerance, g.tolerance_reason) == (0.01, reason)
+    r = invoke("golden", "check", tiny, "--golden-dir", gdir)
+    assert r.exit_code == 0 and f"(tolerance: {reason})" in r.output
+    # a 2 cm move is beyond even the larger tolerance, and the reason is printed with it
+    g.positions[-1, 0, 2] += 0.02
+    golden.save(g, gdir)
+    r = invoke("golden", "check", tiny, "--golden-dir", gdir)
+    assert r.exit_code == 1 and "MISMATCH" in r.output and f"because {reason}" in r.output
+
+
+def test_only_goldens_that_need_it_have_a_larger_tolerance():
+    for path in sorted(GOLDEN_DIR.glob("*.npz")):
+        g = golden.load(path)
+        assert (g.tolerance > golden.DEFAULT_TOLERANCE) == bool(g.tolerance_reason), path.name
+        assert g.tolerance <= 0.01, path.name   # a centimetre at most, and only with a reason

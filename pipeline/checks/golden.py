@@ -9,7 +9,10 @@ outputs written) and compares.
 The comparison is per vertex: the Euclidean distance in m between the golden and the new
 position must be <= the golden's tolerance (``golden_tolerance``, default 1e-6 m) at every
 stored frame. Runs on one machine are bit-identical (see ``tests/test_golden.py``); the
-tolerance absorbs last-bit differences between BLAS builds and CPUs, not physics changes.
+default tolerance absorbs last-bit differences between BLAS builds and CPUs, not physics
+changes. A shot whose result depends on solver round-off by more than that (a sheet that
+buckles one way or the other) is recorded with a larger tolerance and the reason for it,
+which every check prints.
 
 Arrays in a golden file (read with ``np.load``, no pickle)
 ----------------------------------------------------------
@@ -22,6 +25,8 @@ config_hash : () unicode
 versions : () unicode
     JSON of ``pipeline.run.runner.versions()`` at record time.
 golden_tolerance : () float64 [m]
+tolerance_reason : () unicode
+    Why the tolerance is larger than the default (empty where it is the default).
 """
 
 from __future__ import annotations
@@ -62,6 +67,7 @@ class Golden:
     config_hash: str
     versions: dict
     tolerance: float = DEFAULT_TOLERANCE
+    tolerance_reason: str = ""
 
 
 @dataclass(frozen=True)
@@ -97,12 +103,17 @@ class CheckResult:
         if self.ok:
             tol = self.golden.tolerance if self.golden else DEFAULT_TOLERANCE
             note = " (config changed since recording)" if self.config_changed else ""
+            why = f" (tolerance: {self.golden.tolerance_reason})" \
+                if self.golden.tolerance_reason else ""
             return (f"{self.shot}: ok, {len(self.golden.frames)} frames, max deviation "
-                    f"{self.max_deviation:.3g} m <= {tol:.3g} m{note}")
+                    f"{self.max_deviation:.3g} m <= {tol:.3g} m{why}{note}")
         lines = [f"{self.shot}: {p}" for p in self.problems]
         tol = self.golden.tolerance if self.golden else DEFAULT_TOLERANCE
         lines += [f"{self.shot}: MISMATCH frame {m.frame}: vertex {m.vertex} off by "
                   f"{m.deviation:.6g} m (tolerance {tol:.3g} m)" for m in self.mismatches]
+        if self.golden is not None and self.golden.tolerance_reason:
+            lines.append(f"{self.shot}: note: tolerance {tol:.3g} m because "
+                         f"{self.golden.tolerance_reason}")
         if self.config_changed:
             lines.append(f"{self.shot}: note: the config hash differs from the golden's")
         return "\n".join(lines)
@@ -143,13 +154,18 @@ def _check_frames(cfg: ShotConfig, frames: list[int]) -> None:
 
 
 def record(cfg: ShotConfig, source: str, frames: list[int] | None = None,
-           tolerance: float = DEFAULT_TOLERANCE) -> Golden:
-    """Simulate ``cfg`` and return its golden frames (default :func:`default_frames`)."""
+           tolerance: float = DEFAULT_TOLERANCE, reason: str = "") -> Golden:
+    """Simulate ``cfg`` and return its golden frames (default :func:`default_frames`).
+
+    A ``tolerance`` above the default needs its ``reason`` (ValueError otherwise)."""
+    if tolerance > DEFAULT_TOLERANCE and not reason.strip():
+        raise ValueError(f"a tolerance above {DEFAULT_TOLERANCE:g} m needs a reason "
+                         "(--reason): why does this shot depend on round-off?")
     frames = sorted(set(frames)) if frames else default_frames(cfg.frames.start, cfg.frames.end)
     _check_frames(cfg, frames)
     scene = build_scene(cfg, source)
     return Golden(cfg.shot, tuple(frames), capture(scene, frames), config_hash(cfg), versions(),
-                  float(tolerance))
+                  float(tolerance), reason.strip())
 
 
 def golden_path(shot: str, golden_dir: Path) -> Path:
@@ -166,15 +182,18 @@ def save(golden: Golden, golden_dir: Path) -> Path:
         write_member(zf, "config_hash", np.array(golden.config_hash))
         write_member(zf, "versions", np.array(json.dumps(golden.versions, sort_keys=True)))
         write_member(zf, "golden_tolerance", np.float64(golden.tolerance))
+        if golden.tolerance_reason:
+            write_member(zf, "tolerance_reason", np.array(golden.tolerance_reason))
     return dest
 
 
 def load(path: Path) -> Golden:
     with np.load(path, allow_pickle=False) as z:
         tol = float(z["golden_tolerance"]) if "golden_tolerance" in z else DEFAULT_TOLERANCE
+        reason = str(z["tolerance_reason"]) if "tolerance_reason" in z else ""
         return Golden(str(z["shot"]), tuple(int(f) for f in z["frames"]),
                       np.array(z["positions"], np.float64), str(z["config_hash"]),
-                      json.loads(str(z["versions"])), tol)
+                      json.loads(str(z["versions"])), tol, reason)
 
 
 def compare(golden: Golden, new: np.ndarray) -> tuple[list[FrameMismatch], float]:
