@@ -7,12 +7,8 @@ results to round-off (only the order of the floating-point sums differs).
 
 Kernels are compiled with ``cache=True``, so the compile cost (a few seconds, paid on the
 first call of a fresh install) is cached on disk beside this file; later processes load the
-machine code in milliseconds.
-
-Measured at 65² on the 1 m reference sheet (24,702 springs, 2 shared cores): the spring
-Jacobian blocks plus their scatter into the fixed CSR pattern take 8.3 ms vectorized and
-~1.5 ms here; the projective local step with its scatter onto the right-hand side 0.9 ms
-vectorized and ~0.15 ms here. See ``pipeline/bench.py``.
+machine code in milliseconds. ``muslin bench`` reports what each kernel saves (README,
+Speed).
 """
 
 from __future__ import annotations

@@ -13,8 +13,7 @@ from dataclasses import dataclass
 from functools import cache
 
 # MKL's conditional numerical reproducibility: PARDISO's threaded reductions otherwise differ
-# between identical runs (measured: up to 2e-7 m on the stiff sheet after 120 frames). Set
-# before MKL is first loaded (pypardiso loads it lazily); a user's own MKL_CBWR wins.
+# between identical runs. Set before MKL is first loaded (pypardiso loads it lazily); a user's own MKL_CBWR wins.
 os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
 
 import numpy as np  # noqa: E402
@@ -165,9 +164,8 @@ class PardisoSolver(LinearSolver):
 
         self._ps = _remember_mkl(pypardiso.PyPardisoSolver(mtype=2))
         self._ps.set_iparm(1, 1)    # use the iparm values given here, not the defaults
-        # minimum-degree ordering (AMD); measured per step on the reference sheet (factor +
-        # solve, 2 threads): 26 vs 38 ms at 65², 4 vs 7 ms at 33², 230 vs 240 ms at 129²
-        # against METIS nested dissection (iparm 2 = 2)
+        # minimum-degree ordering (AMD): on cloth meshes it factors faster than METIS nested
+        # dissection (iparm 2 = 2); README, Speed
         self._ps.set_iparm(2, 0)
         self._ps.set_iparm(10, 8)   # pivot perturbation 1e-8
 
