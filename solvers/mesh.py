@@ -77,6 +77,11 @@ def grid(size=(1.0, 1.0), resolution=(33, 33), origin=(0.0, 0.0, 0.0), plane="xy
     resolution : (nx, ny) vertices per side, each >= 2.
     origin : (3,) position in m of the minimum corner (vertex 0).
     plane : "xy", "xz" or "yz"; the first axis is the grid's "x" (column), the second its "y".
+
+    Vertex ``k = j * nx + i`` (column ``i``, row ``j``: ``grid_coordinates``) rests at
+    ``origin + i / (nx - 1) * w * e1 + j / (ny - 1) * h * e2``, with ``e1``, ``e2`` the unit
+    vectors of the plane's two axes. This is the one layout of grid garments: the simulation's
+    rest shape and the selection of grid pins both come from here.
     """
     nx, ny = (int(r) for r in resolution)
     w, h = (float(s) for s in size)
@@ -86,19 +91,34 @@ def grid(size=(1.0, 1.0), resolution=(33, 33), origin=(0.0, 0.0, 0.0), plane="xy
         raise ValueError(f"grid size must be positive, got {w} x {h}")
     if plane not in _PLANES:
         raise ValueError(f"plane must be one of {sorted(_PLANES)}, got {plane!r}")
-    u, v = np.meshgrid(np.linspace(0.0, 1.0, nx), np.linspace(0.0, 1.0, ny))  # (ny, nx)
+    col, row = grid_coordinates(nx, ny)
+    u = np.linspace(0.0, 1.0, nx)[col]
+    v = np.linspace(0.0, 1.0, ny)[row]
     rest = np.zeros((nx * ny, 3))
     a0, a1, _ = _PLANES[plane]
-    rest[:, a0] = (u * w).ravel()
-    rest[:, a1] = (v * h).ravel()
+    rest[:, a0] = u * w
+    rest[:, a1] = v * h
     rest += np.asarray(origin, dtype=np.float64)
     i, j = np.meshgrid(np.arange(nx - 1), np.arange(ny - 1))
     v00 = (j * nx + i).ravel()
     v10, v01, v11 = v00 + 1, v00 + nx, v00 + nx + 1
     quads = np.stack([v00, v10, v11, v01], axis=1)
     tris = np.concatenate([np.stack([v00, v10, v11], 1), np.stack([v00, v11, v01], 1)])
-    uvs = np.stack([u.ravel(), v.ravel()], axis=1)
+    uvs = np.stack([u, v], axis=1)
     return TriMesh(rest, tris, quads, uvs, grid_shape=(nx, ny))
+
+
+def grid_coordinates(nx: int, ny: int) -> tuple[np.ndarray, np.ndarray]:
+    """Column ``i`` and row ``j`` of every vertex of an ``nx × ny`` grid (see ``grid``).
+
+    Returns
+    -------
+    i, j : (nx * ny,) int64 each
+        Vertex ``k = j * nx + i`` sits at column ``i`` (the grid's first axis, "x") and row
+        ``j`` (its second axis, "y").
+    """
+    k = np.arange(nx * ny, dtype=np.int64)
+    return k % nx, k // nx
 
 
 def _unique_edges(pairs: np.ndarray) -> np.ndarray:

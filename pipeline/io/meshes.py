@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-USD_SUFFIXES = frozenset({".usd", ".usda", ".usdc", ".usdz"})
+from pipeline.io.formats import USD_SUFFIXES
 
 
 class MeshError(Exception):
@@ -313,4 +313,4 @@ def _vertex_uvs(n: int, faces: list[np.ndarray], corner_uvs: list[np.ndarray]) -
     return out
 
 
-__all__ = ["USD_SUFFIXES", "LoadedMesh", "MeshError", "load_mesh"]
+__all__ = ["LoadedMesh", "MeshError", "load_mesh"]
