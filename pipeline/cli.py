@@ -25,6 +25,18 @@ def _load(config: str, overrides: tuple[str, ...]):
         sys.exit(EXIT_INVALID)
 
 
+def _build(config: str, cfg):
+    """The scene of a loaded config; its mesh and pin problems exit 2 like config errors."""
+    from pipeline.config import ConfigError
+    from pipeline.scene.build import build_scene
+
+    try:
+        return build_scene(cfg, config)
+    except ConfigError as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(EXIT_INVALID)
+
+
 def _terminate_as_interrupt() -> None:
     """Let SIGTERM (a farm pre-empting a job) unwind like Ctrl-C, so exporters remove their
     temporary files instead of leaving them behind."""
@@ -64,12 +76,14 @@ def run(configs, out, overrides, quiet):
     from pipeline.run.runner import run_shot
 
     cfgs = [(c, _load(c, overrides)) for c in configs]
+    # every shot's scene first: a mesh that does not load stops the run before any shot
+    scenes = [_build(c, cfg) for c, cfg in cfgs]
     _terminate_as_interrupt()
     progress = not quiet and sys.stderr.isatty()
     failed = False
-    for path, cfg in cfgs:
+    for (path, cfg), scene in zip(cfgs, scenes, strict=True):
         try:
-            res = run_shot(cfg, Path(out), source=path, progress=progress)
+            res = run_shot(cfg, Path(out), source=path, progress=progress, scene=scene)
         except ConfigError as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(EXIT_INVALID)

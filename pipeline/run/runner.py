@@ -123,11 +123,16 @@ def _counters(integ) -> dict:
 
 
 def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
-             progress: bool = False) -> ShotResult:
-    """Simulate one shot and write its outputs and report under ``out_root/<shot>/``."""
+             progress: bool = False, scene: Scene | None = None) -> ShotResult:
+    """Simulate one shot and write its outputs and report under ``out_root/<shot>/``.
+
+    ``scene`` is ``build_scene(cfg, source)`` if the caller built it already (then the
+    report's ``timings.build`` counts only the integrator's setup); else it is built here.
+    """
     out_dir = Path(out_root) / cfg.shot
     t_start = time.perf_counter()
-    scene = build_scene(cfg, source)
+    if scene is None:
+        scene = build_scene(cfg, source)
     integ = scene.make_integrator()   # a ConfigError here, before anything is written
     t_built = time.perf_counter()
     exporters = [make_exporter(kind, out_dir) for kind in cfg.outputs]
