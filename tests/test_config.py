@@ -23,6 +23,7 @@ from pipeline.config import (
 from pipeline.config.curves import make_translation, make_wind
 from pipeline.config.presets import PRESETS
 from pipeline.io.meshes import MeshError, load_mesh
+from pipeline.scene.build import build_scene
 
 DATA = Path(__file__).parent / "data"
 
@@ -109,6 +110,14 @@ def error_of(path: Path, overrides=()) -> ConfigError:
     return info.value
 
 
+def build_error_of(path: Path) -> ConfigError:
+    """The error of a config that validates but whose mesh the scene builder rejects."""
+    cfg = load_config(path)
+    with pytest.raises(ConfigError) as info:
+        build_scene(cfg, str(path))
+    return info.value
+
+
 # --------------------------------------------------------------------------- valid configs
 def test_full_config_round_trips_to_typed_objects(tmp_path):
     cfg = load_config(write(tmp_path, FULL))
@@ -139,7 +148,8 @@ def test_full_config_round_trips_to_typed_objects(tmp_path):
     assert m.springs.bend.stiffness == 10.0 and m.springs.bend.damping == 0.0
 
     # Grid vertex (i, j) is row j*nx + i at origin + i*dx*x + j*dz*z (plane xz).
-    rest = sheet.grid.vertex_positions()
+    mesh = sheet.grid.rest_mesh()
+    rest = mesh.rest
     assert rest.shape == (15, 3)
     np.testing.assert_allclose(rest[0], [0.0, 0.0, 1.0])
     np.testing.assert_allclose(rest[1], [0.25, 0.0, 1.0])
@@ -147,9 +157,9 @@ def test_full_config_round_trips_to_typed_objects(tmp_path):
     np.testing.assert_allclose(rest[14], [1.0, 0.0, 3.0])
     corner, edge, box = sheet.pins
     # 'y' is the grid's second axis, here world z: y_max is the top row (j = 2).
-    assert corner.vertex_indices(rest, sheet.grid).tolist() == [10]
-    assert edge.vertex_indices(rest, sheet.grid).tolist() == [10, 11, 12, 13, 14]
-    assert box.vertex_indices(rest, sheet.grid).tolist() == [0, 1]
+    assert corner.vertex_indices(mesh).tolist() == [10]
+    assert edge.vertex_indices(mesh).tolist() == [10, 11, 12, 13, 14]
+    assert box.vertex_indices(mesh).tolist() == [0, 1]
     motion = make_translation(edge.motion, cfg.frames.start, cfg.fps)
     # Linear key from 0 at frame 1 to 0.3 m at frame 31, i.e. 1 s at 30 fps: 0.3 m/s.
     np.testing.assert_allclose(motion(0.5), [0.15, 0.0, 0.0])
@@ -345,20 +355,22 @@ def test_wind_direction_must_be_nonzero(tmp_path):
 
 
 def test_mesh_pins_checked_after_loading(tmp_path):
+    # The scene builder checks mesh pins against the mesh it reads, at the config's lines.
     text = edit(BASE, 6, "mesh: {path: two_quads.obj}")
-    load_config(write(tmp_path, text))  # indices 0 and 2 exist among the 6 vertices
-    err = error_of(write(tmp_path, edit(text, 13, "- indices: [1, 6]")))
+    path = write(tmp_path, text)
+    build_scene(load_config(path), str(path))  # indices 0 and 2 exist among the 6 vertices
+    err = build_error_of(write(tmp_path, edit(text, 13, "- indices: [1, 6]")))
     assert (err.key_path, err.line) == ("garments.0.pins.0.indices.1", 13)
     assert "out of range" in err.message and "6 vertices" in err.message
-    err = error_of(write(tmp_path, edit(text, 13, "- edge: x_min")))
+    err = build_error_of(write(tmp_path, edit(text, 13, "- edge: x_min")))
     assert err.key_path == "garments.0.pins.0.edge" and "need a grid" in err.message
-    err = error_of(write(tmp_path, edit(text, 13, "- box: {min: [5, 5, 5], max: [6, 6, 6]}")))
+    err = build_error_of(write(tmp_path, edit(text, 13, "- box: {min: [5, 5, 5], max: [6, 6, 6]}")))
     assert err.key_path == "garments.0.pins.0.box" and "contains no vertex" in err.message
 
 
 def test_unreadable_mesh_becomes_config_error(tmp_path):
     (tmp_path / "broken.obj").write_text("v 0 0 0\nv 1 0 0\nf 1 2 3\n")
-    err = error_of(write(tmp_path, edit(BASE, 6, "mesh: {path: broken.obj}")))
+    err = build_error_of(write(tmp_path, edit(BASE, 6, "mesh: {path: broken.obj}")))
     assert (err.key_path, err.line) == ("garments.0.mesh.path", 6)
     assert "out of range" in err.message
 

@@ -74,6 +74,45 @@ class ConfigError(Exception):
                    from_override=first.from_override, errors=errors)
 
 
+class ConfigSource:
+    """Where a loaded config's values came from: its file, the YAML line of every key path
+    and the key paths that ``--set`` overrides gave.
+
+    ``load_config`` makes one per file and the ``ShotConfig`` it returns keeps it (outside its
+    fields: not dumped, hashed or compared), so that problems found later, by the scene
+    builder, are reported at the line just as validation errors are.
+
+    Parameters
+    ----------
+    file : str
+        The config file as given to ``load_config``.
+    lines : dict
+        1-based line of each key path (tuples of keys and list indices).
+    """
+
+    def __init__(self, file: str, lines: dict[KeyPath, int]) -> None:
+        self.file = file
+        self.lines = lines
+        self.overridden: set[KeyPath] = set()
+
+    def is_override(self, path: KeyPath) -> bool:
+        """Whether ``path`` or a mapping above it was set by an override."""
+        return any(path[:k] in self.overridden for k in range(len(path) + 1))
+
+    def line(self, path: KeyPath) -> int | None:
+        """The line of ``path``, else of its nearest ancestor that has one, else None."""
+        for k in range(len(path), 0, -1):
+            if path[:k] in self.lines:
+                return self.lines[path[:k]]
+        return None
+
+    def error(self, path: KeyPath, message: str) -> ConfigError:
+        """A ``ConfigError`` at key path ``path``: its line, or no line if it was overridden."""
+        over = self.is_override(path)
+        return ConfigError(self.file, None if over else self.line(path),
+                           ".".join(str(p) for p in path), message, from_override=over)
+
+
 class _At(ValueError):
     """A validation failure located ``where`` below the model whose validator raised it."""
 

@@ -19,9 +19,8 @@ from pydantic import (
     ValidationError,
 )
 
-from pipeline.config.errors import ConfigError, KeyPath
-from pipeline.config.schema import _COLLIDER_TYPES, ShotConfig, _pin_problems
-from pipeline.io.meshes import MeshError, load_mesh
+from pipeline.config.errors import ConfigError, ConfigSource, KeyPath
+from pipeline.config.schema import _COLLIDER_TYPES, ShotConfig
 
 
 # --------------------------------------------------------------------------- YAML + lines
@@ -34,29 +33,6 @@ _Loader.add_implicit_resolver(
     re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
     list("-+0123456789"),
 )
-
-
-class _Source:
-    """Where values came from: YAML line numbers per key path, and the ``--set`` paths."""
-
-    def __init__(self, file: str, lines: dict[KeyPath, int]) -> None:
-        self.file = file
-        self.lines = lines
-        self.overridden: set[KeyPath] = set()
-
-    def is_override(self, path: KeyPath) -> bool:
-        return any(path[:k] in self.overridden for k in range(len(path) + 1))
-
-    def line(self, path: KeyPath) -> int | None:
-        for k in range(len(path), 0, -1):
-            if path[:k] in self.lines:
-                return self.lines[path[:k]]
-        return None
-
-    def error(self, path: KeyPath, message: str) -> ConfigError:
-        over = self.is_override(path)
-        return ConfigError(self.file, None if over else self.line(path),
-                           ".".join(str(p) for p in path), message, from_override=over)
 
 
 def _index_node(node: yaml.Node, path: KeyPath, lines: dict[KeyPath, int],
@@ -86,7 +62,7 @@ def _index_node(node: yaml.Node, path: KeyPath, lines: dict[KeyPath, int],
             _index_node(item, path + (k,), lines, problems)
 
 
-def _parse_yaml(file: str, text: str) -> tuple[Any, _Source]:
+def _parse_yaml(file: str, text: str) -> tuple[Any, ConfigSource]:
     loader = _Loader(text)
     try:
         node = loader.get_single_node()
@@ -110,11 +86,11 @@ def _parse_yaml(file: str, text: str) -> tuple[Any, _Source]:
         raise ConfigError.collect([
             ConfigError(file, line, ".".join(map(str, p)), msg) for p, line, msg in problems
         ])
-    return data, _Source(file, lines)
+    return data, ConfigSource(file, lines)
 
 
 # --------------------------------------------------------------------------- overrides
-def _apply_override(data: dict, text: str, source: _Source) -> None:
+def _apply_override(data: dict, text: str, source: ConfigSource) -> None:
     """Apply one ``key.path=value`` override in place (value parsed as YAML)."""
 
     def fail(message: str) -> ConfigError:
@@ -198,7 +174,7 @@ def _short(value: Any) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
-def _map_errors(exc: ValidationError, source: _Source) -> list[ConfigError]:
+def _map_errors(exc: ValidationError, source: ConfigSource) -> list[ConfigError]:
     out: list[ConfigError] = []
     raw = exc.errors(include_url=False)
     for e in raw:
@@ -236,22 +212,6 @@ def _map_errors(exc: ValidationError, source: _Source) -> list[ConfigError]:
     return out
 
 
-def _check_mesh_garments(cfg: ShotConfig, source: _Source) -> list[ConfigError]:
-    """Load every mesh garment once to check that it reads and that its pins fit it."""
-    errors = []
-    for k, g in enumerate(cfg.garments):
-        if g.mesh is None:
-            continue
-        try:
-            mesh = load_mesh(g.mesh.path, g.mesh.prim, g.mesh.scale)
-        except MeshError as exc:
-            errors.append(source.error(("garments", k, "mesh", "path"), str(exc)))
-            continue
-        for where, message in _pin_problems(g.pins, mesh.vertices, None):
-            errors.append(source.error(("garments", k, "pins") + where, message))
-    return errors
-
-
 # --------------------------------------------------------------------------- public API
 def load_config(path: str | Path, overrides: Sequence[str] = ()) -> ShotConfig:
     """Read, override and validate a shot config.
@@ -268,12 +228,15 @@ def load_config(path: str | Path, overrides: Sequence[str] = ()) -> ShotConfig:
     Returns
     -------
     ShotConfig
-        The frozen, validated config.
+        The frozen, validated config. It keeps where its values came from (``ShotConfig.error``
+        names the line), for the problems only the scene builder can find: a mesh file that
+        does not load, pins that do not fit a mesh's vertices.
 
     Raises
     ------
     ConfigError
-        For every problem found (``ConfigError.errors`` lists them all).
+        For every problem found in the config itself (``ConfigError.errors`` lists them all).
+        Mesh files are not read here (only checked to exist and be readable).
     """
     file = str(path)
     path = Path(path)
@@ -299,13 +262,10 @@ def load_config(path: str | Path, overrides: Sequence[str] = ()) -> ShotConfig:
             source.error(p, f"non-finite number {v} is not allowed") for p, v in non_finite
         ])
     try:
-        cfg = ShotConfig.model_validate(data, context={"base_dir": path.resolve().parent})
+        return ShotConfig.model_validate(data, context={"base_dir": path.resolve().parent,
+                                                        "source": source})
     except ValidationError as exc:
         raise ConfigError.collect(_map_errors(exc, source)) from None
-    errors = _check_mesh_garments(cfg, source)
-    if errors:
-        raise ConfigError.collect(errors)
-    return cfg
 
 
 def config_schema() -> dict:

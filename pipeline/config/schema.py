@@ -10,13 +10,18 @@ and the key path, e.g.::
 Units are SI throughout (m, kg, s, N); each field's description states its unit and the JSON
 Schema from ``config_schema()`` carries them to editors.
 
+The config is validated from its own values only: mesh files are checked to exist and be
+readable, but they are read by the scene builder, which also checks that mesh pins fit the
+loaded vertices (``pin_problems``) and reports that at the line through ``ShotConfig.error``.
+
 Grid conventions (shared with the scene builder)
 ------------------------------------------------
 A grid garment has ``resolution = (nx, ny)`` vertices along its *first* and *second* axis:
 ``plane: xy`` -> (x, y), ``xz`` -> (x, z), ``yz`` -> (y, z). Pin names always say ``x`` for the
 first axis and ``y`` for the second, whatever the plane. Vertex ``(i, j)`` has index
-``j * nx + i`` and rest position ``origin + i * size[0] / (nx - 1) * e1 + j * size[1] / (ny - 1)
-* e2``; ``GridConfig.vertex_positions()`` computes exactly this.
+``j * nx + i``; the layout (indices and rest positions) is ``solvers.mesh.grid``'s, which
+``GridConfig.rest_mesh()`` calls, so grid pins are validated and selected on the simulation's
+own vertices.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ from pydantic import (
     ConfigDict,
     Field,
     GetJsonSchemaHandler,
+    PrivateAttr,
     Strict,
     ValidationInfo,
     field_validator,
@@ -42,9 +48,10 @@ from pydantic.json_schema import JsonSchemaValue
 from pydantic_core import core_schema as cs
 
 from pipeline.config.curves import Curve, Gusts
-from pipeline.config.errors import KeyPath, _At, _unknown
+from pipeline.config.errors import ConfigError, ConfigSource, KeyPath, _At, _unknown
 from pipeline.config.presets import PRESETS
-from pipeline.io.meshes import USD_SUFFIXES
+from pipeline.io.formats import USD_SUFFIXES
+from solvers.mesh import TriMesh, grid, grid_coordinates
 
 # --------------------------------------------------------------------------- field types
 Float = Annotated[float, Strict()]
@@ -178,27 +185,10 @@ class GridConfig(_Model):
         """``nx * ny``."""
         return self.resolution[0] * self.resolution[1]
 
-    @property
-    def axes(self) -> tuple[int, int]:
-        """World axis indices (0 = x, 1 = y, 2 = z) of the grid's first and second axis."""
-        return {"xy": (0, 1), "xz": (0, 2), "yz": (1, 2)}[self.plane]
-
-    def vertex_positions(self) -> np.ndarray:
-        """Rest positions in m, shape ``(nx * ny, 3)``; vertex ``(i, j)`` at row ``j*nx + i``."""
-        nx, ny = self.resolution
-        a, b = self.axes
-        u = np.linspace(0.0, self.size[0], nx)
-        v = np.linspace(0.0, self.size[1], ny)
-        x = np.tile(np.asarray(self.origin, dtype=np.float64), (nx * ny, 1))
-        x[:, a] += np.tile(u, ny)
-        x[:, b] += np.repeat(v, nx)
-        return x
-
-    def grid_ij(self) -> tuple[np.ndarray, np.ndarray]:
-        """Per-vertex grid coordinates ``(i, j)``, each shape ``(nx * ny,)``."""
-        nx, ny = self.resolution
-        k = np.arange(nx * ny)
-        return k % nx, k // nx
+    def rest_mesh(self) -> TriMesh:
+        """The garment's rest mesh, laid out by ``solvers.mesh.grid``: ``nx * ny`` vertices
+        (rest positions in m, vertex ``(i, j)`` at row ``j * nx + i``), its cells as quads."""
+        return grid(self.size, self.resolution, self.origin, self.plane)
 
 
 class MeshConfig(_Model):
@@ -293,26 +283,28 @@ class PinConfig(_Model):
         """Which selector is used: ``'corner'``, ``'edge'``, ``'indices'`` or ``'box'``."""
         return next(k for k in ("corner", "edge", "indices", "box") if getattr(self, k) is not None)
 
-    def vertex_indices(self, rest: np.ndarray, grid: GridConfig | None = None) -> np.ndarray:
-        """The pinned vertex indices, sorted, int64.
+    def vertex_indices(self, mesh: TriMesh) -> np.ndarray:
+        """The pinned vertex indices, sorted, int64, shape ``(k,)``.
 
         Parameters
         ----------
-        rest : ndarray, shape (n, 3)
-            Rest positions in m (``grid.vertex_positions()`` or the loaded mesh's vertices).
-        grid : GridConfig, optional
-            Required for ``corner`` and ``edge`` pins.
+        mesh : TriMesh
+            The garment's rest mesh (``GridConfig.rest_mesh()`` or the loaded mesh file);
+            boxes test its rest positions (m), ``corner`` and ``edge`` need a grid (its
+            ``grid_shape``). ``indices`` are returned as given, even out of range (see
+            ``pin_problems``).
         """
         if self.indices is not None:
             return np.unique(np.asarray(self.indices, dtype=np.int64))
         if self.box is not None:
             lo = np.asarray(self.box.min) - BOX_TOLERANCE
             hi = np.asarray(self.box.max) + BOX_TOLERANCE
+            rest = mesh.rest
             return np.flatnonzero(np.all((rest >= lo) & (rest <= hi), axis=1)).astype(np.int64)
-        if grid is None:
+        if mesh.grid_shape is None:
             raise ValueError(f"{self.selector} pins need a grid garment")
-        nx, ny = grid.resolution
-        i, j = grid.grid_ij()
+        nx, ny = mesh.grid_shape
+        i, j = grid_coordinates(nx, ny)
         last = {"x": nx - 1, "y": ny - 1}
         names = self.corner if self.corner is not None else (self.edge,)
         mask = np.ones(len(i), dtype=bool)
@@ -323,14 +315,15 @@ class PinConfig(_Model):
         return np.flatnonzero(mask).astype(np.int64)
 
 
-def _pin_problems(
-    pins: Sequence[PinConfig], rest: np.ndarray, grid: GridConfig | None
-) -> list[tuple[KeyPath, str]]:
-    """Pin entries that select nothing or out-of-range vertices, as (sub-path, message)."""
-    n = len(rest)
+def pin_problems(pins: Sequence[PinConfig], mesh: TriMesh) -> list[tuple[KeyPath, str]]:
+    """The pin entries that do not fit ``mesh`` (the garment's rest mesh), as (key path below
+    the garment's ``pins``, message): corner or edge pins on a mesh that is not a grid, vertex
+    indices out of range, boxes that contain no vertex. Empty when every pin selects at least
+    one existing vertex."""
+    n = mesh.n_vertices
     problems: list[tuple[KeyPath, str]] = []
     for k, pin in enumerate(pins):
-        if pin.selector in ("corner", "edge") and grid is None:
+        if pin.selector in ("corner", "edge") and mesh.grid_shape is None:
             problems.append(((k, pin.selector),
                              f"{pin.selector} pins need a grid garment; use indices or box"))
         elif pin.indices is not None:
@@ -338,7 +331,7 @@ def _pin_problems(
                 if idx >= n:
                     problems.append(((k, "indices", m), f"vertex index {idx} out of range: the "
                                      f"garment has {n} vertices (0..{n - 1})"))
-        elif pin.box is not None and len(pin.vertex_indices(rest, grid)) == 0:
+        elif pin.box is not None and len(pin.vertex_indices(mesh)) == 0:
             problems.append(((k, "box"), f"box {list(pin.box.min)}..{list(pin.box.max)} m "
                              "contains no vertex of the garment"))
     return problems
@@ -540,11 +533,11 @@ class GarmentConfig(_Model):
             where = ("mesh",) if self.grid is not None else ()
             raise _At(where, f"give exactly one of grid, mesh ({got})")
         if self.grid is not None:
-            problems = _pin_problems(self.pins, self.grid.vertex_positions(), self.grid)
+            problems = pin_problems(self.pins, self.grid.rest_mesh())
             if problems:
                 where, message = problems[0]
                 raise _At(("pins",) + where, message)
-        # Mesh pins are checked by load_config once the mesh is loaded.
+        # Mesh pins are checked by the scene builder, against the mesh it reads.
         return self
 
 
@@ -694,7 +687,14 @@ class ContactConfig(_Model):
 
 # --------------------------------------------------------------------------- the shot
 class ShotConfig(_Model):
-    """A whole shot: timing, global forces, solver, garments, wind and outputs."""
+    """A whole shot: timing, global forces, solver, garments, wind and outputs.
+
+    One loaded by ``load_config`` also keeps where its values came from (a ``ConfigSource``:
+    file, YAML lines, ``--set`` paths) for ``error``. That is not one of its fields: it is not
+    dumped or hashed, and two configs with equal fields are equal wherever they came from.
+    """
+
+    _source: ConfigSource | None = PrivateAttr(None)
 
     shot: Identifier = Field(description="Shot name, [A-Za-z0-9_.-]+.")
     fps: PositiveFloat = Field(24.0, description="Frames per second (1/s), > 0.")
@@ -760,6 +760,26 @@ class ShotConfig(_Model):
                           f"{seen[c.name]})")
             seen[c.name] = k
         return colliders
+
+    @model_validator(mode="after")
+    def _remember_source(self, info: ValidationInfo) -> ShotConfig:
+        self._source = (info.context or {}).get("source")
+        return self
+
+    def __eq__(self, other: object) -> bool:
+        # the fields only: pydantic's own __eq__ would also compare the private _source
+        if not isinstance(other, ShotConfig):
+            return NotImplemented
+        return type(self) is type(other) and self.__dict__ == other.__dict__
+
+    def error(self, path: KeyPath, message: str, file: str = "<config>") -> ConfigError:
+        """A ``ConfigError`` about the value at key ``path``, e.g. ``("garments", 0, "pins",
+        1, "box")``: at its file and line if this config came from ``load_config`` (no line,
+        marked ``from --set``, if an override gave the value), else in ``file``, line
+        unknown."""
+        if self._source is not None:
+            return self._source.error(path, message)
+        return ConfigError(file, None, ".".join(str(p) for p in path), message)
 
     @property
     def dt(self) -> float:

@@ -1,5 +1,10 @@
 """From a validated shot config to a frozen solver model, building only what the shot needs.
 
+The builder reads the mesh files (once each, ``MeshFiles``) and checks what needs them: that
+each loads as cloth and that its garment's pins fit its vertices (``pin_problems``). Those
+problems are ``ConfigError``s at the config's file, line and key path, raised before anything
+is simulated.
+
 No wind configured: no wind term. A spring set switched off: no such set. Air drag 0: no drag
 term. An explicit integrator: no assembler, so no Jacobian is ever built (the integrators
 create their assembler only when they are implicit).
@@ -13,10 +18,13 @@ import numpy as np
 
 from pipeline.config import ConfigError, ContinuumConfig, GarmentConfig, ShotConfig
 from pipeline.config.curves import make_translation, make_wind
+from pipeline.config.errors import KeyPath
+from pipeline.config.schema import pin_problems
 from pipeline.scene.info import GarmentTopology, ShotInfo
+from pipeline.scene.mesh_files import MeshFiles
 from solvers.forces import AirDrag, ForceTerm, Gravity, SpringSet, Wind
 from solvers.integrators import Integrator, make_integrator
-from solvers.mesh import TriMesh, grid, mesh_springs, vertex_areas
+from solvers.mesh import TriMesh, mesh_springs, vertex_areas
 from solvers.model import ClothModel, PinGroup, Pins
 from solvers.monitor import StabilityMonitor
 
@@ -84,18 +92,30 @@ class Scene:
                               f"{cfg.integrator.name} cannot run this shot: {exc}") from exc
 
 
-def _garment_mesh(g: GarmentConfig, key: str, source: str) -> TriMesh:
+def _garment_mesh(g: GarmentConfig, key: KeyPath, meshes: MeshFiles) -> TriMesh:
     if g.grid is not None:
-        gr = g.grid
-        return grid(gr.size, gr.resolution, gr.origin, gr.plane)
-    from pipeline.io.meshes import MeshError, load_mesh
-
-    try:
-        m = load_mesh(g.mesh.path, g.mesh.prim, g.mesh.scale)
-    except MeshError as exc:
-        raise ConfigError(source, None, f"{key}.mesh.path",
-                          str(exc)) from None
+        return g.grid.rest_mesh()
+    m = meshes.load(g.mesh, key + ("mesh",))
     return TriMesh(m.vertices, m.triangles, m.quads, m.uvs)
+
+
+def _garment_meshes(cfg: ShotConfig, meshes: MeshFiles, source: str) -> list[TriMesh]:
+    """Each garment's rest mesh, its pins checked against it; every problem of every garment
+    in one ``ConfigError``."""
+    out, errors = [], []
+    for gi, g in enumerate(cfg.garments):
+        key = ("garments", gi)
+        try:
+            mesh = _garment_mesh(g, key, meshes)
+        except ConfigError as exc:
+            errors.append(exc)
+            continue
+        errors += [cfg.error(key + ("pins",) + where, message, source)
+                   for where, message in pin_problems(g.pins, mesh)]
+        out.append(mesh)
+    if errors:
+        raise ConfigError.collect(errors)
+    return out
 
 
 def _vertex_masses(g: GarmentConfig, mesh: TriMesh) -> np.ndarray:
@@ -155,23 +175,32 @@ def _spring_constants(g: GarmentConfig, mesh: TriMesh, edges: dict[str, np.ndarr
 
 
 def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
-    """The solver model of a shot, with only the force terms it uses. ``source`` names the
-    config file in errors."""
+    """The solver model of a shot, with only the force terms it uses.
+
+    Parameters
+    ----------
+    cfg : ShotConfig
+        The validated shot. Errors name its file and line when it came from ``load_config``.
+    source : str
+        The config file, for errors about a ``cfg`` that does not know its own file.
+
+    Raises
+    ------
+    ConfigError
+        A mesh file that does not load, pins that do not fit their garment's mesh (all such
+        problems together), or a collider the solver cannot use.
+    """
+    meshes = MeshFiles(cfg, source)
+    garment_meshes = _garment_meshes(cfg, meshes, source)
     parts, rests, tris, quads, uvs, masses, pins = [], [], [], [], [], [], []
     springs: dict[str, list] = {name: [] for name in SPRING_SETS}
     continuum: list[ForceTerm] = []
     offset = 0
-    for gi, g in enumerate(cfg.garments):
-        key = f"garments.{gi}"
-        mesh = _garment_mesh(g, key, source)
+    for g, mesh in zip(cfg.garments, garment_meshes, strict=True):
         mass = _vertex_masses(g, mesh)
         pinned = []
-        for pi, pin in enumerate(g.pins):
-            idx = pin.vertex_indices(mesh.rest, g.grid)
-            if len(idx) == 0 or idx.max() >= mesh.n_vertices:
-                raise ConfigError(source, None, f"{key}.pins.{pi}",
-                                  "selects no vertex of the garment"
-                                  if len(idx) == 0 else "names a vertex that does not exist")
+        for pin in g.pins:
+            idx = pin.vertex_indices(mesh)   # not empty, in range: checked by pin_problems
             # a vertex named by two pin entries (an edge and its corner) follows the first
             idx = np.setdiff1d(idx, np.concatenate(pinned) if pinned else [])
             pinned.append(idx)
@@ -227,7 +256,7 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
         free = np.ones(n, bool)
         free[pin_set.indices] = False
         extra, projections, collider_infos = contact_setup(cfg, merged, mass, free, terms,
-                                                            source)
+                                                            source, meshes)
         terms.extend(extra)
     model = ClothModel(merged, mass, tuple(terms), pin_set, projections)
     return Scene(cfg, model, tuple(parts), wind, collider_infos, str(source))

@@ -29,9 +29,10 @@ from collections.abc import Callable
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.config import ConfigError, ShotConfig
+from pipeline.config import ShotConfig
 from pipeline.config.curves import make_translation
 from pipeline.scene.info import ColliderInfo
+from pipeline.scene.mesh_files import MeshFiles
 from solvers.colliders import Box, Capsule, Collider, Plane, Sphere, TriangleMeshCollider
 from solvers.contact import Contact, ContactProjection, SelfContact
 from solvers.forces import SpringSet
@@ -119,12 +120,15 @@ def _display(col: Collider):
     return col.vertices, col.triangles.astype(np.int32), {}
 
 
-def _collider(c, key: str, frame_start: float, fps: float, source: str) -> Collider:
+def _collider(cfg: ShotConfig, k: int, meshes: MeshFiles, source: str) -> Collider:
+    """The solver collider of ``cfg.colliders[k]``; ``ConfigError`` (its line) if unusable."""
+    c = cfg.colliders[k]
+    key = ("colliders", k)
     kind = c.type
     if kind == "plane":
         normal = np.asarray(c.normal)
         if not np.linalg.norm(normal) > 0:
-            raise ConfigError(source, None, f"{key}.normal", "plane normal must be nonzero")
+            raise cfg.error(key + ("normal",), "plane normal must be nonzero", source)
         pivot = np.asarray(c.point)
         geom = dict(point=c.point, normal=normal)
         cls = Plane
@@ -138,20 +142,16 @@ def _collider(c, key: str, frame_start: float, fps: float, source: str) -> Colli
     elif kind == "capsule":
         a, b = np.asarray(c.a), np.asarray(c.b)
         if np.linalg.norm(b - a) == 0:
-            raise ConfigError(source, None, f"{key}.b", "capsule ends a and b must differ")
+            raise cfg.error(key + ("b",), "capsule ends a and b must differ", source)
         pivot, cls = 0.5 * (a + b), Capsule
         geom = dict(a=a, b=b, radius=c.radius)
     else:
-        from pipeline.io.meshes import MeshError, load_mesh
-
-        try:
-            m = load_mesh(c.path, c.prim, c.scale)
-        except MeshError as exc:
-            raise ConfigError(source, None, f"{key}.path", str(exc)) from None
+        m = meshes.load(c, key)
         pivot = 0.5 * (m.vertices.min(axis=0) + m.vertices.max(axis=0))
         cls = TriangleMeshCollider
         geom = dict(vertices=m.vertices, triangles=m.triangles)
-    return cls(**geom, name=c.name, transform=_motion(c.motion, pivot, frame_start, fps))
+    return cls(**geom, name=c.name,
+               transform=_motion(c.motion, pivot, cfg.frames.start, cfg.fps))
 
 
 def _spring_stiffness(terms, n: int) -> np.ndarray:
@@ -165,16 +165,18 @@ def _spring_stiffness(terms, n: int) -> np.ndarray:
 
 
 def contact_setup(cfg: ShotConfig, mesh: TriMesh, mass: np.ndarray, free: np.ndarray,
-                  terms_so_far=(), source: str = "<config>"):
+                  terms_so_far=(), source: str = "<config>", meshes: MeshFiles | None = None):
     """(terms, projections, collider infos) for a shot with colliders or self-collision;
-    ``terms_so_far`` are the cloth's own terms (their springs set the default stiffness)."""
+    ``terms_so_far`` are the cloth's own terms (their springs set the default stiffness).
+    Mesh colliders are read through ``meshes``, the build's ``MeshFiles`` (a new one if
+    None)."""
     h = cfg.dt
     explicit = not INTEGRATORS[cfg.integrator.name].implicit
     ct = cfg.contact
     n = len(mass)
     terms, projections, infos = [], [], []
-    colliders = [_collider(c, f"colliders.{k}", cfg.frames.start, cfg.fps, source)
-                 for k, c in enumerate(cfg.colliders)]
+    meshes = meshes if meshes is not None else MeshFiles(cfg, source)
+    colliders = [_collider(cfg, k, meshes, source) for k in range(len(cfg.colliders))]
     if colliders:
         k_c = np.full(n, ct.stiffness) if ct.stiffness is not None else \
             (0.5 * mass / h**2 if explicit
