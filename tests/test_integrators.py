@@ -21,7 +21,7 @@ from models import (
     spring_mass,
 )
 
-from solvers.integrators import INTEGRATORS, make_integrator
+from solvers.integrators import INTEGRATORS, ImplicitIntegrator, make_integrator
 from solvers.model import PinGroup, State
 from solvers.monitor import stiffness_bounds
 
@@ -298,3 +298,52 @@ def test_step_advances_time_and_keeps_input():
         assert isinstance(new, State) and new.t == pytest.approx(s.t + 0.005)
         np.testing.assert_array_equal(s.x, x0)  # the input state is not modified
         np.testing.assert_array_equal(s.v, v0)
+
+
+# ------------------------------------------------------------------ work counters
+
+BASE_COUNTERS = {"n_steps", "n_force_evals", "n_unconverged", "n_assemblies"}
+IMPLICIT_COUNTERS = BASE_COUNTERS | {"n_linear_solves", "linear_iterations", "n_newton"}
+PROJECTIVE_COUNTERS = BASE_COUNTERS | {"n_iterations", "n_linear_solves", "n_factorizations",
+                                       "n_restarts"}
+# force evaluations a step of the methods that take a fixed number (RK4: its four stages;
+# the linearized implicit methods and projective: one at the linearization point)
+FORCE_EVALS_PER_STEP = {"explicit_euler": 1, "symplectic_euler": 1, "verlet": 2, "rk4": 4,
+                        "backward_euler": 1, "bdf2": 1, "projective": 1}
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_counters_after_a_few_steps(name):
+    model = pinned_sheet()
+    # cg: a linear solve takes several iterations, so the iteration total is not the count
+    integ = make_integrator(name, model, linear_solver="cg")
+    steps = 4
+    run(integ, perturbed(model), 0.01, steps)
+    c = integ.counters()
+    assert all(type(v) is int and v >= 0 for v in c.values()), c
+    assert c["n_steps"] == steps and c["n_unconverged"] == 0
+    if name in FORCE_EVALS_PER_STEP:
+        assert c["n_force_evals"] == FORCE_EVALS_PER_STEP[name] * steps
+    if isinstance(integ, ImplicitIntegrator):
+        assert set(c) == IMPLICIT_COUNTERS
+        # the linear solver's own counts agree with the integrator's
+        assert c["n_linear_solves"] == integ.solver.n_solves >= steps
+        assert c["linear_iterations"] == integ.solver.total_iterations > c["n_linear_solves"]
+        # one assembly (Jacobians at the linearization point) for every linear solve
+        assert c["n_assemblies"] == c["n_linear_solves"]
+        if name == "implicit_euler_newton":
+            # a solve per Newton iteration; a residual at the start of a step and after each
+            assert c["n_newton"] == c["n_linear_solves"]
+            assert c["n_force_evals"] == steps + c["n_newton"]
+        else:
+            assert c["n_newton"] == 0 and c["n_linear_solves"] == steps
+    elif name == "projective":
+        assert set(c) == PROJECTIVE_COUNTERS and c["n_assemblies"] == 0
+        # tolerance 0 and 10 iterations, far from round-off: every step runs all of them,
+        # each with at least one solve on the one factorization (one step size)
+        assert c["n_iterations"] == steps * integ.opts["iterations"]
+        assert c["n_linear_solves"] >= c["n_iterations"] and c["n_factorizations"] == 1
+    else:
+        assert set(c) == BASE_COUNTERS and c["n_assemblies"] == 0
+    c["n_steps"] = -1        # a snapshot, not a view of the integrator
+    assert integ.counters()["n_steps"] == steps

@@ -23,9 +23,10 @@ class Integrator:
     monitor : a StabilityMonitor run after every step, or None.
     options : method options (see each class's ``options``); unknown names are errors.
 
-    Work counters: ``n_steps``, ``n_force_evals``; implicit methods add ``n_linear_solves``,
-    ``linear_iterations`` (total), ``n_unconverged`` (solves or Newton loops that missed their
-    tolerance), ``n_newton``; ``last_iterations`` and ``last_residual`` describe the last step.
+    Work counters, all read through ``counters()``: ``n_steps``, ``n_force_evals``,
+    ``n_unconverged`` (solves or Newton loops that missed their tolerance), ``n_assemblies``;
+    each method adds its own (see its class). ``last_iterations`` and ``last_residual``
+    describe the last step.
     """
 
     name = "base"
@@ -90,3 +91,13 @@ class Integrator:
             return 0.9 * gamma / w2, "or use an implicit integrator (backward_euler)"
         return 0.9 * self.stability_extent / np.sqrt(w2), \
             "or use an implicit integrator (backward_euler)"
+
+    def counters(self) -> dict[str, int]:
+        """The work done so far, by counter name (the keys of a shot report's ``work``).
+
+        Every method reports ``n_steps``, ``n_force_evals``, ``n_unconverged`` and
+        ``n_assemblies`` (sparse-system assemblies, 0 for a method that assembles none);
+        subclasses add their own counters to this dict.
+        """
+        return {"n_steps": int(self.n_steps), "n_force_evals": int(self.n_force_evals),
+                "n_unconverged": int(self.n_unconverged), "n_assemblies": 0}

@@ -50,6 +50,15 @@ class ImplicitIntegrator(Integrator):
                 self.limiter = StrainLimiter(list(structural), inv_mass,
                                              self.opts["strain_limit"], membranes=membranes)
 
+    def counters(self) -> dict[str, int]:
+        """The base counters with ``n_assemblies`` from the assembler, plus
+        ``n_linear_solves``, ``linear_iterations`` (summed over the solves) and ``n_newton``
+        (Newton iterations, 0 for the linearized methods)."""
+        return {**super().counters(), "n_assemblies": int(self.assembler.n_assemblies),
+                "n_linear_solves": int(self.n_linear_solves),
+                "linear_iterations": int(self.linear_iterations),
+                "n_newton": int(self.n_newton)}
+
     def _post_step(self, new: State, h: float) -> State:
         if self.limiter is None:
             return new

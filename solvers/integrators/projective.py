@@ -242,7 +242,7 @@ class Projective(Integrator):
         Φ rises) or "none" (plain local/global alternation, Φ decreases at every iteration).
     compiled : None, True or False: the numba local step (None: where available).
 
-    Work counters: ``n_steps``, ``n_force_evals``, ``n_iterations`` (total),
+    Work counters (``counters()``): the base ones, ``n_iterations`` (total),
     ``n_linear_solves`` (solves with the factorization), ``n_factorizations``, ``n_restarts``
     (Chebyshev restarts, L-BFGS steps that needed backtracking); ``last_iterations`` is the
     last step's iteration count, ``last_residual`` its last relative decrease of Φ and
@@ -581,6 +581,14 @@ class Projective(Integrator):
         self.last_residual = float(rel)
         self.last_potentials = phis
         return State(x, (x - x0) / h, t_new)
+
+    def counters(self) -> dict[str, int]:
+        """The base counters plus ``n_iterations``, ``n_linear_solves``, ``n_factorizations``
+        and ``n_restarts`` (see the class docstring)."""
+        return {**super().counters(), "n_iterations": int(self.n_iterations),
+                "n_linear_solves": int(self.n_linear_solves),
+                "n_factorizations": int(self.n_factorizations),
+                "n_restarts": int(self.n_restarts)}
 
     def _stop(self, phis) -> tuple[bool, float]:
         """Relative decrease of the last iteration, and whether it is below tolerance."""
