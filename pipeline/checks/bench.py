@@ -25,12 +25,13 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.io.atomic import atomic_path
+from pipeline.run.stepping import Stepped, step_frames
 from solvers.forces import Gravity, SpringSet
 from solvers.integrators import INTEGRATORS, make_integrator
 from solvers.linear import LINEAR_SOLVERS, pardiso_available
 from solvers.mesh import grid, grid_springs, lumped_masses
 from solvers.model import ClothModel, PinGroup, Pins
-from solvers.monitor import DivergenceError, StabilityMonitor
+from solvers.monitor import StabilityMonitor
 
 DT = 1.0 / 24.0                      # s
 STIFFNESS = {"structural": 1000.0, "shear": 1000.0, "bend": 100.0}   # N/m
@@ -89,26 +90,16 @@ class _Timer:
         return timed
 
 
-def _simulate(model, integ, frames, record=None):
-    """Run ``frames`` steps; returns (state, seconds in the steps, frames done, divergence or
-    None). ``record``, a list, gets the positions of every frame from the initial one (the
-    copies are not timed)."""
+def _simulate(model, integ, frames, record=None) -> Stepped:
+    """Run ``frames`` steps of ``DT`` from the sheet's initial state (``Stepped.seconds``:
+    the time in the steps only). ``record``, a list, gets the positions of every frame from
+    the initial one."""
     state = model.initial_state()
-    if record is not None:
-        record.append(state.x.copy())
-    wall = 0.0
-    done = 0
-    for _ in range(frames):
-        t0 = time.perf_counter()
-        try:
-            state = integ.step(state, DT)
-        except DivergenceError as exc:
-            return state, wall + time.perf_counter() - t0, done, exc
-        wall += time.perf_counter() - t0
-        done += 1
-        if record is not None:
-            record.append(state.x.copy())
-    return state, wall, done, None
+    if record is None:
+        return step_frames(integ, state, DT, range(1, frames + 1))
+    record.append(state.x.copy())
+    return step_frames(integ, state, DT, range(1, frames + 1),
+                       on_frame=lambda _frame, s, _work: record.append(s.x.copy()))
 
 
 def reference_trajectory(resolution: int, frames: int, cache_dir: Path | None = None):
@@ -124,9 +115,9 @@ def reference_trajectory(resolution: int, frames: int, cache_dir: Path | None = 
                             newton_tolerance=REFERENCE_TOLERANCE,
                             max_newton_iterations=REFERENCE_MAX_ITERATIONS)
     record: list[np.ndarray] = []
-    _, _, _, exc = _simulate(model, integ, frames, record)
-    if exc is not None:
-        raise exc
+    run = _simulate(model, integ, frames, record)
+    if run.divergence is not None:
+        raise run.divergence
     traj = np.array(record)
     if path is not None:
         with atomic_path(path) as tmp:
@@ -238,13 +229,15 @@ def run_bench(sizes=(33, 65, 129), integrators=None, linear_solvers=None, frames
                 asm = _Timer(integ.assembler, ("jacobians", "system", "reduced"))
                 solve = _Timer(integ.solver, ("solve",))
             record: list[np.ndarray] | None = [] if ref is not None else None
-            state, wall, done, exc = _simulate(model, integ, frames, record)
+            run = _simulate(model, integ, frames, record)
+            state, wall, done, exc = run.state, run.seconds, run.frames, run.divergence
+            counters = integ.counters()
             row = dict.fromkeys(COLUMNS, "")
             row.update(size=size, n_vertices=model.n, integrator=name,
                        linear_solver=ls or "", frames=done,
                        options=" ".join(f"{k}={v}" for k, v in extra.items()
                                         if k != "newton_tolerance"),
-                       n_factorizations=getattr(integ, "n_factorizations", ""))
+                       n_factorizations=counters.get("n_factorizations", ""))
             # timings cover the steps completed, so a run that diverges late still shows
             # its cost (the diverging step itself is included in the wall time)
             steps = done + (exc is not None)
@@ -265,8 +258,9 @@ def run_bench(sizes=(33, 65, 129), integrators=None, linear_solvers=None, frames
                                max_rms_deviation_m=float(dev[worst]), worst_frame=worst,
                                deviations=dev)
                 # a fixed count of Newton iterations (tolerance 0) never "converges"
-                if getattr(integ, "n_unconverged", 0) and extra.get("newton_tolerance") != 0.0:
-                    row["note"] = f"{integ.n_unconverged} unconverged steps"
+                unconverged = counters["n_unconverged"]
+                if unconverged and extra.get("newton_tolerance") != 0.0:
+                    row["note"] = f"{unconverged} unconverged steps"
             rows.append(row)
             if progress is not None:
                 progress(row)

@@ -10,9 +10,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.config import ShotConfig
+from pipeline.run.stepping import step_frames
 from solvers.integrators import make_integrator
 from solvers.model import ClothModel
-from solvers.monitor import DivergenceError, StabilityMonitor
+from solvers.monitor import StabilityMonitor
 
 
 # --------------------------------------------------------------------------- running
@@ -21,13 +22,14 @@ class Run:
     """One integrator run from ``(x0, v0)`` at ``t = 0``.
 
     x, v : (n, 3) final state (None if the run stopped early).
-    steps : steps taken; wall : s, integrator construction and stepping.
+    steps : steps taken; wall : s, integrator construction and the steps (not the
+        study's own bookkeeping between them).
     diverged : None, or the reason the run stopped (``DivergenceError`` text or non-finite).
     diverged_step : 0-based step index that tripped, or None.
     max_strain : largest structural strain over the steps taken.
     energy_excess : J, ``E(T) - E(0) - W_ext(T)`` (see ``energy_balance``), NaN unless asked.
     energy_scale : J, the scale ``energy_excess`` is judged against.
-    counters : the integrator's work counters.
+    counters : the integrator's work counters (``Integrator.counters()``).
     """
 
     x: np.ndarray | None
@@ -110,36 +112,34 @@ def run_integrator(model: ClothModel, name: str, options: dict, h: float, n_step
     max_strain = model.max_strain(state.x)
     t0 = time.perf_counter()
     integ = make_integrator(name, model, monitor, **options)
-    diverged, at = None, None
-    k = 0
+    setup = time.perf_counter() - t0
+
+    def after_step(k, s, _work):
+        """Per step ``k`` (0-based): True ends the run on a non-finite state."""
+        nonlocal work, p_old, max_strain
+        if monitor is None and not (np.all(np.isfinite(s.x)) and np.all(np.isfinite(s.v))):
+            return True
+        if energy:
+            max_strain = max(max_strain, model.max_strain(s.x))
+            if power.active:
+                p_new = power(s.x, s.v, s.t)
+                work += 0.5 * h * (p_old + p_new)
+                p_old = p_new
+        return False
+
     with np.errstate(all="ignore"):   # a diverging run overflows on its way to the monitor
-        try:
-            for k in range(n_steps):
-                state = integ.step(state, h)
-                if monitor is None and not (np.all(np.isfinite(state.x))
-                                            and np.all(np.isfinite(state.v))):
-                    diverged, at = "positions or velocities are not finite", k
-                    break
-                if energy:
-                    max_strain = max(max_strain, model.max_strain(state.x))
-                    if power.active:
-                        p_new = power(state.x, state.v, state.t)
-                        work += 0.5 * h * (p_old + p_new)
-                        p_old = p_new
-        except DivergenceError as exc:
-            diverged, at = str(exc), exc.step
-    wall = time.perf_counter() - t0
+        stepped = step_frames(integ, state, h, range(n_steps), on_frame=after_step)
+    diverged, at = None, None
+    if stepped.divergence is not None:
+        diverged, at = str(stepped.divergence), stepped.divergence.step
+    elif stepped.stopped:
+        diverged, at = "positions or velocities are not finite", stepped.frames - 1
+    state = stepped.state
     run = Run(None if diverged else state.x, None if diverged else state.v,
-              k + 1 if diverged is None else at, wall, diverged, at, max_strain,
-              counters=_counters(integ))
+              stepped.frames if diverged is None else at, setup + stepped.seconds, diverged, at,
+              max_strain, counters=integ.counters())
     if energy and diverged is None:
         run.max_strain = max_strain
         run.energy_excess = total_energy(model, state.x, state.v, state.t) - e0 - work
         run.energy_scale = energy_scale(model, x_start, v_start, work)
     return run
-
-
-def _counters(integ) -> dict:
-    names = ("n_steps", "n_force_evals", "n_linear_solves", "n_newton", "n_unconverged",
-             "n_iterations", "n_factorizations")
-    return {k: int(getattr(integ, k)) for k in names if hasattr(integ, k)}

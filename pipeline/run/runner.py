@@ -22,6 +22,7 @@ from pipeline.config import ShotConfig, config_hash, dump_config
 from pipeline.exporters import make_exporter
 from pipeline.exporters.base import FrameData
 from pipeline.io.atomic import write_text_atomic
+from pipeline.run.stepping import step_frames
 from pipeline.scene.build import Scene, build_scene
 from solvers.monitor import DivergenceError
 
@@ -53,7 +54,7 @@ def versions() -> dict[str, str]:
             "platform": platform.platform()}
 
 
-def _frame_stats(scene: Scene, state, integ, iterations: int, residual: float, wall: float):
+def _frame_stats(scene: Scene, state, iterations: int, residual: float, wall: float):
     m = scene.model
     return {
         "kinetic_energy": m.kinetic_energy(state.v),
@@ -68,58 +69,41 @@ def _frame_stats(scene: Scene, state, integ, iterations: int, residual: float, w
 def simulate(scene: Scene, on_frame=None, progress: bool = False, integ=None):
     """Run the shot's frames; call ``on_frame(frame, state, stats)`` for each, the start frame
     (the initial state) included. Returns the integrator (for its work counters); ``integ``
-    is one made by ``scene.make_integrator()`` already, else one is made here.
+    is one made by ``scene.make_integrator()`` already, else one is made here. A frame's
+    ``wall_time`` is the time (s) spent in its steps.
 
-    Raises DivergenceError with ``frame`` set on the exception.
+    Raises DivergenceError with ``frame`` and ``substep`` set on the exception.
     """
     cfg = scene.config
     model = scene.model
     if integ is None:
         integ = scene.make_integrator()
-    h = scene.dt
     state = model.initial_state(t=0.0)
     start, end = cfg.frames.start, cfg.frames.end
     if on_frame is not None:
-        on_frame(start, state, _frame_stats(scene, state, integ, 0, 0.0, 0.0))
+        on_frame(start, state, _frame_stats(scene, state, 0, 0.0, 0.0))
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=end - start, desc=cfg.shot, unit="frame", file=sys.stderr, leave=False)
+
+    def frame_done(frame, state, work):
+        if on_frame is not None:
+            on_frame(frame, state, _frame_stats(scene, state, work.iterations, work.residual,
+                                                work.seconds))
+        if bar is not None:
+            bar.update(1)
+
     try:
-        for frame in range(start + 1, end + 1):
-            t0 = time.perf_counter()
-            iters, residual = 0, 0.0
-            t_frame = scene.time_of(frame)
-            for sub in range(cfg.substeps):
-                try:
-                    state = integ.step(state, h)
-                except DivergenceError as exc:
-                    exc.frame = frame
-                    exc.substep = sub
-                    raise
-                iters += integ.last_iterations
-                residual = max(residual, integ.last_residual)
-            # keep the frame times exact (substeps add h in floating point)
-            state = type(state)(state.x, state.v, t_frame)
-            if on_frame is not None:
-                on_frame(frame, state, _frame_stats(scene, state, integ, iters, residual,
-                                                    time.perf_counter() - t0))
-            if bar is not None:
-                bar.update(1)
+        run = step_frames(integ, state, scene.dt, range(start + 1, end + 1), cfg.substeps,
+                          scene.time_of, frame_done)
     finally:
         if bar is not None:
             bar.close()
+    if run.divergence is not None:
+        raise run.divergence
     return integ
-
-
-def _counters(integ) -> dict:
-    names = ("n_steps", "n_force_evals", "n_linear_solves", "linear_iterations", "n_newton",
-             "n_unconverged", "n_factorizations")
-    out = {k: int(getattr(integ, k)) for k in names if hasattr(integ, k)}
-    asm = getattr(integ, "assembler", None)
-    out["n_assemblies"] = int(asm.n_assemblies) if asm is not None else 0
-    return out
 
 
 def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
@@ -193,12 +177,12 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
         frames_simulated=n_frames,
         frames_per_second=n_frames / sim_time if sim_time > 0 else 0.0,
         max_strain=max_strain,
-        work=_counters(integ) if integ is not None else {},
+        work=integ.counters(),
         written=written, per_frame=per_frame)
     warnings = []
-    unconverged = report["work"].get("n_unconverged", 0)
+    unconverged = report["work"]["n_unconverged"]
     if unconverged:
-        warnings.append(f"{unconverged} of {report['work'].get('n_steps', 0)} steps did not "
+        warnings.append(f"{unconverged} of {report['work']['n_steps']} steps did not "
                         "reach the solver tolerance (see per_frame solver_residual)")
     report["warnings"] = warnings
     report_path = out_dir / "report.json"
