@@ -334,7 +334,6 @@ class SelfContact(ForceTerm):
 
     def __init__(self, rest, mass, thickness, stiffness, exclude=None, edges=None, free=None):
         self.rest = np.asarray(rest, np.float64)
-        self.mass = np.asarray(mass, np.float64)
         self.r = float(thickness)
         self.k = float(stiffness)
         if self.r <= 0 or self.k <= 0:
@@ -347,8 +346,8 @@ class SelfContact(ForceTerm):
                 exclude = max(exclude, 1.01 * longest)
         self.exclude = float(exclude)
         n = len(self.rest)
-        self.inv_mass = np.where(np.ones(n, bool) if free is None else free, 1.0 / self.mass, 0.0)
-        self.n_pairs = 0
+        self.inv_mass = np.where(np.ones(n, bool) if free is None else free,
+                                 1.0 / np.asarray(mass, np.float64), 0.0)
         self._cache_x = None
         self._cache = None
 
@@ -362,7 +361,6 @@ class SelfContact(ForceTerm):
             pr = pr[far]
         d = x[pr[:, 0]] - x[pr[:, 1]]
         dist = np.linalg.norm(d, axis=1)
-        self.n_pairs = len(pr)
         self._cache_x, self._cache = x.copy(), (pr, d, dist)
         return self._cache
 

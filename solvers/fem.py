@@ -127,13 +127,15 @@ class Membrane(ForceTerm):
     warp_direction : (3,) fallback warp direction in world space.
     offset : the term acts on vertices ``offset + triangles`` of the full state (one garment
         of a merged scene); ``rest`` and ``uvs`` are indexed by ``triangles``.
+    limit_strain : whether the triangles' stretch is measured and limited (see
+        ``solvers.forces.ForceTerm``).
     """
 
     name = "membrane"
-    conservative = True
 
     def __init__(self, triangles, rest, warp, weft, shear, poisson=0.0, damping=0.0,
-                 uvs=None, warp_direction=(1.0, 0.0, 0.0), offset=0):
+                 uvs=None, warp_direction=(1.0, 0.0, 0.0), offset=0, limit_strain=True):
+        self.limit_strain = bool(limit_strain)
         local = np.ascontiguousarray(triangles, np.int64).reshape(-1, 3)
         self.tris = local + int(offset)
         rest = np.asarray(rest, np.float64)
@@ -178,7 +180,6 @@ class Membrane(ForceTerm):
         Dm_inv = np.linalg.inv(Dm)
         # F = Σ_a x_a ⊗ B_a: B (m, 3, 2) the rest shape-function gradients
         self.B = np.stack([-(Dm_inv[:, 0] + Dm_inv[:, 1]), Dm_inv[:, 0], Dm_inv[:, 1]], axis=1)
-        self.frame = np.stack([e1, e2], axis=2)   # (m, 3, 2) rest warp/weft axes, world space
         # element-minor copies for the definite Jacobian: vertex indices (3, m), B and √A0 B
         # as (3 a, 2 α, m)
         self._tris_t = np.ascontiguousarray(self.tris.T)
@@ -241,13 +242,6 @@ class Membrane(ForceTerm):
         """``A0 B_aα dP_iα/dF_jβ B_bβ`` as (m, 9, 9) over vertex-major dofs (a, i)."""
         H = np.einsum("maz,mizjy,mby->maibj", self.B, dPdF, self.B, optimize=True)
         return (self.area[:, None, None, None, None] * H).reshape(-1, 9, 9)
-
-    def hessian(self, x: np.ndarray) -> np.ndarray:
-        """Exact element Hessians of the elastic energy (m, 9, 9), J/m²."""
-        F = self.deformation_gradient(x)
-        S, _ = self._stress(F, None)
-        dPdF = self._material(F, F) + np.einsum("ij,mba->miajb", np.eye(3), S)
-        return self._to_vertices(dPdF)
 
     def jacobian_x(self, x, v, t=0.0, exact=False):
         """``df/dx`` blocks (9 m, 3, 3), per triangle ``-A0 Bᵀ (dP/dF) B`` with
@@ -470,10 +464,11 @@ class HingeBending(ForceTerm):
 
     Damping (optional) is stiffness-proportional on the fold rate: ``R = ½ β k w θ̇²``.
 
-    Plasticity (optional): ``update_plasticity(x, dt)``, called by the pipeline after each
-    step, moves θ̄ toward θ wherever ``|θ - θ̄|`` exceeds ``yield_angle``, by
-    ``min(1, rate·dt)`` of the excess, so a crease sets in over about ``1/rate`` seconds. θ̄ is
-    the only state a term changes; the Jacobian pattern does not depend on it.
+    Plasticity (optional, ``plastic`` where ``yield_angle`` and a positive ``rate`` are given):
+    ``update_plasticity(x, dt)``, called by the integrators after each step, moves θ̄ toward θ
+    wherever ``|θ - θ̄|`` exceeds ``yield_angle``, by ``min(1, rate·dt)`` of the excess, so a
+    crease sets in over about ``1/rate`` seconds. θ̄ is the only state a term changes; the
+    Jacobian pattern does not depend on it.
 
     Parameters
     ----------
@@ -489,7 +484,6 @@ class HingeBending(ForceTerm):
     """
 
     name = "hinge_bending"
-    conservative = True
 
     def __init__(self, hinges, rest, stiffness, damping=0.0, rest_angle=None,
                  yield_angle=None, rate=0.0, offset=0):
@@ -513,6 +507,7 @@ class HingeBending(ForceTerm):
                                            (len(self.hinges),)).copy())
         self.yield_angle = yield_angle
         self.rate = float(rate)
+        self.plastic = yield_angle is not None and self.rate > 0
         self.pattern_x = _element_pattern(self.hinges)
         self.pattern_v = self.pattern_x if self.beta > 0 else None
 
@@ -571,7 +566,7 @@ class HingeBending(ForceTerm):
 
     def update_plasticity(self, x: np.ndarray, dt: float) -> None:
         """Let the rest angles creep toward the current ones beyond the yield (see class)."""
-        if self.yield_angle is None or self.rate == 0:
+        if not self.plastic:
             return
         d = dihedral_angles(x, self.hinges) - self.rest_angle
         excess = np.maximum(np.abs(d) - self.yield_angle, 0.0)

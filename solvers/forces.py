@@ -64,13 +64,30 @@ def _scatter_matrix(n: int, i: np.ndarray, j: np.ndarray | None = None) -> sp.cs
 
 
 class ForceTerm:
-    """Base class. Subclasses set ``name``, ``pattern_x`` / ``pattern_v`` (or None)."""
+    """Base class of the force terms.
+
+    A subclass sets ``name`` and its block patterns ``pattern_x`` / ``pattern_v`` (None where
+    the term contributes no such Jacobian to the implicit matrix) and implements ``forces``;
+    where it has them, ``energy``, ``dissipation`` and the Jacobian blocks. The optional hooks
+    below have defaults that do nothing, so callers call them (or read the flags) on every
+    term without asking what it is.
+
+    Attributes
+    ----------
+    name : the term's name (reports, error messages); never used to select terms.
+    potential_form : True where the force is exactly ``-dU/dx - dR/dv`` of ``energy`` and
+        ``dissipation``; Newton's merit function lags the other terms (wind).
+    limit_strain : True where ``strain`` measures the stretch that ``ClothModel.max_strain``
+        reports and the implicit integrators' strain limiter projects (the structural
+        springs, membranes).
+    plastic : True where ``update_plasticity`` changes the term's rest state.
+    pattern_x, pattern_v : the static patterns of ``jacobian_x`` and ``jacobian_v``.
+    """
 
     name: str = "force"
-    conservative: bool = False
-    # True where the force is exactly -dU/dx - dR/dv of ``energy`` and ``dissipation`` (up to
-    # the dependence of damping directions on x); Newton's merit function lags the others.
     potential_form: bool = True
+    limit_strain: bool = False
+    plastic: bool = False
     pattern_x: BlockPattern | None = None
     pattern_v: BlockPattern | None = None
 
@@ -80,6 +97,7 @@ class ForceTerm:
         return self.pattern_x
 
     def forces(self, x: np.ndarray, v: np.ndarray, t: float) -> np.ndarray:
+        """Forces (n, 3) in N at positions x (n, 3) m, velocities v (n, 3) m/s, time t s."""
         raise NotImplementedError
 
     def energy(self, x: np.ndarray, t: float) -> float:
@@ -92,10 +110,27 @@ class ForceTerm:
         return 0.0
 
     def jacobian_x(self, x, v, t, exact: bool = False) -> np.ndarray | None:
+        """Raw ``df/dx`` blocks (k, 3, 3) in N/m on ``pattern_x`` (``pattern_x_exact`` with
+        ``exact``), or None where that pattern is None."""
         return None
 
     def jacobian_v(self, x, v, t) -> np.ndarray | None:
+        """Raw ``df/dv`` blocks (k, 3, 3) in N·s/m on ``pattern_v``, or None where it is None."""
         return None
+
+    def strain(self, x: np.ndarray) -> np.ndarray:
+        """Engineering strain (m,), dimensionless, of each of the term's m elements at
+        positions x (n, 3); an empty array for terms without a stretch measure."""
+        return np.zeros(0)
+
+    def force_rate(self, x: np.ndarray, v: np.ndarray, t: float) -> np.ndarray | None:
+        """Explicit time derivative ``∂f/∂t`` (n, 3) in N/s at fixed x and v that implicit
+        integrators add to their linearization, or None for none (the default)."""
+        return None
+
+    def update_plasticity(self, x: np.ndarray, dt: float) -> None:
+        """Update the rest state after a step of dt s ending at positions x (n, 3); does
+        nothing unless ``plastic``."""
 
 
 def _pair_pattern(edges: np.ndarray) -> BlockPattern:
@@ -125,12 +160,14 @@ class SpringSet(ForceTerm):
     n : vertex count.
     compiled : None, True or False: forces by the numba kernel (None: where available;
         the vectorized numpy version is the oracle, equal to round-off).
+    limit_strain : whether this set's stretch is measured and limited (see ``ForceTerm``);
+        the scene builder flags the structural set.
     """
 
-    conservative = True
-
-    def __init__(self, name, edges, rest_length, stiffness, damping, n, compiled=None):
+    def __init__(self, name, edges, rest_length, stiffness, damping, n, compiled=None,
+                 limit_strain=False):
         self.name = name
+        self.limit_strain = bool(limit_strain)
         self.edges = np.ascontiguousarray(edges, dtype=np.int64).reshape(-1, 2)
         k = len(self.edges)
         self.l0 = np.broadcast_to(np.asarray(rest_length, np.float64), (k,)).copy()
@@ -149,11 +186,13 @@ class SpringSet(ForceTerm):
         self.pattern_v = self.pattern_x if np.any(self.kd > 0) else None
 
     @classmethod
-    def at_rest(cls, name, edges, rest_positions, stiffness, damping, compiled=None):
+    def at_rest(cls, name, edges, rest_positions, stiffness, damping, compiled=None,
+                limit_strain=False):
         """Springs whose rest lengths are the distances in ``rest_positions`` (n, 3)."""
         edges = np.asarray(edges, np.int64).reshape(-1, 2)
         l0 = np.linalg.norm(rest_positions[edges[:, 0]] - rest_positions[edges[:, 1]], axis=1)
-        return cls(name, edges, l0, stiffness, damping, len(rest_positions), compiled)
+        return cls(name, edges, l0, stiffness, damping, len(rest_positions), compiled,
+                   limit_strain)
 
     def _geometry(self, x):
         x12 = x[self._i] - x[self._j]
@@ -220,15 +259,18 @@ class SpringSet(ForceTerm):
 
 
 class Gravity(ForceTerm):
-    """Uniform gravity ``f_i = m_i g``; energy ``-Σ m_i g·x_i``."""
+    """Uniform gravity ``f_i = m_i g``; energy ``-Σ m_i g·x_i``.
+
+    Attributes
+    ----------
+    g : (3,) gravitational acceleration in m/s².
+    """
 
     name = "gravity"
-    conservative = True
 
     def __init__(self, mass: np.ndarray, g):
-        self.mass = np.asarray(mass, np.float64)
         self.g = np.asarray(g, np.float64).reshape(3)
-        self._f = self.mass[:, None] * self.g
+        self._f = np.asarray(mass, np.float64)[:, None] * self.g
 
     def forces(self, x, v, t=0.0):
         return self._f.copy()
@@ -290,7 +332,6 @@ class Wind(ForceTerm):
         self.tris = np.ascontiguousarray(triangles, np.int64)
         self.velocity = velocity
         self.c = float(coefficient)
-        self.n = n
         m = len(self.tris)
         t = np.arange(m)
         rows = np.concatenate([self.tris[:, a] for a in range(3) for _ in range(3)])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -34,6 +35,13 @@ class PinGroup:
     indices: np.ndarray
     motion: Motion | None = None
     velocity: Motion | None = None
+
+
+class Projection(Protocol):
+    """A post-step correction: ``project(old, new, h)`` takes the states before and after a
+    step of h s and returns the corrected end state."""
+
+    def project(self, old: State, new: State, h: float) -> State: ...
 
 
 class Pins:
@@ -100,16 +108,16 @@ class ClothModel:
     mass : (n,) kg per vertex.
     terms : the force terms the scene needs, and only those.
     pins : the pinned vertices.
-    projections : post-step corrections, each with ``project(old, new, h) -> State``, applied
-        in order by every integrator after its step and before the pins (contact's
-        continuous collision check, self-contact impulses; see solvers.contact).
+    projections : post-step corrections (``Projection``), applied in order by every
+        integrator after its step and before the pins (contact's continuous collision check,
+        self-contact impulses; see solvers.contact).
     """
 
     mesh: TriMesh
     mass: np.ndarray
     terms: tuple[ForceTerm, ...]
     pins: Pins
-    projections: tuple = ()
+    projections: tuple[Projection, ...] = ()
     free: np.ndarray = field(init=False)
 
     def __post_init__(self):
@@ -132,8 +140,12 @@ class ClothModel:
         return tuple(t for t in self.terms if isinstance(t, SpringSet))
 
     @property
-    def has_jacobian(self) -> bool:
-        return any(t.pattern_x is not None or t.pattern_v is not None for t in self.terms)
+    def strain_terms(self) -> tuple[ForceTerm, ...]:
+        """The terms whose stretch ``max_strain`` measures and the strain limiter projects:
+        those flagged ``limit_strain``, and every spring set where no spring set is flagged."""
+        springs = [s for s in self.springs if s.limit_strain] or list(self.springs)
+        others = [t for t in self.terms if t.limit_strain and not isinstance(t, SpringSet)]
+        return tuple(springs + others)
 
     def forces(self, x: np.ndarray, v: np.ndarray, t: float) -> np.ndarray:
         """Total force (n, 3) in N."""
@@ -163,11 +175,10 @@ class ClothModel:
         return State(x, v, float(t))
 
     def max_strain(self, x: np.ndarray) -> float:
-        """Largest stretch over the structural springs (or all springs), ``(l - l0)/l0``, and
-        the continuum terms that report a strain (a membrane's largest principal strain)."""
-        springs = [s for s in self.springs if s.name == "structural"] or list(self.springs)
-        others = [t for t in self.terms if hasattr(t, "strain") and not isinstance(t, SpringSet)]
-        measured = springs + others
+        """Largest engineering strain of the ``strain_terms`` at positions x (n, 3), 0 where
+        none stretches: ``(l - l0)/l0`` of a spring, the largest principal stretch minus one
+        of a membrane triangle."""
+        measured = self.strain_terms
         if not measured:
             return 0.0
         return float(max(np.max(t.strain(x), initial=0.0) for t in measured))

@@ -66,7 +66,8 @@ def sheet(res: int = 5, size: float = 1.0, k: float = 1000.0, kd: float = 0.0,
     mass = lumped_masses(mesh, total_mass / size**2)
     n = mesh.n_vertices
     edges = grid_springs(res, res)
-    terms = [SpringSet.at_rest(name, edges[name], mesh.rest, k, kd) for name in sets]
+    terms = [SpringSet.at_rest(name, edges[name], mesh.rest, k, kd,
+                               limit_strain=name == "structural") for name in sets]
     if gravity is not None:
         terms.append(Gravity(mass, gravity))
     if drag:

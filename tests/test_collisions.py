@@ -286,7 +286,8 @@ def test_folded_sheet_keeps_its_layers_apart(self_contact):
     mesh, x0, top, bottom = _folded_strip()
     mass = lumped_masses(mesh, 0.2)
     edges = grid_springs(21, 6)
-    terms = [SpringSet.at_rest(name, edges[name], mesh.rest, k, 0.01)
+    terms = [SpringSet.at_rest(name, edges[name], mesh.rest, k, 0.01,
+                               limit_strain=name == "structural")
              for name, k in (("structural", 300.0), ("shear", 100.0), ("bend", 0.5))]
     terms.append(Gravity(mass, G))
     base = ClothModel(mesh, mass, tuple(terms), Pins(mesh.rest))

@@ -38,7 +38,8 @@ def sheet(nx=9, k=(1000.0, 1000.0, 100.0), kd=0.001, drag=0.0, motion=None, edge
     mesh = grid((0.5, 0.5), (nx, nx), origin=(0.0, 0.0, 1.0))
     mass = lumped_masses(mesh, 0.1)
     springs = grid_springs(nx, nx)
-    terms = [SpringSet.at_rest(name, springs[name], mesh.rest, ks, kd)
+    terms = [SpringSet.at_rest(name, springs[name], mesh.rest, ks, kd,
+                               limit_strain=name == "structural")
              for name, ks in zip(("structural", "shear", "bend"), k)]
     terms.append(Gravity(mass, (0.0, 0.0, -9.81)))
     if drag:

@@ -12,7 +12,7 @@ from solvers.model import PinGroup
 
 
 def _limiter(model, limit=0.1):
-    structural = [s for s in model.springs if s.name == "structural"]
+    structural = [s for s in model.springs if s.limit_strain]
     inv_mass = np.where(model.free, 1.0 / model.mass, 0.0)
     return StrainLimiter(structural, inv_mass, limit), structural[0]
 

@@ -58,7 +58,8 @@ def reference_sheet(resolution: int) -> ClothModel:
     mesh = grid((1.0, 1.0), (nx, nx), origin=(0.0, 0.0, 1.0), plane="xy")
     mass = lumped_masses(mesh, DENSITY)
     springs = grid_springs(nx, nx)
-    terms = [SpringSet.at_rest(name, springs[name], mesh.rest, k, DAMPING)
+    terms = [SpringSet.at_rest(name, springs[name], mesh.rest, k, DAMPING,
+                               limit_strain=name == "structural")
              for name, k in STIFFNESS.items()]
     terms.append(Gravity(mass, GRAVITY))
     pins = Pins(mesh.rest, [PinGroup(np.array([0, nx - 1]))])

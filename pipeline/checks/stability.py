@@ -127,7 +127,8 @@ def with_rest(model: ClothModel, rest: np.ndarray) -> ClothModel:
     for term in model.terms:
         if isinstance(term, SpringSet):
             l0 = np.linalg.norm(rest[term.edges[:, 0]] - rest[term.edges[:, 1]], axis=1)
-            term = SpringSet(term.name, term.edges, l0, term.ks, term.kd, term.n)
+            term = SpringSet(term.name, term.edges, l0, term.ks, term.kd, term.n,
+                             limit_strain=term.limit_strain)
         terms.append(term)
     # the pins' rest rows move with the shape
     return ClothModel(new_mesh, model.mass, tuple(terms), Pins(rest, model.pins.groups))

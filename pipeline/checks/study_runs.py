@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.config import ShotConfig
+from solvers.forces import Gravity
 from solvers.integrators import make_integrator
 from solvers.model import ClothModel
 from solvers.monitor import DivergenceError, StabilityMonitor
@@ -85,7 +86,7 @@ def total_energy(model: ClothModel, x, v, t) -> float:
 def energy_scale(model: ClothModel, x0, v0, work: float) -> float:
     """J: what an energy error is compared with — the initial kinetic and elastic energy,
     the weight times the mesh's size, and the external work."""
-    gravity = sum(float(np.sum(np.abs(t.g))) for t in model.terms if hasattr(t, "g"))
+    gravity = sum(float(np.sum(np.abs(t.g))) for t in model.terms if isinstance(t, Gravity))
     extent = float(np.linalg.norm(np.ptp(model.mesh.rest, axis=0)))
     elastic = sum(s.energy(x0) for s in model.springs)
     return (model.kinetic_energy(v0) + elastic + float(np.sum(model.mass)) * gravity * extent

@@ -21,6 +21,9 @@ from solvers.model import ClothModel, PinGroup, Pins
 from solvers.monitor import StabilityMonitor
 
 SPRING_SETS = ("structural", "shear", "bend")
+# the set whose stretch the monitor measures and the strain limiter bounds: shear and bend
+# springs lengthen by design when the cloth shears or folds
+STRAIN_LIMITED_SET = "structural"
 
 
 @dataclass(frozen=True)
@@ -210,7 +213,8 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
             k = np.concatenate([s[1] for s in springs[name]])
             kd = np.concatenate([s[2] for s in springs[name]])
             l0 = np.linalg.norm(rest[e[:, 0]] - rest[e[:, 1]], axis=1)
-            terms.append(SpringSet(name, e, l0, k, kd, n))
+            terms.append(SpringSet(name, e, l0, k, kd, n,
+                                   limit_strain=name == STRAIN_LIMITED_SET))
     terms.extend(continuum)
     if np.any(np.asarray(cfg.gravity) != 0):
         terms.append(Gravity(mass, cfg.gravity))

@@ -46,7 +46,7 @@ class Integrator:
         self.last_iterations = 0
         self.last_residual = 0.0
         self.n_unconverged = 0
-        self._plastic = [t for t in model.terms if hasattr(t, "update_plasticity")]
+        self._plastic = [t for t in model.terms if t.plastic]
 
     def step(self, state: State, h: float) -> State:
         """Advance ``state`` by ``h`` seconds; raises DivergenceError from the monitor."""

@@ -7,6 +7,7 @@ import numpy as np
 
 from solvers.assembly import SystemAssembler
 from solvers.fem import Membrane
+from solvers.forces import SpringSet
 from solvers.linear import LinearSolver, make_linear_solver
 from solvers.model import State
 
@@ -21,10 +22,11 @@ class ImplicitIntegrator(Integrator):
     """Shared machinery: an assembler (pattern computed once) and a linear solver, created
     on first use so that a model is only analysed by the methods that need it.
 
-    Option ``strain_limit`` (dimensionless, 0 = off): after each step, project the structural
-    springs and the membrane triangles (largest principal stretch) onto
-    ``strain <= strain_limit`` (``solvers.integrators.strain_limit``) and remove the stretching
-    rate of the elements at the limit from the velocities (which never adds energy).
+    Option ``strain_limit`` (dimensionless, 0 = off): after each step, project the spring sets
+    and membrane triangles of ``ClothModel.strain_terms`` (a triangle by its largest principal
+    stretch) onto ``strain <= strain_limit`` (``solvers.integrators.strain_limit``) and remove
+    the stretching rate of the elements at the limit from the velocities (which never adds
+    energy).
     """
 
     implicit = True
@@ -43,8 +45,8 @@ class ImplicitIntegrator(Integrator):
         self._pdof = ~self._fdof
         self.limiter = None
         if self.opts["strain_limit"] > 0:
-            structural = [t for t in model.springs if t.name == "structural"] or model.springs
-            membranes = [t for t in model.terms if isinstance(t, Membrane)]
+            structural = [t for t in model.strain_terms if isinstance(t, SpringSet)]
+            membranes = [t for t in model.strain_terms if isinstance(t, Membrane)]
             if structural or membranes:
                 inv_mass = np.where(model.free, 1.0 / model.mass, 0.0)
                 self.limiter = StrainLimiter(list(structural), inv_mass,
@@ -102,8 +104,7 @@ class ImplicitIntegrator(Integrator):
         A = self.assembler.system(K, D, a, b)
         rhs = model.mass[:, None] * v_hat_minus_v + a * f
         # explicit time dependence (contact with moving colliders): f(x, t') ≈ f + ∂f/∂t (t' - t)
-        rates = [r for term in model.terms
-                 if (r := getattr(term, "force_rate", lambda *_: None)(x, v, t)) is not None]
+        rates = [r for term in model.terms if (r := term.force_rate(x, v, t)) is not None]
         if rates:
             rhs += a * (t_new - t) * sum(rates)
         if K is not None:
