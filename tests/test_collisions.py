@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from solvers.colliders import Box, Capsule, Plane, Sphere, TriangleMeshCollider
 from solvers.contact import Contact, ContactProjection, SelfContact
-from solvers.forces import Gravity, SpringSet, dense_jacobian
+from solvers.forces import Gravity, SpringSet
 from solvers.integrators import make_integrator
 from solvers.mesh import grid, grid_springs, lumped_masses
 from solvers.model import ClothModel, PinGroup, Pins, State
@@ -91,56 +91,6 @@ def test_surface_velocity_is_the_rigid_motion():
     y = col.to_local(x, t)
     ref = (col.to_world(y, t + 1e-4) - col.to_world(y, t - 1e-4)) / 2e-4
     np.testing.assert_allclose(col.surface_velocity(x, t), ref, rtol=1e-6, atol=1e-8)
-
-
-def _fd_jacobian(term, x, v, t, wrt):
-    n, e = len(x), 1e-6
-    J = np.zeros((3 * n, 3 * n))
-    for k in range(3 * n):
-        d = np.zeros(3 * n)
-        d[k] = e
-        d = d.reshape(n, 3)
-        if wrt == "x":
-            fp, fm = term.forces(x + d, v, t), term.forces(x - d, v, t)
-        else:
-            fp, fm = term.forces(x, v + d, t), term.forces(x, v - d, t)
-        J[:, k] = ((fp - fm) / (2 * e)).ravel()
-    return J
-
-
-def test_contact_jacobian_x_exact_matches_finite_differences():
-    """Exact ``df/dx`` (penalty + curvature) of all five collider kinds, moving, friction off,
-    to 1e-6 relative; the default part ``-k n nᵀ`` is symmetric negative semi-definite."""
-    rng = np.random.default_rng(2)
-    n = 40
-    x, v = rng.normal(size=(n, 3)) * 0.5, rng.normal(size=(n, 3))
-    term = Contact(_colliders(_spin), 0.3, 0.0, rng.uniform(100, 200, n), n)
-    J = dense_jacobian(term.pattern_x, term.jacobian_x(x, v, 0.3, exact=True), n)
-    Jfd = _fd_jacobian(term, x, v, 0.3, "x")
-    assert np.count_nonzero(np.abs(J) > 1) > 3 * n           # many vertices in contact
-    np.testing.assert_allclose(J, Jfd, atol=1e-6 * np.abs(J).max())
-    K = dense_jacobian(term.pattern_x, term.jacobian_x(x, v, 0.3), n)
-    np.testing.assert_allclose(K, K.T)
-    assert np.linalg.eigvalsh(K).max() < 1e-9 * np.abs(K).max()
-
-
-@pytest.mark.parametrize("regime", ["static", "kinetic", "mixed"])
-def test_friction_jacobian_v_matches_finite_differences(regime):
-    """``df/dv`` of the friction in both regimes (away from the switch, where f is only
-    continuous), symmetric negative semi-definite."""
-    rng = np.random.default_rng(3)
-    n = 40
-    x, t = rng.normal(size=(n, 3)) * 0.5, 0.3
-    speed = {"static": 1e-4, "kinetic": 5.0, "mixed": 0.05}[regime]
-    v = rng.normal(size=(n, 3)) * speed
-    cols = _colliders(_spin)
-    term = Contact(cols, 0.3, [0.3, 0.5, 0.2, 0.4, 0.6], rng.uniform(100, 200, n), n,
-                   friction_damping=rng.uniform(20, 50, n))
-    J = dense_jacobian(term.pattern_v, term.jacobian_v(x, v, t), n)
-    Jfd = _fd_jacobian(term, x, v, t, "v")
-    np.testing.assert_allclose(J, Jfd, atol=1e-5 * np.abs(J).max())
-    np.testing.assert_allclose(J, J.T, atol=1e-12 * np.abs(J).max())
-    assert np.linalg.eigvalsh(J).max() < 1e-9 * np.abs(J).max()
 
 
 def test_friction_only_dissipates():

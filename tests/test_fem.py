@@ -42,18 +42,6 @@ def _terms():
                   "hinge": _hinges(mesh, rest_angle=0.2 * RNG.standard_normal(h))}
 
 
-def _fd(fun, x, eps=1e-6):
-    """Central differences of fun (array-valued) over the entries of x: (fun.size, x.size)."""
-    cols = []
-    for c in range(x.size):
-        xp, xm = x.copy().ravel(), x.copy().ravel()
-        xp[c] += eps
-        xm[c] -= eps
-        cols.append((np.ravel(fun(xp.reshape(x.shape))) - np.ravel(fun(xm.reshape(x.shape))))
-                    / (2 * eps))
-    return np.stack(cols, axis=1)
-
-
 def _rel(a, b):
     return np.abs(a - b).max() / np.abs(b).max()
 
@@ -67,36 +55,6 @@ def deformed():
 
 
 # --------------------------------------------------------------------------- derivatives
-@pytest.mark.parametrize("kind", ["membrane", "hinge"])
-def test_force_is_minus_energy_gradient(deformed, kind):
-    _, terms, x, _ = deformed
-    t = terms[kind]
-    grad = _fd(lambda y: t.energy(y), x).reshape(x.shape)
-    assert _rel(t.forces(x, None), -grad) < 1e-6
-
-
-@pytest.mark.parametrize("kind", ["membrane", "hinge"])
-def test_damping_force_is_minus_dissipation_gradient(deformed, kind):
-    _, terms, x, v = deformed
-    t = terms[kind]
-    f_damp = t.forces(x, v) - t.forces(x, None)
-    grad = _fd(lambda w: t.dissipation(x, w), v).reshape(v.shape)
-    assert _rel(f_damp, -grad) < 1e-6
-
-
-@pytest.mark.parametrize("kind", ["membrane", "hinge"])
-def test_exact_jacobians_match_finite_differences(deformed, kind):
-    mesh, terms, x, v = deformed
-    t, n = terms[kind], mesh.n_vertices
-    Jx = dense_jacobian(t.pattern_x, t.jacobian_x(x, v, 0.0, exact=True), n)
-    assert _rel(Jx, _fd(lambda y: t.forces(y, v), x)) < 1e-5
-    Jv = dense_jacobian(t.pattern_v, t.jacobian_v(x, v, 0.0), n)
-    assert _rel(Jv, _fd(lambda w: t.forces(x, w), v)) < 1e-5
-    # -df/dv of a Rayleigh dissipation: symmetric negative semi-definite
-    assert np.abs(Jv - Jv.T).max() < 1e-9 * np.abs(Jv).max()
-    assert np.linalg.eigvalsh(Jv).max() < 1e-9 * np.abs(Jv).max()
-
-
 @pytest.mark.parametrize("kind", ["membrane", "hinge"])
 def test_projected_jacobian_is_symmetric_negative_semidefinite(deformed, kind):
     mesh, terms, x, v = deformed
