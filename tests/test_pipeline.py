@@ -91,6 +91,8 @@ def test_leave_out_what_the_scene_does_not_need(small):
     cfg = load_config(small)
     scene = build_scene(cfg)
     assert scene.term_names == ["structural", "shear", "bend", "gravity"]   # no wind, no drag
+    # the structural set alone is the one whose stretch is measured and limited
+    assert [t.name for t in scene.model.strain_terms] == ["structural"]
     cfg = load_config(small, ["garments.0.material.springs.bend=false", "air_drag=0.1",
                               "wind={direction: [0, 1, 0], speed: 3}"])
     assert build_scene(cfg).term_names == ["structural", "shear", "gravity", "wind", "air_drag"]

@@ -136,3 +136,50 @@ def test_triangle_velocity_limit_adds_no_energy_and_stops_stretching():
     _, g = fam.gradients(x, at_limit)
     rate = np.einsum("mak,mak->m", g, w[fam.elements[at_limit]])
     assert len(at_limit) and rate.max() < 1e-9
+
+
+def test_strain_terms_are_the_flagged_terms_else_every_spring_set():
+    """``ClothModel.strain_terms`` (what max_strain measures and the limiter projects) is
+    chosen by ``limit_strain``, not by name. A sheet sheared by γ = 0.2 (``x += γ y``): the
+    horizontal springs keep their length, the vertical ones stretch by ``√(1 + γ²) - 1``, the
+    diagonals (1, 1) by ``√((1 + γ)² + 1)/√2 - 1``."""
+    from solvers.fem import Membrane
+    from solvers.forces import SpringSet
+    from solvers.integrators import make_integrator
+    from solvers.mesh import grid, grid_springs, lumped_masses
+    from solvers.model import ClothModel, Pins
+
+    mesh = grid((1.0, 1.0), (4, 4))
+    edges = grid_springs(4, 4)
+    mass = lumped_masses(mesh, 0.1)
+
+    def model(flag_structural, membrane=None):
+        terms = [SpringSet.at_rest(name, edges[name], mesh.rest, 100.0, 0.0,
+                                   limit_strain=flag_structural and name == "structural")
+                 for name in ("structural", "shear")]
+        return ClothModel(mesh, mass, tuple(terms) + ((membrane,) if membrane else ()),
+                          Pins(mesh.rest))
+
+    gamma = 0.2
+    x = mesh.rest.copy()
+    x[:, 0] += gamma * mesh.rest[:, 1]
+    vertical, diagonal = np.sqrt(1 + gamma**2) - 1, np.sqrt((1 + gamma) ** 2 + 1) / np.sqrt(2) - 1
+    flagged, unflagged = model(True), model(False)
+    assert [t.name for t in flagged.strain_terms] == ["structural"]
+    assert flagged.max_strain(x) == pytest.approx(vertical, rel=1e-12)
+    # no spring set flagged: every spring set
+    assert [t.name for t in unflagged.strain_terms] == ["structural", "shear"]
+    assert unflagged.max_strain(x) == pytest.approx(diagonal, rel=1e-12)
+    # a membrane counts where flagged (the default) and not otherwise; the implicit strain
+    # limiter takes the same selection
+    for flag in (True, False):
+        membrane = Membrane(mesh.triangles, mesh.rest, 1000.0, 1000.0, 300.0,
+                            limit_strain=flag)
+        m = model(True, membrane)
+        assert (membrane in m.strain_terms) == flag
+        assert m.max_strain(1.5 * mesh.rest) == pytest.approx(0.5, rel=1e-12)
+        alone = ClothModel(mesh, mass, (membrane,), Pins(mesh.rest))
+        limiter = make_integrator("backward_euler", alone, strain_limit=0.1).limiter
+        assert (limiter is not None) == flag
+        if flag:
+            assert len(limiter.families) == 1 and limiter.families[0].m == len(mesh.triangles)
