@@ -4,7 +4,7 @@ fps: 24
 frames: {start: 1, end: 120}
 substeps: 1                       # solver steps per frame
 gravity: [0, 0, -9.81]
-integrator: {name: backward_euler, linear_solver: auto, tolerance: 1.0e-6}
+integrator: {name: backward_euler}
 garments:
   - name: sheet
     grid: {size: [1.0, 1.0], resolution: [33, 33], origin: [0, 0, 1]}   # xy plane; vertex j*nx+i

@@ -320,9 +320,9 @@ def study_accuracy(config, integrators, substeps, repeat, frames, out, overrides
     path = config or str(ACCURACY_CONFIG)
     subs = _int_list(substeps, "--substeps")
     try:
-        cfg, notes = study_config(path, overrides, frames)
+        cfg = study_config(path, overrides, frames)
         names = integrators.split(",") if integrators else None
-        res = accuracy_study(cfg, names, subs, repeat, notes=notes, source=path,
+        res = accuracy_study(cfg, names, subs, repeat, source=path,
                              on_row=lambda r: click.echo(
                                  f"{r.integrator} x{r.substeps}: "
                                  + (f"{r.rms_error:.3e} m" if r.ok else "diverged")

@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from solvers.forces import AirDrag, Gravity, SpringSet, Wind, dense_jacobian
+from solvers.integrators import options_for
 from solvers.mesh import TriMesh, grid, grid_springs, lumped_masses, vertex_areas
 from solvers.model import ClothModel, PinGroup, Pins
 
@@ -95,9 +96,15 @@ def run(integrator, state, h: float, n_steps: int, each=None):
     return state
 
 
-# Options that make implicit methods solve tightly (direct solver, converged Newton), so the
-# observed error is the time discretization's; make_integrator drops what a method lacks.
-TIGHT = {"linear_solver": "direct", "tolerance": 1e-12, "newton_tolerance": 1e-12}
+# Options that make implicit methods solve tightly (direct solver, converged Newton and
+# projective iterations), so the observed error is the time discretization's.
+TIGHT = {"linear_solver": "direct", "tolerance": 1e-12, "newton_tolerance": 1e-12,
+         "min_relative_decrease": 1e-12}
+
+
+def tight(name: str) -> dict:
+    """The options of ``TIGHT`` that integrator ``name`` takes."""
+    return options_for(name, TIGHT)
 
 
 def dense_terms(model, x, v, t):

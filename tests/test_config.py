@@ -22,7 +22,10 @@ from pipeline.config import (
 )
 from pipeline.config.curves import make_translation, make_wind
 from pipeline.config.presets import PRESETS
+from pipeline.config.schema import INTEGRATOR_MODELS
 from pipeline.io.meshes import MeshError, load_mesh
+from pipeline.scene import build_scene
+from solvers.integrators import INTEGRATORS
 
 DATA = Path(__file__).parent / "data"
 
@@ -122,7 +125,8 @@ def test_full_config_round_trips_to_typed_objects(tmp_path):
     it = cfg.integrator
     assert (it.name, it.linear_solver, it.tolerance, it.max_iterations) == (
         "implicit_euler_newton", "cg", 1e-8, 200)
-    assert (it.newton_tolerance, it.max_newton_iterations, it.iterations) == (1e-5, 8, 10)
+    assert (it.newton_tolerance, it.max_newton_iterations, it.strain_limit) == (1e-5, 8, 0.1)
+    assert not hasattr(it, "iterations")   # projective's option is not Newton's
     assert (cfg.monitor.max_strain, cfg.monitor.max_speed) == (0.5, 40.0)
     assert cfg.outputs == ("npz", "usd", "pc2", "rerun")
     assert cfg.colliders == ()
@@ -266,6 +270,21 @@ REJECTED = [
      "exactly one of corner, edge, indices, box"),
     ("duplicate yaml key", 2, "fps: 24\nfps: 25", 3, "fps", "duplicate key 'fps'"),
     ("unknown top-level key", 2, "fsp: 24", 2, "fsp", "did you mean 'fps'?"),
+    ("integrator option typo", 1, "shot: s\nintegrator:\n  name: projective\n"
+     "  iteration: 4", 4, "integrator.iteration",
+     "unknown key 'iteration' for projective (did you mean 'iterations'?)"),
+    ("another method's option", 1, "shot: s\nintegrator:\n  name: projective\n"
+     "  tolerance: 1.0e-3", 4, "integrator.tolerance",
+     "unknown key 'tolerance' for projective (valid keys: name, iterations, "
+     "min_relative_decrease, acceleration, compiled, strain_limit)"),
+    ("explicit method with a solver option", 1, "shot: s\nintegrator: {name: rk4, "
+     "strain_limit: 0.1}", 2, "integrator.strain_limit",
+     "unknown key 'strain_limit' for rk4 (valid keys: name)"),
+    ("default method's options", 1, "shot: s\nintegrator: {max_newton_iterations: 8}", 2,
+     "integrator.max_newton_iterations", "unknown key 'max_newton_iterations' for "
+     "backward_euler"),
+    ("integrator option value", 1, "shot: s\nintegrator: {name: projective, acceleration: "
+     "anderson}", 2, "integrator.acceleration", "'lbfgs', 'chebyshev' or 'none'"),
 ]
 
 
@@ -295,6 +314,47 @@ def test_unknown_integrator_suggests(tmp_path):
     err = error_of(write(tmp_path, BASE + "integrator:\n  name: backward_eular\n"))
     assert err.key_path == "integrator.name" and err.line == 15
     assert "unknown integrator 'backward_eular' (did you mean 'backward_euler'?)" in str(err)
+
+
+def test_integrator_options_are_the_methods_own(tmp_path):
+    path = write(tmp_path, BASE + "integrator:\n  name: projective\n  iterations: 20\n")
+    it = load_config(path).integrator
+    assert (it.name, it.iterations, it.min_relative_decrease, it.strain_limit) == (
+        "projective", 20, 0.0, 0.0)
+    assert it.options() == {"iterations": 20, "min_relative_decrease": 0.0,
+                            "acceleration": "lbfgs", "compiled": None, "strain_limit": 0.0}
+    assert it.given_options() == {"iterations": 20}
+    # the linear solver's tolerance is not projective's stopping rule
+    err = error_of(path, ["integrator.tolerance=1e-3"])
+    assert (err.key_path, err.line, err.from_override) == ("integrator.tolerance", None, True)
+    assert err.message == ("unknown key 'tolerance' for projective (valid keys: name, "
+                           "iterations, min_relative_decrease, acceleration, compiled, "
+                           "strain_limit)")
+    cfg = load_config(path, ["integrator.min_relative_decrease=1e-6"])
+    assert cfg.integrator.min_relative_decrease == 1e-6
+    # without a name the section is the default method's
+    it = load_config(write(tmp_path, BASE + "integrator: {tolerance: 1.0e-8}\n")).integrator
+    assert (it.name, it.tolerance, it.strain_limit) == ("backward_euler", 1e-8, 0.1)
+
+
+def test_integrator_models_are_made_from_the_declarations():
+    assert set(INTEGRATOR_MODELS) == set(INTEGRATORS)
+    for name, model in INTEGRATOR_MODELS.items():
+        declared = INTEGRATORS[name].options
+        assert list(model.model_fields) == ["name", *declared]
+        section = model(name=name)
+        assert section.options() == {k: o.default for k, o in declared.items()}
+
+
+def test_scene_makes_the_integrator_with_the_validated_options(tmp_path):
+    text = BASE + "integrator: {name: projective, iterations: 3, strain_limit: 0.2}\n"
+    scene = build_scene(load_config(write(tmp_path, text)))
+    integ = scene.make_integrator()
+    assert type(integ).name == "projective" and integ.opts["iterations"] == 3
+    assert integ.limiter is not None and integ.limiter.limit == 0.2
+    integ = build_scene(load_config(write(tmp_path, BASE))).make_integrator()
+    assert integ.opts == {"linear_solver": "auto", "tolerance": 1e-6, "max_iterations": 1000,
+                          "strain_limit": 0.1}
 
 
 def test_yaml_syntax_error_has_line(tmp_path):
@@ -424,6 +484,21 @@ def test_schema_is_valid_json_schema_and_accepts_the_configs():
                                        "garments": [], "bogus": 1}))
     props = schema["properties"]
     assert "m/s^2" in props["gravity"]["description"]
+    # the integrator section: one model per method, keyed on name, options with units
+    tags = props["integrator"]["discriminator"]["mapping"]
+    assert set(tags) == set(INTEGRATORS)
+    projective = schema["$defs"]["ProjectiveOptions"]["properties"]
+    assert set(projective) == {"name", *INTEGRATORS["projective"].options}
+    stop = projective["min_relative_decrease"]
+    assert stop["unit"] == "dimensionless" and stop["default"] == 0.0
+    assert "fraction of the step's total decrease" in stop["description"]
+    assert projective["strain_limit"]["default"] == 0.0
+    newton = schema["$defs"]["ImplicitEulerNewtonOptions"]["properties"]
+    assert newton["tolerance"]["unit"] == "dimensionless" and "iterations" not in newton
+    assert newton["linear_solver"]["enum"] == ["auto", "direct", "cg", "pardiso"]
+    assert schema["$defs"]["Rk4Options"]["properties"].keys() == {"name"}
+    assert list(validator.iter_errors(yaml.safe_load(BASE + "integrator: {name: projective, "
+                                                            "tolerance: 1.0e-6}\n")))
     assert "N/m" in schema["$defs"]["SpringSet"]["properties"]["stiffness"]["description"]
 
 

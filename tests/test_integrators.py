@@ -11,7 +11,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from models import (
-    TIGHT,
     damped_oscillator,
     dense_terms,
     particles,
@@ -19,9 +18,11 @@ from models import (
     run,
     sheet,
     spring_mass,
+    tight,
 )
 
-from solvers.integrators import INTEGRATORS, make_integrator
+from solvers.integrators import INTEGRATORS, make_integrator, options_for
+from solvers.integrators.options import MAX_ITERATIONS, STRAIN_LIMIT, TOLERANCE, defaults
 from solvers.model import PinGroup, State
 from solvers.monitor import stiffness_bounds
 
@@ -61,7 +62,7 @@ def _free_fall(name, h, n):
     rng = np.random.default_rng(3)
     v0 = rng.uniform(-2.0, 2.0, (4, 3))
     s0 = model.initial_state(v=v0)
-    integ = make_integrator(name, model, **TIGHT)
+    integ = make_integrator(name, model, **tight(name))
     s = run(integ, s0, h, n)
     t = n * h
     exact_x = s0.x + v0 * t + 0.5 * G3 * t * t  # x0 + v0 t + ½ g t²
@@ -112,7 +113,7 @@ def oscillator_error(name, h):
     model = spring_mass(M1, K1, C1, L0)
     x = model.mesh.rest.copy()
     x[1, 0] += U0
-    s = run(make_integrator(name, model, **TIGHT), model.initial_state(x=x), h,
+    s = run(make_integrator(name, model, **tight(name)), model.initial_state(x=x), h,
             round(T_END / h))
     u, du = damped_oscillator(T_END, U0, 0.0, M1, K1, C1)
     # the motion stays on the x axis
@@ -165,7 +166,7 @@ def test_backward_euler_step_is_baraff_witkin():
     model = pinned_sheet()
     s = perturbed(model, dx=0.02, dv=0.3, seed=4)
     h = 0.01
-    new = make_integrator("backward_euler", model, **TIGHT).step(s, h)
+    new = make_integrator("backward_euler", model, **tight("backward_euler")).step(s, h)
     # (M - h D - h² K) Δv = h (f + h K v), pinned Δv so that x + h v' hits the pin target
     zero = np.zeros_like(s.x)
     A, rhs = _system(model, s.x, s.v, s.t, h, h * h, zero, zero)
@@ -181,8 +182,8 @@ def test_bdf2_step_is_choi_ko():
     model = pinned_sheet()
     s0 = perturbed(model, dx=0.02, dv=0.3, seed=5)
     h = 0.01
-    integ = make_integrator("bdf2", model, **TIGHT)
-    be = make_integrator("backward_euler", model, **TIGHT)
+    integ = make_integrator("bdf2", model, **tight("bdf2"))
+    be = make_integrator("backward_euler", model, **tight("backward_euler"))
     s1 = integ.step(s0, h)
     # the first step is a backward-Euler step
     np.testing.assert_array_equal(s1.x, be.step(s0, h).x)
@@ -209,7 +210,7 @@ def test_newton_solves_implicit_euler():
     model = pinned_sheet()
     s = perturbed(model, dx=0.03, dv=0.5, seed=6)
     h = 0.02
-    integ = make_integrator("implicit_euler_newton", model, **TIGHT)
+    integ = make_integrator("implicit_euler_newton", model, **tight("implicit_euler_newton"))
     new = integ.step(s, h)
     # the solve moves the pins with their secant velocity (x_p(t + h) - x_p(t))/h, so that
     # x + h v' lands them; the step then reports their prescribed velocity x_p'(t + h)
@@ -267,7 +268,7 @@ def test_linear_momentum_conserved(name):
     s = perturbed(model, dx=0.02, dv=0.2, drift=(0.3, -0.2, 0.1))
     P0 = model.mass @ s.v
     errs = []
-    run(make_integrator(name, model, **TIGHT), s, h, 100,
+    run(make_integrator(name, model, **tight(name)), s, h, 100,
         lambda st: errs.append(np.max(np.abs(model.mass @ st.v - P0))))
     # round-off: a few ulps per step, over 100 steps, of what v is computed from: Σ m |v|,
     # and Σ m |x| / h for methods whose velocity is a position difference (x' - x)/h
@@ -281,12 +282,80 @@ def test_linear_momentum_conserved(name):
 def test_registry_and_options():
     model = spring_mass()
     for name, cls in INTEGRATORS.items():
-        integ = make_integrator(name, model, linear_solver="direct", not_an_option=1)
+        integ = make_integrator(name, model)
         assert type(integ) is cls and cls.order >= 1
+        # an option the method does not declare is an error naming the ones it does
+        takes = ", ".join(sorted(cls.options)) or "none"
+        with pytest.raises(TypeError, match=f"{name}: unknown option.*not_an_option.*"
+                                            f"the options {name} takes: {takes}$"):
+            make_integrator(name, model, not_an_option=1)
     with pytest.raises(ValueError, match="unknown integrator"):
         make_integrator("leapfrog_typo", model)
-    with pytest.raises(TypeError, match="unknown option"):
+    with pytest.raises(TypeError, match="verlet: unknown option.*linear_solver.*takes: none"):
         INTEGRATORS["verlet"](model, linear_solver="direct")
+    with pytest.raises(TypeError, match="projective: unknown option.*tolerance.*takes: "
+                                        "acceleration, compiled, iterations, "
+                                        "min_relative_decrease, strain_limit"):
+        make_integrator("projective", model, tolerance=1e-6)
+
+
+@pytest.mark.parametrize("name, options, error, fragment", [
+    ("backward_euler", {"linear_solver": "lu"}, ValueError, "must be one of"),
+    ("backward_euler", {"tolerance": 0.0}, ValueError, "must be > 0"),
+    ("bdf2", {"max_iterations": 0}, ValueError, "must be >= 1"),
+    ("bdf2", {"max_iterations": 10.0}, TypeError, "needs an integer"),
+    ("implicit_euler_newton", {"strain_limit": -0.1}, ValueError, "must be >= 0"),
+    ("implicit_euler_newton", {"newton_tolerance": True}, TypeError, "needs a number"),
+    ("projective", {"acceleration": "anderson"}, ValueError, "must be one of"),
+    ("projective", {"iterations": 0}, ValueError, "must be >= 1"),
+    ("projective", {"compiled": "yes"}, TypeError, "needs true or false"),
+])
+def test_option_values_are_checked_against_the_declaration(name, options, error, fragment):
+    with pytest.raises(error, match=f"{name}: option '{next(iter(options))}' {fragment}"):
+        make_integrator(name, spring_mass(), **options)
+
+
+def test_declared_defaults_are_what_the_classes_use():
+    model = sheet(res=4, k=100.0, gravity=G3, pins=[PinGroup([0, 3])])
+    for name, cls in INTEGRATORS.items():
+        integ = make_integrator(name, model)
+        assert integ.opts == defaults(cls.options), name
+    for name in ("backward_euler", "bdf2", "implicit_euler_newton"):
+        integ = make_integrator(name, model)
+        # the linear solver is made from the declared defaults, and the limiter is on at 10 %
+        assert (integ.solver.tolerance, integ.solver.max_iterations) == (
+            TOLERANCE.default, MAX_ITERATIONS.default) == (1e-6, 1000)
+        assert integ.limiter is not None and integ.limiter.limit == STRAIN_LIMIT.default == 0.1
+        assert make_integrator(name, model, strain_limit=0.0).limiter is None
+    pd = make_integrator("projective", model)
+    pd.step(model.initial_state(), 0.01)
+    # no early stop by default: all 10 iterations, and no limiter
+    assert pd.last_iterations == pd.opts["iterations"] == 10 and pd.limiter is None
+
+
+def test_shared_options_mean_the_same_in_every_method():
+    by_name: dict = {}
+    for cls in INTEGRATORS.values():
+        for name, option in cls.options.items():
+            assert option.name == name
+            by_name.setdefault(name, []).append(option)
+    for name, declared in by_name.items():
+        assert len({(o.type, o.unit, o.choices, o.minimum, o.exclusive) for o in declared}) == 1
+    # the linear solver's options are declared once, for every method that solves with one
+    for name in ("backward_euler", "bdf2", "implicit_euler_newton"):
+        assert INTEGRATORS[name].options["tolerance"] is TOLERANCE
+    assert "tolerance" not in INTEGRATORS["projective"].options
+
+
+def test_options_for_picks_the_declared_ones_and_refuses_strays():
+    chosen = {"linear_solver": "direct", "max_newton_iterations": 8, "iterations": 20}
+    assert options_for("backward_euler", chosen) == {"linear_solver": "direct"}
+    assert options_for("implicit_euler_newton", chosen) == {"linear_solver": "direct",
+                                                            "max_newton_iterations": 8}
+    assert options_for("projective", chosen) == {"iterations": 20}
+    assert options_for("rk4", chosen) == {}
+    with pytest.raises(ValueError, match="no integrator takes the option.*newton_tolerence"):
+        options_for("rk4", {"newton_tolerence": 1e-6})
 
 
 def test_step_advances_time_and_keeps_input():
@@ -294,7 +363,7 @@ def test_step_advances_time_and_keeps_input():
     s = perturbed(model)
     x0, v0 = s.x.copy(), s.v.copy()
     for name in NAMES:
-        new = make_integrator(name, model, **TIGHT).step(s, 0.005)
+        new = make_integrator(name, model, **tight(name)).step(s, 0.005)
         assert isinstance(new, State) and new.t == pytest.approx(s.t + 0.005)
         np.testing.assert_array_equal(s.x, x0)  # the input state is not modified
         np.testing.assert_array_equal(s.v, v0)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from models import TIGHT, G, perturbed, run, sheet
+from models import G, perturbed, run, sheet, tight
 
 from solvers.assembly import SystemAssembler
 from solvers.integrators import make_integrator
@@ -133,5 +133,5 @@ def test_empty_system():
 
 
 def test_tight_options_use_direct():
-    integ = make_integrator("backward_euler", sheet(res=3), **TIGHT)
+    integ = make_integrator("backward_euler", sheet(res=3), **tight("backward_euler"))
     assert isinstance(integ.solver, DirectSolver)

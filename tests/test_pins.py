@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from models import TIGHT, G, damped_oscillator, perturbed, run, sheet
+from models import G, damped_oscillator, perturbed, run, sheet, tight
 
 from solvers.forces import SpringSet
 from solvers.integrators import INTEGRATORS, make_integrator
@@ -39,7 +39,7 @@ def moving_pins_sheet():
 @pytest.mark.parametrize("name", NAMES)
 def test_pins_exact_after_every_step(name):
     model = moving_pins_sheet()
-    integ = make_integrator(name, model, **TIGHT)
+    integ = make_integrator(name, model, **tight(name))
     pins = model.pins
     idx = pins.indices
     s = model.initial_state()
@@ -66,7 +66,7 @@ def test_implicit_solve_lands_the_pins(name):
     """Pins are eliminated from implicit solves with the velocity that lands them, so the
     solve's own result (before the pins are overwritten) already has them on target."""
     model = moving_pins_sheet()
-    integ = make_integrator(name, model, **TIGHT)
+    integ = make_integrator(name, model, **tight(name))
     s = perturbed(model, dx=0.01, dv=0.1)
     h = 0.01
     for _ in range(3):  # covers bdf2's backward-Euler start and its two-step formula
@@ -87,7 +87,7 @@ def test_rigid_translation_with_moving_pins(name):
     s0 = model.initial_state(v=np.tile(V, (model.n, 1)))
     h, n = 0.2 / np.sqrt(stiffness_bounds(model)[0]), 20  # stable for the explicit methods:
     # the forces are zero only up to round-off, which an unstable step would amplify
-    s = run(make_integrator(name, model, **TIGHT), s0, h, n)
+    s = run(make_integrator(name, model, **tight(name)), s0, h, n)
     t = n * h
     np.testing.assert_allclose(s.x, model.mesh.rest + V * t, rtol=0, atol=1e-12)  # x0 + V t
     np.testing.assert_allclose(s.v, np.tile(V, (model.n, 1)), rtol=0, atol=1e-10)
@@ -126,7 +126,7 @@ def base_excited_error(name, h, T=1.0):
     model = base_excited_model()
     x = model.mesh.rest.copy()
     x[1, 0] += U0
-    s = run(make_integrator(name, model, **TIGHT), model.initial_state(x=x), h, round(T / h))
+    s = run(make_integrator(name, model, **tight(name)), model.initial_state(x=x), h, round(T / h))
     y, dy = base_excited(T)
     return abs(s.x[1, 0] - L0 - y) + abs(s.v[1, 0] - dy) / W0
 

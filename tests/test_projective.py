@@ -63,8 +63,7 @@ def rms(a, b):
 
 def test_registered_and_configurable():
     model = sheet(5)
-    integ = make_integrator("projective", model, iterations=3, linear_solver="direct",
-                            newton_tolerance=1e-6)      # solver options are filtered out
+    integ = make_integrator("projective", model, iterations=3)
     assert INTEGRATORS["projective"] is Projective
     assert integ.opts["iterations"] == 3 and integ.implicit and integ.order == 1
     with pytest.raises(ValueError, match="acceleration"):
@@ -570,3 +569,24 @@ def test_continuum_limits_are_errors():
     contact = Contact([Plane((0.0, 0.0, -1.0), (0.0, 0.0, 1.0))], 0.01, 0.3, 100.0,
                       mesh.n_vertices)
     Projective(model_of(contact, Gravity(mass, (0.0, 0.0, -9.81))))
+
+
+def test_strain_limit_holds_for_projective():
+    # soft springs (20 N/m) sag to 8 % strain in 1 s; with strain_limit 0.05 the post-step
+    # projection (the implicit methods' StrainLimiter) keeps every structural spring within
+    # its tolerance, l <= (1 + 0.05) (1 + 1e-3) l0, at every step
+    model = sheet(9, k=(20.0, 20.0, 2.0))
+    limit = 0.05
+
+    def worst(integ):
+        s, most = model.initial_state(), 0.0
+        for _ in range(24):
+            s = integ.step(s, H)
+            most = max(most, model.max_strain(s.x))
+        return most
+
+    assert make_integrator("projective", model).limiter is None      # off by default
+    assert worst(make_integrator("projective", model)) > 0.08
+    limited = make_integrator("projective", model, strain_limit=limit)
+    assert worst(limited) <= (1.0 + limit) * (1.0 + 1e-3) - 1.0
+    assert limited.limiter.n_projections > 0 and limited.limiter.limit == limit

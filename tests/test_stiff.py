@@ -48,7 +48,7 @@ FIRST_STEP_STRAIN = np.sqrt(1.0 + (H * H * 9.81 / L0) ** 2) - 1.0
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["backward_euler", "bdf2"])
 def test_linearized_implicit_stays_bounded(stiff, name):
-    strains, s, integ = _run_strains(stiff, name)
+    strains, s, integ = _run_strains(stiff, name, strain_limit=0.0)   # without the limiter
     # the monitor (strain limit 100 %) never tripped; the cloth hangs below the pins
     assert strains.max() < 1.0
     assert s.x[:, 2].min() < -0.5
@@ -82,7 +82,8 @@ def test_newton_implicit_euler_stays_inextensible(stiff):
     taking 20-50 iterations a step to its 1e-6 tolerance: > 60 s for 120 steps. The cap of
     four iterations keeps this test at seconds; the steps are then not converged (counted
     in n_unconverged), and the strain bound holds regardless."""
-    strains, s, integ = _run_strains(stiff, "implicit_euler_newton", max_newton_iterations=4)
+    strains, s, integ = _run_strains(stiff, "implicit_euler_newton", max_newton_iterations=4,
+                                     strain_limit=0.0)
     assert strains.max() < 0.05
     assert s.x[:, 2].min() < -0.5
     assert integ.n_newton == 4 * STEPS and integ.n_unconverged == STEPS

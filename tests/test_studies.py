@@ -11,10 +11,19 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from pipeline.checks.accuracy import fit_order, reference_solution, work_precision
-from pipeline.checks.stability import DIVERGED, STABLE, stability_study
-from pipeline.checks.study_runs import run_integrator
+from pipeline.checks.accuracy import (
+    ACCURACY_CONFIG,
+    ODE_OPTIONS,
+    accuracy_study,
+    fit_order,
+    reference_solution,
+    study_config,
+    work_precision,
+)
+from pipeline.checks.stability import DIVERGED, STABILITY_CONFIG, STABLE, stability_study
+from pipeline.checks.study_runs import integrator_options, run_integrator
 from pipeline.cli import main
+from pipeline.config import load_config
 from solvers.forces import Gravity, SpringSet
 from solvers.integrators import INTEGRATORS
 from solvers.mesh import TriMesh
@@ -48,8 +57,10 @@ def hanging_chain(n: int = 4, l0: float = 0.1, m: float = 0.01, k: float = 10.0)
     return model, x0, v0
 
 
+# one set for every method: each takes the options it declares (work_precision)
 OPTIONS = {"linear_solver": "direct", "tolerance": 1e-12, "newton_tolerance": 1e-12,
-           "max_newton_iterations": 50, "strain_limit": 0.0, "iterations": 300}
+           "max_newton_iterations": 50, "strain_limit": 0.0, "iterations": 300,
+           "min_relative_decrease": 1e-12}
 
 
 @pytest.fixture(scope="module")
@@ -77,6 +88,25 @@ def test_observed_order_matches_declared(name, chain_reference):
     order = fit_order([r.dt for r in rows], [r.rms_error for r in rows])
     assert abs(order - INTEGRATORS[name].order) < 0.2, (name, order,
                                                          [r.rms_error for r in rows])
+
+
+def test_study_options_apply_to_the_methods_that_take_them():
+    # stability.yaml: {name: implicit_euler_newton, max_newton_iterations: 8}: Newton capped,
+    # every other option each method's default (strain limit 0.1 on the linearized methods)
+    cfg = load_config(STABILITY_CONFIG)
+    assert integrator_options(cfg, "implicit_euler_newton") == {"max_newton_iterations": 8}
+    assert integrator_options(cfg, "backward_euler") == {} == integrator_options(cfg, "rk4")
+    cfg = load_config(STABILITY_CONFIG, ["integrator.strain_limit=0.05"])
+    assert integrator_options(cfg, "projective") == {"strain_limit": 0.05}
+    assert integrator_options(cfg, "bdf2", **ODE_OPTIONS) == {"strain_limit": 0.0}
+
+
+def test_accuracy_study_switches_the_strain_limit_off():
+    cfg = study_config(ACCURACY_CONFIG, frames=1)
+    res = accuracy_study(cfg, ["rk4", "backward_euler"], substeps=(1,), repeat=1)
+    assert res.notes == ("integrator.strain_limit switched off (0) for backward_euler: the "
+                         "projection is not part of the ODE",)
+    assert accuracy_study(cfg, ["rk4"], substeps=(1,), repeat=1).notes == ()
 
 
 @pytest.fixture(scope="module")

@@ -23,10 +23,10 @@ from pathlib import Path
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from pipeline.checks.study_runs import integrator_options, make_monitor, run_integrator
+from pipeline.checks.study_runs import make_monitor, run_integrator, study_options
 from pipeline.config import ShotConfig, load_config
 from pipeline.scene.build import build_scene
-from solvers.integrators import INTEGRATORS
+from solvers.integrators import INTEGRATORS, options_for
 from solvers.model import ClothModel
 
 STUDY_DIR = Path(__file__).resolve().parents[2] / "configs" / "studies"
@@ -144,22 +144,20 @@ def finest_slopes(rows: Sequence[AccuracyRow], floor: float = NOISE_FLOOR) -> di
     return out
 
 
+# what the study sets for every method that takes it: the strain-limit projection is not part
+# of the ODE the reference solves
+ODE_OPTIONS = {"strain_limit": 0.0}
+
+
 def study_config(path: str | Path, overrides: Sequence[str] = (), frames: int | None = None
-                 ) -> tuple[ShotConfig, list[str]]:
+                 ) -> ShotConfig:
     """Load a study's shot with ``overrides``; ``frames`` sets the horizon (frames after the
-    start frame). The strain-limit projection is switched off (it is not part of the ODE the
-    reference solves); the returned notes say so when the config had it on."""
+    start frame)."""
     extra = []
     if frames is not None:
         base = load_config(path, overrides)
         extra.append(f"frames.end={base.frames.start + int(frames)}")
-    cfg = load_config(path, [*overrides, *extra])
-    notes = []
-    if cfg.integrator.strain_limit > 0:
-        notes.append(f"integrator.strain_limit {cfg.integrator.strain_limit:g} switched off "
-                     "(0): the projection is not part of the ODE")
-        cfg = load_config(path, [*overrides, *extra, "integrator.strain_limit=0"])
-    return cfg, notes
+    return load_config(path, [*overrides, *extra])
 
 
 def work_precision(model: ClothModel, fps: float, frames: int, integrators: Sequence[str],
@@ -169,7 +167,8 @@ def work_precision(model: ClothModel, fps: float, frames: int, integrators: Sequ
                    on_row: Callable[[AccuracyRow], None] | None = None) -> list[AccuracyRow]:
     """Error (vs ``x_ref``, default ``reference_solution``) and median wall time of every
     integrator at ``fps * s`` steps per second for each ``s`` in ``substeps``, over ``frames``
-    frames from ``(x0, v0)``.
+    frames from ``(x0, v0)``. ``options`` is one set of integrator options for all of them:
+    each method takes the ones it declares (``solvers.integrators.options_for``).
 
     Each integrator first takes two untimed steps, so that one-off costs (numba compilation,
     loading PARDISO) do not land in the first timing. ``monitor(model)`` makes a fresh monitor
@@ -184,12 +183,13 @@ def work_precision(model: ClothModel, fps: float, frames: int, integrators: Sequ
         x_ref = reference_solution(model, horizon, x0, v0)
     rows = []
     for name in integrators:
-        run_integrator(model, name, options, 1.0 / (fps * min(substeps)), 2, None, x0, v0)
+        own = options_for(name, options)
+        run_integrator(model, name, own, 1.0 / (fps * min(substeps)), 2, None, x0, v0)
         for s in sorted(set(int(s) for s in substeps)):
             h = 1.0 / (fps * s)
             walls, run = [], None
             for _ in range(max(1, int(repeat))):
-                run = run_integrator(model, name, options, h, frames * s,
+                run = run_integrator(model, name, own, h, frames * s,
                                      monitor(model) if monitor is not None else None, x0, v0)
                 walls.append(run.wall)
                 if run.diverged:
@@ -216,8 +216,17 @@ def accuracy_study(cfg: ShotConfig, integrators: Sequence[str] | None = None,
                    notes: Sequence[str] = (), source: str = "<config>",
                    on_row: Callable[[AccuracyRow], None] | None = None) -> AccuracyStudy:
     """Work–precision of ``integrators`` (default: all registered) on ``cfg``'s shot over its
-    frame range, with the shot's integrator options and monitor (see ``work_precision``)."""
+    frame range, with the shot's monitor and each method's options as the stability study
+    chooses them (``study_runs.study_options``), ``ODE_OPTIONS`` on top; a note names the
+    methods whose strain limit that switches off."""
     names = list(integrators) if integrators else list(INTEGRATORS)
+    given = study_options(cfg)
+    limited = [n for n in names if (limit := INTEGRATORS[n].options.get("strain_limit"))
+               and options_for(n, given).get("strain_limit", limit.default) > 0]
+    options = {**given, **ODE_OPTIONS}
+    if limited:
+        notes = [*notes, f"integrator.strain_limit switched off (0) for {', '.join(limited)}: "
+                 "the projection is not part of the ODE"]
     model = build_scene(cfg, source).model
     frames = cfg.frames.count - 1
     horizon = frames / cfg.fps
@@ -225,7 +234,7 @@ def accuracy_study(cfg: ShotConfig, integrators: Sequence[str] | None = None,
     x_ref = reference_solution(model, horizon, method=reference_method, rtol=reference_tol,
                                atol=reference_tol)
     ref_wall = time.perf_counter() - t0
-    rows = work_precision(model, float(cfg.fps), frames, names, integrator_options(cfg),
+    rows = work_precision(model, float(cfg.fps), frames, names, options,
                           substeps, repeat, lambda m: make_monitor(m, cfg), x_ref,
                           on_row=on_row)
     ref = f"solve_ivp {reference_method}, rtol = atol = {reference_tol:g}"

@@ -122,7 +122,7 @@ def reference_trajectory(resolution: int, frames: int, cache_dir: Path | None = 
     model = reference_sheet(resolution)
     integ = make_integrator("implicit_euler_newton", model, linear_solver="auto",
                             newton_tolerance=REFERENCE_TOLERANCE,
-                            max_newton_iterations=REFERENCE_MAX_ITERATIONS)
+                            max_newton_iterations=REFERENCE_MAX_ITERATIONS, strain_limit=0.0)
     record: list[np.ndarray] = []
     _, _, _, exc = _simulate(model, integ, frames, record)
     if exc is not None:
@@ -163,6 +163,16 @@ def _runs(integrators, linear_solvers, projective_iterations=(10,), newton_itera
                 yield name, None, {"iterations": int(k)}
         else:
             yield name, None, {}
+
+
+def _options(ls, extra, strain_limit):
+    """The options of one run: ``extra`` and, for the methods that solve linear systems
+    (``ls`` not None: the linearized and Newton implicit ones), the linear solver and
+    ``strain_limit``. Projective keeps its declared default (no limiter), as in a shot."""
+    opts = dict(extra)
+    if ls is not None:
+        opts.update(linear_solver=ls, strain_limit=strain_limit)
+    return opts
 
 
 def _warm_up(integrators, linear_solvers):
@@ -209,9 +219,10 @@ def run_bench(sizes=(33, 65, 129), integrators=None, linear_solvers=None, frames
     ``integrators`` default to all registered, ``linear_solvers`` to all available.
     ``reference=False`` skips the Newton reference (its rows get no RMS deviation): at 129²
     it takes minutes. ``cache_dir`` keeps references between runs. ``progress`` is called
-    with each row as it is done. ``strain_limit`` is passed to the implicit integrators, as a
-    shot config does by default (0.1): without it the first linearized steps from the flat
-    sheet overstretch the springs at 65² and beyond and the monitor stops the run.
+    with each row as it is done. ``strain_limit`` is passed to the implicit integrators that
+    solve linear systems (``_options``), as a shot config does by default (0.1): without it the
+    first linearized steps from the flat sheet overstretch the springs at 65² and beyond and
+    the monitor stops the run; projective runs without a limiter, its default.
     ``projective_iterations``: one ``projective`` run per iteration count (its work–precision
     trade-off). ``newton_iterations``: one ``implicit_euler_newton`` run per count of Newton
     iterations a step (how converged a step must be to track the reference).
@@ -229,10 +240,8 @@ def run_bench(sizes=(33, 65, 129), integrators=None, linear_solvers=None, frames
         for name, ls, extra in _runs(integrators, linear_solvers, projective_iterations,
                                      newton_iterations):
             model = reference_sheet(size)
-            opts = {"strain_limit": strain_limit, **extra}
-            if ls is not None:
-                opts["linear_solver"] = ls
-            integ = make_integrator(name, model, StabilityMonitor(model), **opts)
+            integ = make_integrator(name, model, StabilityMonitor(model),
+                                    **_options(ls, extra, strain_limit))
             asm = solve = None
             if name == "backward_euler":
                 asm = _Timer(integ.assembler, ("jacobians", "system", "reduced"))

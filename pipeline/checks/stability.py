@@ -233,9 +233,11 @@ def stability_study(path: str | Path = STABILITY_CONFIG, overrides: Sequence[str
     """Classify every integrator over ``stiffness`` × ``steps`` and over the extreme cases
     (at ``extreme_stiffness`` and ``extreme_steps``), each run over ``horizon`` s of sim time.
 
-    The shot's integrator options (strain limit included) and monitor are used as a
-    production shot would use them. ``cases`` selects extreme cases by name (default all,
-    ``()`` none).
+    Every method runs with its production options, the defaults a shot naming it gets
+    (strain limit included), except where the config's ``integrator`` section sets an option
+    (``study_runs.study_options``: ``max_newton_iterations: 8`` in the default config), and
+    with the shot's monitor. ``cases`` selects extreme cases by name (default all, ``()``
+    none).
     """
     base = load_config(path, overrides)
     _material_overrides(base)
@@ -297,9 +299,9 @@ def _stability_run(case, model, cfg, name, k, h, horizon, x0, v0, thresholds) ->
     n_steps = max(1, int(round(horizon / h)))
     max_speed = cfg.monitor.max_speed if cfg.monitor is not None else 100.0
     monitor = StabilityMonitor(model, thresholds.blowup_strain, max_speed)
+    options = integrator_options(cfg, name)
     try:
-        run = run_integrator(model, name, integrator_options(cfg), h, n_steps, monitor,
-                             x0, v0, energy=True)
+        run = run_integrator(model, name, options, h, n_steps, monitor, x0, v0, energy=True)
     except (RuntimeError, ArithmeticError, np.linalg.LinAlgError, ValueError) as exc:
         # a solver that fails outright (singular matrix, ...) is reported, not a crash
         message = f"{type(exc).__name__}: {' '.join(str(exc).split())}"

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.config import ShotConfig
-from solvers.integrators import make_integrator
+from solvers.integrators import make_integrator, options_for
 from solvers.model import ClothModel
 from solvers.monitor import DivergenceError, StabilityMonitor
 
@@ -42,9 +42,23 @@ class Run:
     counters: dict = field(default_factory=dict)
 
 
-def integrator_options(cfg: ShotConfig) -> dict:
-    """The config's integrator options, for ``make_integrator`` with any method name."""
-    return cfg.integrator.model_dump(exclude={"name"})
+def study_options(cfg: ShotConfig, **fixed) -> dict:
+    """The integrator options of a study that runs several methods on ``cfg``'s shot.
+
+    The config's ``integrator`` section is validated for the method it names; the options it
+    sets (in the file or by ``--set``, defaults not included) are the study's options for
+    every method, ``fixed`` (settings the study imposes) on top. Each method takes the ones
+    it declares (``solvers.integrators.options_for``: shared options have one meaning in
+    every method); all its other options are its declared defaults, as in a shot that names
+    it. E.g. ``{name: implicit_euler_newton, max_newton_iterations: 8}`` caps Newton at 8
+    iterations and leaves every method's other options at their defaults.
+    """
+    return {**cfg.integrator.given_options(), **fixed}
+
+
+def integrator_options(cfg: ShotConfig, name: str, **fixed) -> dict:
+    """The options of integrator ``name`` in a study of ``cfg``'s shot (``study_options``)."""
+    return options_for(name, study_options(cfg, **fixed))
 
 
 def make_monitor(model: ClothModel, cfg: ShotConfig) -> StabilityMonitor | None:

@@ -20,7 +20,7 @@ from pydantic import (
 )
 
 from pipeline.config.errors import ConfigError, KeyPath
-from pipeline.config.schema import _COLLIDER_TYPES, ShotConfig, _pin_problems
+from pipeline.config.schema import _COLLIDER_TYPES, INTEGRATOR_MODELS, ShotConfig, _pin_problems
 from pipeline.io.meshes import MeshError, load_mesh
 
 
@@ -198,16 +198,22 @@ def _short(value: Any) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
+# Sections that are unions keyed on a tag (colliders on ``type``, the integrator on ``name``):
+# top-level key -> (position of the tag in an error location, the models by tag).
+_TAGGED = {"colliders": (2, _COLLIDER_TYPES), "integrator": (1, INTEGRATOR_MODELS)}
+
+
 def _map_errors(exc: ValidationError, source: _Source) -> list[ConfigError]:
     out: list[ConfigError] = []
     raw = exc.errors(include_url=False)
     for e in raw:
         loc: KeyPath = tuple(e["loc"])
         kind = e["type"]
-        tagged = None   # a collider's discriminator tag is not a YAML key: drop it
-        if len(loc) > 2 and loc[0] == "colliders" and loc[2] in _COLLIDER_TYPES:
-            tagged = _COLLIDER_TYPES[loc[2]]
-            loc = loc[:2] + loc[3:]
+        tagged = tag = None   # a tagged union's tag is not a YAML key: drop it
+        depth, models = _TAGGED.get(loc[0], (0, {})) if loc else (0, {})
+        if len(loc) > depth and loc[depth] in models:
+            tag, tagged = loc[depth], models[loc[depth]]
+            loc = loc[:depth] + loc[depth + 1:]
         if kind == "too_short" and any(
             len(o["loc"]) > len(loc) and tuple(o["loc"][: len(loc)]) == loc for o in raw
         ):
@@ -219,13 +225,14 @@ def _map_errors(exc: ValidationError, source: _Source) -> list[ConfigError]:
         elif kind == "value_error" and cause is not None:
             message = str(cause)
         elif kind == "extra_forbidden":
-            valid = (list(tagged.model_fields) if tagged is not None and len(loc) == 3
-                     else _fields_at(ShotConfig, loc[:-1]) or [])
+            direct = tagged is not None and len(loc) == depth + 1
+            valid = list(tagged.model_fields) if direct else \
+                _fields_at(ShotConfig, loc[:-1]) or []
             name = str(loc[-1])
             close = difflib.get_close_matches(name, valid, n=1)
             hint = f" (did you mean '{close[0]}'?)" if close else \
                 (f" (valid keys: {', '.join(valid)})" if valid else "")
-            message = f"unknown key '{name}'{hint}"
+            message = f"unknown key '{name}'{f' for {tag}' if direct else ''}{hint}"
         elif kind == "missing":
             message = f"required key '{loc[-1]}' is missing"
         else:

@@ -24,17 +24,19 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Any, Literal, Optional, Union
 
 import numpy as np
 from pydantic import (
     AfterValidator,
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     GetJsonSchemaHandler,
     Strict,
     ValidationInfo,
+    create_model,
     field_validator,
     model_validator,
 )
@@ -45,6 +47,7 @@ from pipeline.config.curves import Curve, Gusts
 from pipeline.config.errors import KeyPath, _At, _unknown
 from pipeline.config.presets import PRESETS
 from pipeline.io.meshes import USD_SUFFIXES
+from solvers.integrators import INTEGRATORS, Option
 
 # --------------------------------------------------------------------------- field types
 Float = Annotated[float, Strict()]
@@ -100,46 +103,73 @@ class FrameRange(_Model):
 
 
 class IntegratorConfig(_Model):
-    """Time integrator and linear/nonlinear solver settings."""
+    """Base of the ``integrator`` section's models: one per registered integrator
+    (``INTEGRATOR_MODELS``), made from the options its class declares
+    (``solvers.integrators.options.Option``), keyed on ``name``."""
 
-    name: str = Field(
-        "backward_euler",
-        description="Integrator name: a key of solvers.integrators.INTEGRATORS.",
-    )
-    linear_solver: Literal["auto", "direct", "cg", "pardiso"] = Field(
-        "auto", description="Linear solver for implicit integrators (dimensionless choice)."
-    )
-    tolerance: PositiveFloat = Field(
-        1.0e-6, description="Linear solver relative residual tolerance (dimensionless)."
-    )
-    max_iterations: Annotated[int, Strict(), Field(ge=1)] = Field(
-        1000, description="Linear solver iteration cap (count)."
-    )
-    newton_tolerance: PositiveFloat = Field(
-        1.0e-6, description="Relative Newton tolerance for implicit_euler_newton (dimensionless)."
-    )
-    max_newton_iterations: Annotated[int, Strict(), Field(ge=1)] = Field(
-        50, description="Newton iteration cap (count)."
-    )
-    strain_limit: NonNegativeFloat = Field(
-        0.1, description="Implicit integrators: after each step, project structural springs "
-        "and membrane triangles (largest principal stretch) onto strain <= this "
-        "(dimensionless; 0.1 = 10 % stretch, Provot 1995 / Goldenthal et al. 2007 fast "
-        "projection); 0 = off."
-    )
-    iterations: Annotated[int, Strict(), Field(ge=1)] = Field(
-        10, description="Iterations per step for iterative-in-time integrators, e.g. "
-        "projective dynamics (count)."
-    )
+    name: str = Field(description="Integrator name: a key of solvers.integrators.INTEGRATORS.")
 
-    @field_validator("name")
-    @classmethod
-    def _registered(cls, name: str) -> str:
-        from solvers.integrators import INTEGRATORS  # lazy: solvers may be mid-rewrite
+    def options(self) -> dict[str, Any]:
+        """Every option of the method (given or default), for ``make_integrator``."""
+        return self.model_dump(exclude={"name"})
 
-        if name not in INTEGRATORS:
-            raise ValueError(_unknown("integrator", name, INTEGRATORS))
-        return name
+    def given_options(self) -> dict[str, Any]:
+        """The options the config sets (in the file or by ``--set``), without defaults."""
+        return {k: getattr(self, k) for k in self.model_fields_set if k != "name"}
+
+
+DEFAULT_INTEGRATOR = "backward_euler"
+_OPTION_TYPES = {float: Float, int: Int, str: Annotated[str, Strict()],
+                 bool: Annotated[bool, Strict()]}
+
+
+def _option_field(option: Option) -> tuple[Any, Any]:
+    """The pydantic (annotation, field) of a declared integrator option."""
+    if option.choices is not None:
+        ann: Any = Literal[option.choices]
+    else:
+        ann = _OPTION_TYPES[option.type]
+        if option.minimum is not None:
+            bound = {"gt" if option.exclusive else "ge": option.minimum}
+            ann = Annotated[ann, Field(**bound)]
+    if option.nullable:
+        ann = Optional[ann]  # noqa: UP007
+    return ann, Field(option.default, description=f"{option.description} [{option.unit}]",
+                      json_schema_extra={"unit": option.unit})
+
+
+def _integrator_model(name: str, cls: type) -> type[IntegratorConfig]:
+    """The config model of integrator ``cls``: ``name`` plus its declared options."""
+    title = "".join(part.capitalize() for part in name.split("_")) + "Options"
+    summary = (cls.__doc__ or name).strip().split("\n\n")[0]
+    tag = Literal[name]
+    name_field = (tag, Field(name, description="Integrator name.")) \
+        if name == DEFAULT_INTEGRATOR else (tag, Field(description="Integrator name."))
+    return create_model(title, __base__=IntegratorConfig, __doc__=" ".join(summary.split()),
+                        name=name_field,
+                        **{o.name: _option_field(o) for o in cls.options.values()})
+
+
+INTEGRATOR_MODELS: dict[str, type[IntegratorConfig]] = {
+    name: _integrator_model(name, cls) for name, cls in INTEGRATORS.items()}
+
+
+def _default_integrator(data: Any) -> Any:
+    """An ``integrator`` mapping without ``name`` is the default method's; an unknown name is
+    reported with the nearest registered one."""
+    if not isinstance(data, dict):
+        return data
+    name = data.get("name", DEFAULT_INTEGRATOR)
+    if not isinstance(name, str) or name not in INTEGRATOR_MODELS:
+        raise _At(("name",), _unknown("integrator", str(name), INTEGRATOR_MODELS))
+    return {**data, "name": name}
+
+
+IntegratorSection = Annotated[
+    Annotated[Union[tuple(INTEGRATOR_MODELS.values())],  # noqa: UP007
+              Field(discriminator="name")],
+    BeforeValidator(_default_integrator),
+]
 
 
 class MonitorConfig(_Model):
@@ -706,8 +736,10 @@ class ShotConfig(_Model):
     air_drag: NonNegativeFloat = Field(
         0.0, description="Linear air drag per unit area in kg/(m^2 s), >= 0."
     )
-    integrator: IntegratorConfig = Field(
-        default_factory=IntegratorConfig, description="Time integrator settings."
+    integrator: IntegratorSection = Field(
+        default_factory=lambda: INTEGRATOR_MODELS[DEFAULT_INTEGRATOR](),
+        description="Time integrator and its options (each method takes its own; without "
+        f"name: {DEFAULT_INTEGRATOR}).",
     )
     monitor: MonitorConfig | None = Field(
         default_factory=MonitorConfig,

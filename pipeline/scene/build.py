@@ -75,9 +75,9 @@ class Scene:
         mon = cfg.monitor
         monitor = (StabilityMonitor(self.model, mon.max_strain, mon.max_speed)
                    if mon is not None else None)
-        opts = cfg.integrator.model_dump(exclude={"name"})
-        try:
-            return make_integrator(cfg.integrator.name, self.model, monitor, **opts)
+        try:   # the section was validated against the method's own options
+            return make_integrator(cfg.integrator.name, self.model, monitor,
+                                   **cfg.integrator.options())
         except (ValueError, TypeError) as exc:
             # an integrator that cannot run this scene (projective with bending plasticity)
             raise ConfigError(self.source, None, "integrator.name",

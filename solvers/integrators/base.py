@@ -13,6 +13,8 @@ import numpy as np
 from solvers.model import ClothModel, State
 from solvers.monitor import StabilityMonitor, stiffness_bounds
 
+from .options import Option, defaults
+
 
 class Integrator:
     """Base class.
@@ -21,7 +23,10 @@ class Integrator:
     ----------
     model : the frozen cloth model.
     monitor : a StabilityMonitor run after every step, or None.
-    options : method options (see each class's ``options``); unknown names are errors.
+    options : method options, as declared in the class's ``options`` table (name ->
+        ``solvers.integrators.options.Option``); an option the method does not declare is a
+        TypeError naming the ones it does, a value the declaration does not allow a TypeError
+        or ValueError. ``opts`` holds every declared option's value (given or default).
 
     Work counters: ``n_steps``, ``n_force_evals``; implicit methods add ``n_linear_solves``,
     ``linear_iterations`` (total), ``n_unconverged`` (solves or Newton loops that missed their
@@ -31,16 +36,24 @@ class Integrator:
     name = "base"
     order = 0
     implicit = False
-    options: dict = {}
+    options: dict[str, Option] = {}
 
     def __init__(self, model: ClothModel, monitor: StabilityMonitor | None = None, **options):
-        unknown = set(options) - set(self.options)
+        unknown = sorted(set(options) - set(self.options))
         if unknown:
-            raise TypeError(f"{self.name}: unknown option(s) {sorted(unknown)}; "
-                            f"expected {sorted(self.options)}")
+            takes = ", ".join(sorted(self.options)) or "none"
+            raise TypeError(f"{self.name}: unknown option(s) {', '.join(unknown)}; the options "
+                            f"{self.name} takes: {takes}")
+        for key, value in options.items():
+            try:
+                self.options[key].check(value)
+            except (TypeError, ValueError) as exc:
+                raise type(exc)(f"{self.name}: {exc}") from None
         self.model = model
         self.monitor = monitor
-        self.opts = {**self.options, **options}
+        self.opts = {**defaults(self.options), **options}
+        # a StrainLimiter applied after every step (methods with a ``strain_limit`` option)
+        self.limiter = None
         self.n_steps = 0
         self.n_force_evals = 0
         self.last_iterations = 0
@@ -65,8 +78,12 @@ class Integrator:
         raise NotImplementedError
 
     def _post_step(self, new: State, h: float) -> State:
-        """A correction applied to every step's result before pins and the monitor."""
-        return new
+        """A correction applied to every step's result before pins and the monitor: the
+        strain limiter's projection of the positions, then of the velocities."""
+        if self.limiter is None:
+            return new
+        x = self.limiter.project(new.x)
+        return State(x, self.limiter.limit_velocity(x, new.v), new.t)
 
     def _acc(self, x, v, t):
         self.n_force_evals += 1

@@ -6,29 +6,27 @@ from __future__ import annotations
 import numpy as np
 
 from solvers.assembly import SystemAssembler
-from solvers.fem import Membrane
 from solvers.linear import LinearSolver, make_linear_solver
 from solvers.model import State
 
 from .base import Integrator
-from .strain_limit import StrainLimiter
-
-_SOLVER_OPTIONS = {"linear_solver": "auto", "tolerance": 1e-6, "max_iterations": 1000,
-                   "strain_limit": 0.0}
+from .options import LINEAR_SOLVE, STRAIN_LIMIT, Option, declare
+from .strain_limit import model_limiter
 
 
 class ImplicitIntegrator(Integrator):
     """Shared machinery: an assembler (pattern computed once) and a linear solver, created
     on first use so that a model is only analysed by the methods that need it.
 
-    Option ``strain_limit`` (dimensionless, 0 = off): after each step, project the structural
-    springs and the membrane triangles (largest principal stretch) onto
+    Options: the linear solver's (``linear_solver``, ``tolerance``, ``max_iterations``) and
+    ``strain_limit`` (dimensionless, default 0.1, 0 = off): after each step, project the
+    structural springs and the membrane triangles (largest principal stretch) onto
     ``strain <= strain_limit`` (``solvers.integrators.strain_limit``) and remove the stretching
     rate of the elements at the limit from the velocities (which never adds energy).
     """
 
     implicit = True
-    options = dict(_SOLVER_OPTIONS)
+    options = declare(*LINEAR_SOLVE, STRAIN_LIMIT)
 
     def __init__(self, model, monitor=None, **options):
         super().__init__(model, monitor, **options)
@@ -41,20 +39,7 @@ class ImplicitIntegrator(Integrator):
         self._warm = None
         self._fdof = self.assembler.free_dof
         self._pdof = ~self._fdof
-        self.limiter = None
-        if self.opts["strain_limit"] > 0:
-            structural = [t for t in model.springs if t.name == "structural"] or model.springs
-            membranes = [t for t in model.terms if isinstance(t, Membrane)]
-            if structural or membranes:
-                inv_mass = np.where(model.free, 1.0 / model.mass, 0.0)
-                self.limiter = StrainLimiter(list(structural), inv_mass,
-                                             self.opts["strain_limit"], membranes=membranes)
-
-    def _post_step(self, new: State, h: float) -> State:
-        if self.limiter is None:
-            return new
-        x = self.limiter.project(new.x)
-        return State(x, self.limiter.limit_velocity(x, new.v), new.t)
+        self.limiter = model_limiter(model, self.opts["strain_limit"])
 
     def _pinned_velocity(self, x_base, t_new, scale):
         """Velocities (k, 3) that land the pins exactly on target: ``x_base + scale v``."""
@@ -179,7 +164,14 @@ class ImplicitEulerNewton(ImplicitIntegrator):
     """
 
     name, order = "implicit_euler_newton", 1
-    options = {**_SOLVER_OPTIONS, "newton_tolerance": 1e-6, "max_newton_iterations": 50}
+    options = declare(
+        *ImplicitIntegrator.options.values(),
+        Option("newton_tolerance", float, "dimensionless", 1e-6,
+               "Newton stops once the residual norm is below this fraction of the largest "
+               "residual of the step; 0 runs max_newton_iterations (or to round-off).",
+               minimum=0.0),
+        Option("max_newton_iterations", int, "count", 50, "Newton iteration cap per step.",
+               minimum=1))
 
     def _residual(self, x, v, t, h, v_new):
         self.n_force_evals += 1

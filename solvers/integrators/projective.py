@@ -26,8 +26,9 @@ from solvers.forces import AirDrag, SpringSet, Wind
 from solvers.model import State
 
 from .base import Integrator
+from .options import STRAIN_LIMIT, Option, declare
+from .strain_limit import model_limiter
 
-_ACCELERATIONS = ("lbfgs", "chebyshev", "none")
 # terms with a Jacobian that projective dynamics deliberately keeps explicit (see the class)
 _EXPLICIT = (Wind, Contact)
 
@@ -232,15 +233,20 @@ class Projective(Integrator):
 
     Options
     -------
-    iterations : iterations per step (count); each costs one local step and one solve with
-        the prefactored matrix (L-BFGS: plus a line-search evaluation where the full step
-        does not lower Φ).
-    tolerance : stop early once an iteration lowers Φ by less than ``tolerance`` times the
-        step's total decrease so far (dimensionless; 0 runs all iterations).
+    iterations : iterations per step (count, default 10); each costs one local step and one
+        solve with the prefactored matrix (L-BFGS: plus a line-search evaluation where the
+        full step does not lower Φ).
+    min_relative_decrease : the early stop (dimensionless, default 0 = run all iterations):
+        stop once an iteration lowers Φ by less than this fraction of the step's total
+        decrease so far.
     acceleration : "lbfgs" (quasi-Newton, the default), "chebyshev" (Wang 2015, spectral
         radius estimated from the contraction of the first plain iterations, restarted where
         Φ rises) or "none" (plain local/global alternation, Φ decreases at every iteration).
     compiled : None, True or False: the numba local step (None: where available).
+    strain_limit : the implicit methods' post-step strain limiter
+        (``solvers.integrators.strain_limit``; dimensionless, default 0 = off): positions
+        projected onto ``strain <= strain_limit``, velocities ``(x - xₙ)/h`` of the step
+        then without the stretching rate of the elements at the limit.
 
     Work counters: ``n_steps``, ``n_force_evals``, ``n_iterations`` (total),
     ``n_linear_solves`` (solves with the factorization), ``n_factorizations``, ``n_restarts``
@@ -251,7 +257,20 @@ class Projective(Integrator):
 
     name, order = "projective", 1
     implicit = True
-    options = {"iterations": 10, "tolerance": 0.0, "acceleration": "lbfgs", "compiled": None}
+    options = declare(
+        Option("iterations", int, "count", 10, "Local/global iterations per step.", minimum=1),
+        Option("min_relative_decrease", float, "dimensionless", 0.0,
+               "Early stop: end a step's iterations once one lowers the incremental potential "
+               "by less than this fraction of the step's total decrease so far; 0 runs all "
+               "iterations.", minimum=0.0),
+        Option("acceleration", str, "name", "lbfgs",
+               "lbfgs (quasi-Newton), chebyshev (Wang 2015) or none (plain local/global "
+               "iterations).", choices=("lbfgs", "chebyshev", "none")),
+        Option("compiled", bool, "flag", None,
+               "Use the numba local step: true, false, or null for where available.",
+               nullable=True),
+        STRAIN_LIMIT.with_default(0.0, STRAIN_LIMIT.description.replace(
+            "0 = off.", "0 = off (the default for projective).")))
 
     # plain iterations before Chebyshev starts; its contraction estimate is taken over them
     chebyshev_delay = 3
@@ -263,11 +282,6 @@ class Projective(Integrator):
 
     def __init__(self, model, monitor=None, **options):
         super().__init__(model, monitor, **options)
-        if self.opts["acceleration"] not in _ACCELERATIONS:
-            raise ValueError(f"projective: acceleration must be one of {_ACCELERATIONS}, "
-                             f"got {self.opts['acceleration']!r}")
-        if int(self.opts["iterations"]) < 1:
-            raise ValueError("projective: iterations must be at least 1")
         self.compiled = kernels.use_compiled(self.opts["compiled"])
         n = model.n
         handled = (SpringSet, Membrane, HingeBending)
@@ -316,6 +330,7 @@ class Projective(Integrator):
         self.n_linear_solves = 0
         self.n_restarts = 0
         self.last_potentials: list[float] = []
+        self.limiter = model_limiter(model, self.opts["strain_limit"])
 
     # -- continuum terms ----------------------------------------------------------------
     def _setup_membrane(self, membranes, n: int) -> None:
@@ -583,12 +598,13 @@ class Projective(Integrator):
         return State(x, (x - x0) / h, t_new)
 
     def _stop(self, phis) -> tuple[bool, float]:
-        """Relative decrease of the last iteration, and whether it is below tolerance."""
+        """Relative decrease of the last iteration, and whether it is below
+        ``min_relative_decrease``."""
         if len(phis) < 2:
             return False, 0.0
         total = phis[0] - phis[-1]
         rel = (phis[-2] - phis[-1]) / total if total > 0 else 0.0
-        tol = float(self.opts["tolerance"])
+        tol = float(self.opts["min_relative_decrease"])
         return tol > 0 and rel <= tol, rel
 
     def _plain(self, x, x0, y, base):

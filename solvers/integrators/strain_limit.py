@@ -25,6 +25,9 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from solvers.fem import Membrane
+from solvers.model import ClothModel
+
 
 class _SpringFamily:
     """Springs as limited elements: stretch ``l / l0``, gradient ``± d / l0``."""
@@ -234,3 +237,18 @@ class StrainLimiter:
             J, _, lu = self._system(x, near[active])
             v = v - self._W(len(x)) @ (J.T @ lu.solve(J @ v))
         return v.reshape(-1, 3)
+
+
+def model_limiter(model: ClothModel, limit: float) -> StrainLimiter | None:
+    """The limiter of an integrator's ``strain_limit`` option: the model's structural springs
+    (all of its springs if no set is named structural) and membrane triangles at
+    ``strain <= limit`` (dimensionless), pinned vertices fixed. None for ``limit = 0`` or a
+    model with neither springs nor membranes."""
+    if limit <= 0:
+        return None
+    structural = [t for t in model.springs if t.name == "structural"] or model.springs
+    membranes = [t for t in model.terms if isinstance(t, Membrane)]
+    if not (structural or membranes):
+        return None
+    inv_mass = np.where(model.free, 1.0 / model.mass, 0.0)
+    return StrainLimiter(list(structural), inv_mass, limit, membranes=membranes)
