@@ -12,7 +12,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 ALLOWED = {"solvers", "numpy", "scipy", "numba", "pypardiso", "__future__", "collections",
-           "dataclasses", "typing", "math", "os", "functools", "itertools", "warnings", "abc"}
+           "dataclasses", "typing", "math", "numbers", "os", "functools", "itertools", "warnings",
+           "abc"}
 
 
 def test_solvers_import_only_numerics():

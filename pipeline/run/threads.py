@@ -1,11 +1,10 @@
 """Thread pools of the numerical libraries in a pipeline process.
 
-numpy's OpenBLAS keeps worker threads that spin between calls. On the 2-core machines this
-runs on they compete with MKL PARDISO's threads and with the single-threaded assembly:
-measured on the 65² reference sheet, a backward-Euler step (PARDISO) takes 99 ms with
-OpenBLAS at its default of one thread per core and 49 ms with one thread, the linear solve
-alone 66 → 29 ms. The pipeline's own numpy work is sparse or small-dense, so a single BLAS
-thread loses nothing; PARDISO (MKL, loaded later by pypardiso) keeps its threads.
+numpy's OpenBLAS keeps worker threads that spin between calls. On a machine with few cores
+they compete with MKL PARDISO's threads and with the single-threaded assembly, and can double
+a backward-Euler step (README, Speed). The pipeline's own numpy work is sparse or
+small-dense, so a single BLAS thread loses nothing; PARDISO (MKL, loaded later by pypardiso)
+keeps its threads.
 """
 
 from __future__ import annotations
@@ -46,9 +45,9 @@ def pin_threads() -> dict:
     """:func:`set_thread_env`, and if MKL is loaded already (pypardiso imports it), set its
     thread count at run time too.
 
-    Multithreaded MKL PARDISO does not reduce in a fixed order: on this machine two runs of
-    ``configs/stiff_sheet.yaml`` differ by up to 2e-7 m after 120 frames with MKL's default
-    thread count, and are bit-identical with one thread. Golden checks and batch workers
+    Multithreaded MKL PARDISO does not reduce in a fixed order: two runs of a stiff shot with
+    MKL's default thread count can differ in the last bits, and are bit-identical with one
+    thread. Golden checks and batch workers
     therefore always run with one MKL thread.
     """
     info = set_thread_env()

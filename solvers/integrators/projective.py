@@ -26,8 +26,9 @@ from solvers.forces import AirDrag, SpringSet, Wind
 from solvers.model import State
 
 from .base import Integrator
+from .options import STRAIN_LIMIT, Option, declare
+from .strain_limit import model_limiter
 
-_ACCELERATIONS = ("lbfgs", "chebyshev", "none")
 # terms with a Jacobian that projective dynamics deliberately keeps explicit (see the class)
 _EXPLICIT = (Wind, Contact)
 
@@ -207,13 +208,10 @@ class Projective(Integrator):
     spring), where a taut spring's Hessian has almost no stiffness across it
     (``k_s (1 - l0/|e|)``). Motions that turn springs, such as the fall and swing of a sheet
     hanging from pins and its folds, are therefore first resisted as if the cloth were a drum
-    skin under tension, and they converge only at the rate of the iteration's slowest modes.
-    On the bench's sheet at 65² (``h² k_s / m ≈ 7·10⁴``), mid-fall, plain iterations cut
-    Φ's error 37× in 5 iterations and then by about 0.15 % an iteration. With 10 L-BFGS
-    iterations a step the sheet falls in slow motion: 0.84 m mean height after 8 frames
-    against 0.62 m converged, and up to 0.76 m RMS from it over the 5 s shot. With 40
-    iterations that is 88 mm, with 160 it is 14 mm. The fall matters, not only the rest
-    pose; for stiff cloth, raise ``iterations`` or the substeps, or use ``backward_euler``.
+    skin under tension, and they converge only at the rate of the iteration's slowest modes:
+    with few iterations a stiff sheet falls in slow motion, although it reaches the same rest
+    pose. For stiff cloth, raise ``iterations`` or the substeps, or use ``backward_euler``
+    (README, Speed, has the measured rates).
 
     Modelling choices, which differ from ``implicit_euler_newton``:
 
@@ -232,15 +230,20 @@ class Projective(Integrator):
 
     Options
     -------
-    iterations : iterations per step (count); each costs one local step and one solve with
-        the prefactored matrix (L-BFGS: plus a line-search evaluation where the full step
-        does not lower Φ).
-    tolerance : stop early once an iteration lowers Φ by less than ``tolerance`` times the
-        step's total decrease so far (dimensionless; 0 runs all iterations).
+    iterations : iterations per step (count, default 10); each costs one local step and one
+        solve with the prefactored matrix (L-BFGS: plus a line-search evaluation where the
+        full step does not lower Φ).
+    min_relative_decrease : the early stop (dimensionless, default 0 = run all iterations):
+        stop once an iteration lowers Φ by less than this fraction of the step's total
+        decrease so far.
     acceleration : "lbfgs" (quasi-Newton, the default), "chebyshev" (Wang 2015, spectral
         radius estimated from the contraction of the first plain iterations, restarted where
         Φ rises) or "none" (plain local/global alternation, Φ decreases at every iteration).
     compiled : None, True or False: the numba local step (None: where available).
+    strain_limit : the implicit methods' post-step strain limiter
+        (``solvers.integrators.strain_limit``; dimensionless, default 0 = off): positions
+        projected onto ``strain <= strain_limit``, velocities ``(x - xₙ)/h`` of the step
+        then without the stretching rate of the elements at the limit.
 
     Work counters (``counters()``): the base ones, ``n_iterations`` (total),
     ``n_linear_solves`` (solves with the factorization), ``n_factorizations``, ``n_restarts``
@@ -251,7 +254,20 @@ class Projective(Integrator):
 
     name, order = "projective", 1
     implicit = True
-    options = {"iterations": 10, "tolerance": 0.0, "acceleration": "lbfgs", "compiled": None}
+    options = declare(
+        Option("iterations", int, "count", 10, "Local/global iterations per step.", minimum=1),
+        Option("min_relative_decrease", float, "dimensionless", 0.0,
+               "Early stop: end a step's iterations once one lowers the incremental potential "
+               "by less than this fraction of the step's total decrease so far; 0 runs all "
+               "iterations.", minimum=0.0),
+        Option("acceleration", str, "name", "lbfgs",
+               "lbfgs (quasi-Newton), chebyshev (Wang 2015) or none (plain local/global "
+               "iterations).", choices=("lbfgs", "chebyshev", "none")),
+        Option("compiled", bool, "flag", None,
+               "Use the numba local step: true, false, or null for where available.",
+               nullable=True),
+        STRAIN_LIMIT.with_default(0.0, STRAIN_LIMIT.description.replace(
+            "0 = off.", "0 = off (the default for projective).")))
 
     # plain iterations before Chebyshev starts; its contraction estimate is taken over them
     chebyshev_delay = 3
@@ -263,11 +279,6 @@ class Projective(Integrator):
 
     def __init__(self, model, monitor=None, **options):
         super().__init__(model, monitor, **options)
-        if self.opts["acceleration"] not in _ACCELERATIONS:
-            raise ValueError(f"projective: acceleration must be one of {_ACCELERATIONS}, "
-                             f"got {self.opts['acceleration']!r}")
-        if int(self.opts["iterations"]) < 1:
-            raise ValueError("projective: iterations must be at least 1")
         self.compiled = kernels.use_compiled(self.opts["compiled"])
         n = model.n
         handled = (SpringSet, Membrane, HingeBending)
@@ -316,6 +327,7 @@ class Projective(Integrator):
         self.n_linear_solves = 0
         self.n_restarts = 0
         self.last_potentials: list[float] = []
+        self.limiter = model_limiter(model, self.opts["strain_limit"])
 
     # -- continuum terms ----------------------------------------------------------------
     def _setup_membrane(self, membranes, n: int) -> None:
@@ -465,8 +477,8 @@ class Projective(Integrator):
         self._A_FP = (keep @ A[:, self._pinned]).tocsr()
         self._A_FP.eliminate_zeros()
         self._A = (keep @ A @ keep + sp.diags(pinned.astype(np.float64))).tocsr()
-        # SPD: symmetric-mode SuperLU (minimum degree on Aᵀ + A, diagonal pivots); measured
-        # faster to solve with than PARDISO for three right-hand sides
+        # SPD: symmetric-mode SuperLU (minimum degree on Aᵀ + A, diagonal pivots), which solves
+        # three right-hand sides faster than PARDISO (README, Speed)
         self._lu = spla.splu(self._A.tocsc(), permc_spec="MMD_AT_PLUS_A",
                              diag_pivot_thresh=0.0, options={"SymmetricMode": True}) \
             if len(self._free) else None
@@ -591,12 +603,13 @@ class Projective(Integrator):
                 "n_restarts": int(self.n_restarts)}
 
     def _stop(self, phis) -> tuple[bool, float]:
-        """Relative decrease of the last iteration, and whether it is below tolerance."""
+        """Relative decrease of the last iteration, and whether it is below
+        ``min_relative_decrease``."""
         if len(phis) < 2:
             return False, 0.0
         total = phis[0] - phis[-1]
         rel = (phis[-2] - phis[-1]) / total if total > 0 else 0.0
-        tol = float(self.opts["tolerance"])
+        tol = float(self.opts["min_relative_decrease"])
         return tol > 0 and rel <= tol, rel
 
     def _plain(self, x, x0, y, base):
@@ -711,5 +724,5 @@ class Projective(Integrator):
 
 def _dot(a: np.ndarray, b: np.ndarray) -> float:
     """Inner product of two (n, 3) arrays; einsum, not BLAS, whose threads thrash on shared
-    cores (np.vdot measured 2 ms for 12,669 entries under load, einsum 10 µs)."""
+    cores."""
     return float(np.einsum("ij,ij->", a, b))
