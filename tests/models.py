@@ -5,6 +5,9 @@ Every builder returns a frozen ``ClothModel``; none of them does I/O.
 
 from __future__ import annotations
 
+import shutil
+from pathlib import Path
+
 import numpy as np
 
 from solvers.forces import AirDrag, Gravity, SpringSet, Wind, dense_jacobian
@@ -142,3 +145,23 @@ garments:
       - corner: [x_max, y_min]
 outputs: [npz]
 """
+
+
+# --------------------------------------------------------------------------- config files
+DATA = Path(__file__).parent / "data"
+
+
+def write_config(folder: Path, text: str, name: str = "shot.yaml") -> Path:
+    """Write a config next to a copy of the quad mesh fixture (so relative paths resolve)."""
+    shutil.copy(DATA / "two_quads.obj", folder / "two_quads.obj")
+    path = folder / name
+    path.write_text(text)
+    return path
+
+
+def edit_line(text: str, line: int, new: str) -> str:
+    """Replace 1-based ``line`` of ``text`` (keeping its indentation) by ``new``."""
+    lines = text.splitlines()
+    old = lines[line - 1]
+    lines[line - 1] = old[: len(old) - len(old.lstrip())] + new
+    return "\n".join(lines) + "\n"

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import pickle
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
 from jsonschema import Draft202012Validator
+from models import DATA, edit_line, write_config
 
 from pipeline.config import (
     ConfigError,
@@ -26,8 +26,6 @@ from pipeline.config.schema import INTEGRATOR_MODELS
 from pipeline.io.meshes import MeshError, load_mesh
 from pipeline.scene.build import build_scene
 from solvers.integrators import INTEGRATORS
-
-DATA = Path(__file__).parent / "data"
 
 # Line numbers below refer to this text (line 1 = "shot: test_shot").
 BASE = """\
@@ -90,22 +88,6 @@ outputs: [npz, usd, pc2, rerun]
 """
 
 
-def write(tmp_path: Path, text: str, name: str = "shot.yaml") -> Path:
-    """Write a config next to a copy of the quad mesh fixture (so relative paths resolve)."""
-    shutil.copy(DATA / "two_quads.obj", tmp_path / "two_quads.obj")
-    path = tmp_path / name
-    path.write_text(text)
-    return path
-
-
-def edit(text: str, line: int, new: str) -> str:
-    """Replace 1-based ``line`` of ``text`` (keeping its indentation) by ``new``."""
-    lines = text.splitlines()
-    old = lines[line - 1]
-    lines[line - 1] = old[: len(old) - len(old.lstrip())] + new
-    return "\n".join(lines) + "\n"
-
-
 def error_of(path: Path, overrides=()) -> ConfigError:
     with pytest.raises(ConfigError) as info:
         load_config(path, overrides)
@@ -122,7 +104,7 @@ def build_error_of(path: Path) -> ConfigError:
 
 # --------------------------------------------------------------------------- valid configs
 def test_full_config_round_trips_to_typed_objects(tmp_path):
-    cfg = load_config(write(tmp_path, FULL))
+    cfg = load_config(write_config(tmp_path, FULL))
     assert isinstance(cfg, ShotConfig)
     assert cfg.shot == "hanging_sheet"
     assert cfg.fps == 30.0 and cfg.substeps == 4
@@ -186,7 +168,7 @@ def test_full_config_round_trips_to_typed_objects(tmp_path):
 
 
 def test_defaults(tmp_path):
-    cfg = load_config(write(tmp_path, BASE))
+    cfg = load_config(write_config(tmp_path, BASE))
     assert cfg.fps == 24.0 and cfg.substeps == 1 and cfg.air_drag == 0.0
     assert cfg.gravity == (0.0, 0.0, -9.81)
     assert cfg.integrator.name == "backward_euler" and cfg.integrator.linear_solver == "auto"
@@ -196,7 +178,7 @@ def test_defaults(tmp_path):
 
 
 def test_models_are_frozen(tmp_path):
-    cfg = load_config(write(tmp_path, BASE))
+    cfg = load_config(write_config(tmp_path, BASE))
     with pytest.raises(Exception, match="frozen"):
         cfg.fps = 30.0
     with pytest.raises(Exception, match="frozen"):
@@ -204,17 +186,17 @@ def test_models_are_frozen(tmp_path):
 
 
 def test_dump_and_hash(tmp_path):
-    cfg = load_config(write(tmp_path, FULL))
+    cfg = load_config(write_config(tmp_path, FULL))
     dumped = dump_config(cfg)
     assert dumped["garments"][1]["mesh"]["path"] == str((tmp_path / "two_quads.obj").resolve())
     assert ShotConfig.model_validate(dumped, context={"base_dir": tmp_path}) == cfg
     h = config_hash(cfg)
-    assert len(h) == 64 and h == config_hash(load_config(write(tmp_path, FULL)))
-    assert h != config_hash(load_config(write(tmp_path, FULL), ["wind.drag=0.71"]))
+    assert len(h) == 64 and h == config_hash(load_config(write_config(tmp_path, FULL)))
+    assert h != config_hash(load_config(write_config(tmp_path, FULL), ["wind.drag=0.71"]))
     # The hash follows the mesh's content, not its location.
     other = tmp_path / "elsewhere"
     other.mkdir()
-    assert config_hash(load_config(write(other, FULL))) == h
+    assert config_hash(load_config(write_config(other, FULL))) == h
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
@@ -223,7 +205,7 @@ def test_presets_resolve(tmp_path, name):
         "    material:\n      mass: 0.2\n      springs:\n"
         "        structural: {stiffness: 500.0, damping: 0.1}\n        bend: {stiffness: 5.0}\n",
         f"    material: {name}\n")
-    m = load_config(write(tmp_path, text)).garments[0].material
+    m = load_config(write_config(tmp_path, text)).garments[0].material
     p = PRESETS[name]
     assert m.preset == name and m.springs is None
     assert (m.density, m.moduli.stretch, m.moduli.shear, m.moduli.bend, m.moduli.damping) == (
@@ -300,7 +282,7 @@ REJECTED = [
 @pytest.mark.parametrize("case", REJECTED, ids=[c[0] for c in REJECTED])
 def test_rejected_with_file_line_and_key_path(tmp_path, case):
     _, line, new, want_line, key_path, fragment = case
-    path = write(tmp_path, edit(BASE, line, new))
+    path = write_config(tmp_path, edit_line(BASE, line, new))
     err = error_of(path)
     matching = [e for e in err.errors if e.key_path == key_path]
     assert matching, str(err)
@@ -311,22 +293,22 @@ def test_rejected_with_file_line_and_key_path(tmp_path, case):
 
 def test_unknown_preset_suggests(tmp_path):
     text = BASE.split("    material:")[0] + "    material: cottn\n"
-    err = error_of(write(tmp_path, text))
+    err = error_of(write_config(tmp_path, text))
     assert (err.key_path, err.line) == ("garments.0.material", 7)
     assert "unknown material preset 'cottn' (did you mean 'cotton'?)" in str(err)
-    err = error_of(write(tmp_path, text.replace("cottn", "{preset: dennim, mass: 1.0}")))
+    err = error_of(write_config(tmp_path, text.replace("cottn", "{preset: dennim, mass: 1.0}")))
     assert (err.key_path, err.line) == ("garments.0.material.preset", 7)
     assert "did you mean 'denim'?" in err.message
 
 
 def test_unknown_integrator_suggests(tmp_path):
-    err = error_of(write(tmp_path, BASE + "integrator:\n  name: backward_eular\n"))
+    err = error_of(write_config(tmp_path, BASE + "integrator:\n  name: backward_eular\n"))
     assert err.key_path == "integrator.name" and err.line == 15
     assert "unknown integrator 'backward_eular' (did you mean 'backward_euler'?)" in str(err)
 
 
 def test_integrator_options_are_the_methods_own(tmp_path):
-    path = write(tmp_path, BASE + "integrator:\n  name: projective\n  iterations: 20\n")
+    path = write_config(tmp_path, BASE + "integrator:\n  name: projective\n  iterations: 20\n")
     it = load_config(path).integrator
     assert (it.name, it.iterations, it.min_relative_decrease, it.strain_limit) == (
         "projective", 20, 0.0, 0.0)
@@ -342,7 +324,7 @@ def test_integrator_options_are_the_methods_own(tmp_path):
     cfg = load_config(path, ["integrator.min_relative_decrease=1e-6"])
     assert cfg.integrator.min_relative_decrease == 1e-6
     # without a name the section is the default method's
-    it = load_config(write(tmp_path, BASE + "integrator: {tolerance: 1.0e-8}\n")).integrator
+    it = load_config(write_config(tmp_path, BASE + "integrator: {tolerance: 1.0e-8}\n")).integrator
     assert (it.name, it.tolerance, it.strain_limit) == ("backward_euler", 1e-8, 0.1)
 
 
@@ -357,34 +339,34 @@ def test_integrator_models_are_made_from_the_declarations():
 
 def test_scene_makes_the_integrator_with_the_validated_options(tmp_path):
     text = BASE + "integrator: {name: projective, iterations: 3, strain_limit: 0.2}\n"
-    scene = build_scene(load_config(write(tmp_path, text)))
+    scene = build_scene(load_config(write_config(tmp_path, text)))
     integ = scene.make_integrator()
     assert type(integ).name == "projective" and integ.opts["iterations"] == 3
     assert integ.limiter is not None and integ.limiter.limit == 0.2
-    integ = build_scene(load_config(write(tmp_path, BASE))).make_integrator()
+    integ = build_scene(load_config(write_config(tmp_path, BASE))).make_integrator()
     assert integ.opts == {"linear_solver": "auto", "tolerance": 1e-6, "max_iterations": 1000,
                           "strain_limit": 0.1}
 
 
 def test_yaml_syntax_error_has_line(tmp_path):
-    text = edit(BASE, 3, "frames: {start: 1, end: 48")
-    err = error_of(write(tmp_path, text))
+    text = edit_line(BASE, 3, "frames: {start: 1, end: 48")
+    err = error_of(write_config(tmp_path, text))
     assert err.key_path == "" and "YAML syntax error" in err.message
     assert err.line in (3, 4)  # the flow mapping is reported where the parser gives up
     assert str(err).startswith(f"{tmp_path / 'shot.yaml'}:{err.line}: YAML syntax error")
 
 
 def test_grid_and_mesh_both_given(tmp_path):
-    text = edit(BASE, 6, "grid: {size: [1.0, 1.0], resolution: [3, 3]}\n"
+    text = edit_line(BASE, 6, "grid: {size: [1.0, 1.0], resolution: [3, 3]}\n"
                 "    mesh: {path: two_quads.obj}")
-    err = error_of(write(tmp_path, text))
+    err = error_of(write_config(tmp_path, text))
     assert (err.key_path, err.line) == ("garments.0.mesh", 7)
     assert "exactly one of grid, mesh (got both)" in err.message
 
 
 def test_several_errors_are_collected(tmp_path):
-    text = edit(edit(BASE, 2, "fps: -1"), 8, "mass: 0")
-    err = error_of(write(tmp_path, text))
+    text = edit_line(edit_line(BASE, 2, "fps: -1"), 8, "mass: 0")
+    err = error_of(write_config(tmp_path, text))
     assert [(e.line, e.key_path) for e in err.errors] == [
         (2, "fps"), (8, "garments.0.material.mass")]
     assert len(str(err).splitlines()) == 2
@@ -394,42 +376,42 @@ def test_several_errors_are_collected(tmp_path):
 
 def test_duplicate_garment_names(tmp_path):
     second = BASE.split("garments:\n")[1]
-    err = error_of(write(tmp_path, BASE + second))
+    err = error_of(write_config(tmp_path, BASE + second))
     assert (err.key_path, err.line) == ("garments.1.name", 14)
     assert "duplicate garment name 'sheet' (also garments.0)" in err.message
 
 
 def test_material_needs_exactly_one_mass(tmp_path):
-    err = error_of(write(tmp_path, edit(BASE, 8, "mass: 0.2\n      density: 0.1")))
+    err = error_of(write_config(tmp_path, edit_line(BASE, 8, "mass: 0.2\n      density: 0.1")))
     assert (err.key_path, err.line) == ("garments.0.material", 7)
     assert "exactly one of mass" in err.message and "got mass, density" in err.message
 
 
 def test_wind_direction_must_be_nonzero(tmp_path):
-    err = error_of(write(tmp_path, BASE + "wind: {direction: [0, 0, 0], speed: 3.0}\n"))
+    err = error_of(write_config(tmp_path, BASE + "wind: {direction: [0, 0, 0], speed: 3.0}\n"))
     assert (err.key_path, err.line) == ("wind.direction", 14) and "nonzero" in err.message
     opposite = "wind:\n  direction: {keys: [[1, [1, 0, 0]], [9, [-2, 0, 0]]]}\n  speed: 1.0\n"
-    err = error_of(write(tmp_path, BASE + opposite))
+    err = error_of(write_config(tmp_path, BASE + opposite))
     assert err.key_path == "wind.direction" and "passes through zero" in err.message
 
 
 def test_mesh_pins_checked_after_loading(tmp_path):
     # The scene builder checks mesh pins against the mesh it reads, at the config's lines.
-    text = edit(BASE, 6, "mesh: {path: two_quads.obj}")
-    path = write(tmp_path, text)
+    text = edit_line(BASE, 6, "mesh: {path: two_quads.obj}")
+    path = write_config(tmp_path, text)
     build_scene(load_config(path), str(path))  # indices 0 and 2 exist among the 6 vertices
-    err = build_error_of(write(tmp_path, edit(text, 13, "- indices: [1, 6]")))
+    err = build_error_of(write_config(tmp_path, edit_line(text, 13, "- indices: [1, 6]")))
     assert (err.key_path, err.line) == ("garments.0.pins.0.indices.1", 13)
     assert "out of range" in err.message and "6 vertices" in err.message
-    err = build_error_of(write(tmp_path, edit(text, 13, "- edge: x_min")))
+    err = build_error_of(write_config(tmp_path, edit_line(text, 13, "- edge: x_min")))
     assert err.key_path == "garments.0.pins.0.edge" and "need a grid" in err.message
-    err = build_error_of(write(tmp_path, edit(text, 13, "- box: {min: [5, 5, 5], max: [6, 6, 6]}")))
+    err = build_error_of(write_config(tmp_path, edit_line(text, 13, "- box: {min: [5, 5, 5], max: [6, 6, 6]}")))
     assert err.key_path == "garments.0.pins.0.box" and "contains no vertex" in err.message
 
 
 def test_unreadable_mesh_becomes_config_error(tmp_path):
     (tmp_path / "broken.obj").write_text("v 0 0 0\nv 1 0 0\nf 1 2 3\n")
-    err = build_error_of(write(tmp_path, edit(BASE, 6, "mesh: {path: broken.obj}")))
+    err = build_error_of(write_config(tmp_path, edit_line(BASE, 6, "mesh: {path: broken.obj}")))
     assert (err.key_path, err.line) == ("garments.0.mesh.path", 6)
     assert "out of range" in err.message
 
@@ -441,7 +423,7 @@ def test_missing_config_file(tmp_path):
 
 # --------------------------------------------------------------------------- --set overrides
 def test_override_nested_mapping_and_new_keys(tmp_path):
-    path = write(tmp_path, BASE)
+    path = write_config(tmp_path, BASE)
     cfg = load_config(path, ["integrator.tolerance=1e-9", "monitor.max_speed=50",
                              "garments.0.material.springs.structural.stiffness=800"])
     assert cfg.integrator.tolerance == 1e-9  # `integrator` was absent: created
@@ -450,14 +432,14 @@ def test_override_nested_mapping_and_new_keys(tmp_path):
 
 
 def test_override_list_index(tmp_path):
-    cfg = load_config(write(tmp_path, BASE), ["garments.0.grid.resolution=[65,65]",
+    cfg = load_config(write_config(tmp_path, BASE), ["garments.0.grid.resolution=[65,65]",
                                               "garments.0.pins.0.indices.1=4224"])
     assert cfg.garments[0].grid.resolution == (65, 65)
     assert cfg.garments[0].pins[0].indices == (0, 4224)
 
 
 def test_override_errors_are_marked(tmp_path):
-    path = write(tmp_path, BASE)
+    path = write_config(tmp_path, BASE)
     err = error_of(path, ["fps=0"])
     assert (err.key_path, err.line, err.from_override) == ("fps", None, True)
     assert str(err) == f"{path}: fps: Input should be greater than 0 (got 0) (from --set)"
@@ -479,7 +461,7 @@ def test_override_errors_are_marked(tmp_path):
     ("fps=[1,", "not valid YAML"),
 ])
 def test_malformed_overrides(tmp_path, override, fragment):
-    err = error_of(write(tmp_path, BASE), [override])
+    err = error_of(write_config(tmp_path, BASE), [override])
     assert err.from_override and fragment in err.message and "bad override" in err.message
 
 
@@ -574,6 +556,6 @@ def test_usd_mesh_with_transform(tmp_path):
 
 def test_model_dump_matches_yaml_keys(tmp_path):
     """The key paths of the YAML survive into the dump (the scene builder reads these)."""
-    d = dump_config(load_config(write(tmp_path, FULL)))
+    d = dump_config(load_config(write_config(tmp_path, FULL)))
     assert d["garments"][0]["material"]["springs"]["bend"]["stiffness"] == 10.0
     assert d["wind"]["speed"]["interpolation"] == "smooth"

@@ -5,7 +5,6 @@ pins are selected on the simulation's own grid layout."""
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 from collections import Counter
@@ -14,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from models import edit_line, write_config
 from test_layers import _graph
 
 import pipeline.io.meshes as mesh_io
@@ -23,7 +23,6 @@ from pipeline.run.batch import ShotJob, run_job
 from pipeline.scene.build import build_scene
 
 REPO = Path(__file__).resolve().parents[1]
-DATA = Path(__file__).parent / "data"
 
 # Line numbers below refer to this text (line 1 = "shot: meshes").
 SHOT = """\
@@ -50,18 +49,8 @@ outputs: [npz]
 
 
 def write(folder: Path, text: str = SHOT, name: str = "shot.yaml") -> Path:
-    shutil.copy(DATA / "two_quads.obj", folder / "two_quads.obj")
-    path = folder / name
-    path.write_text(text)
-    return path
-
-
-def edit(text: str, line: int, new: str) -> str:
-    """Replace 1-based ``line`` of ``text`` (keeping its indentation) by ``new``."""
-    lines = text.splitlines()
-    old = lines[line - 1]
-    lines[line - 1] = old[: len(old) - len(old.lstrip())] + new
-    return "\n".join(lines) + "\n"
+    """The mesh shot (or ``text``) written beside the quad mesh fixture."""
+    return write_config(folder, text, name)
 
 
 def build_error(path: Path, overrides=()) -> ConfigError:
@@ -125,7 +114,7 @@ def test_config_package_imports_no_mesh_reader(tmp_path):
 ])
 def test_mesh_pin_errors_name_file_line_and_key_path(tmp_path, line, new, line_wanted,
                                                      key_path, fragment):
-    path = write(tmp_path, edit(SHOT, line, new))
+    path = write(tmp_path, edit_line(SHOT, line, new))
     err = build_error(path)
     assert (err.file, err.line, err.key_path, err.from_override) == (
         str(path), line_wanted, key_path, False)
@@ -134,7 +123,7 @@ def test_mesh_pin_errors_name_file_line_and_key_path(tmp_path, line, new, line_w
 
 
 def test_mesh_problems_of_all_garments_come_together(tmp_path):
-    text = edit(edit(SHOT, 9, "- indices: [7]"), 5, "- name: cape")
+    text = edit_line(edit_line(SHOT, 9, "- indices: [7]"), 5, "- name: cape")
     text = text.replace("    pins:\n      - edge: y_max\n", "")
     text = text.replace("  - name: sheet\n    grid: {size: [1.0, 1.0], resolution: [3, 3], "
                         "origin: [0, 0, 1]}\n",
@@ -156,14 +145,14 @@ def test_override_gives_no_line(tmp_path):
 
 def test_mesh_collider_that_does_not_load(tmp_path):
     (tmp_path / "broken.obj").write_text("v 0 0 0\nv 1 0 0\nf 1 2 3\n")
-    err = build_error(write(tmp_path, edit(SHOT, 18, "- {name: step, type: mesh, path: "
+    err = build_error(write(tmp_path, edit_line(SHOT, 18, "- {name: step, type: mesh, path: "
                                            "broken.obj}")))
     assert (err.line, err.key_path) == (18, "colliders.1.path")
     assert "out of range" in err.message
 
 
 def test_config_built_in_code_names_the_given_source(tmp_path):
-    cfg = load_config(write(tmp_path, edit(SHOT, 9, "- indices: [6]")))
+    cfg = load_config(write(tmp_path, edit_line(SHOT, 9, "- indices: [6]")))
     bare = ShotConfig.model_validate(json.loads(cfg.model_dump_json()))
     assert bare == cfg                  # where the values came from is not part of the config
     with pytest.raises(ConfigError) as info:
@@ -174,7 +163,7 @@ def test_config_built_in_code_names_the_given_source(tmp_path):
 
 def test_validate_run_and_batch_report_mesh_problems_before_simulating(tmp_path):
     good = write(tmp_path, SHOT.replace("shot: meshes", "shot: good"), "good.yaml")
-    bad = write(tmp_path, edit(SHOT, 9, "- indices: [0, 6]"), "bad.yaml")
+    bad = write(tmp_path, edit_line(SHOT, 9, "- indices: [0, 6]"), "bad.yaml")
     want = f"{bad}:9: garments.0.pins.0.indices.1: vertex index 6 out of range"
     r = CliRunner().invoke(main, ["validate", str(bad)])
     assert r.exit_code == 2 and want in r.output, r.output
