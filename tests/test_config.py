@@ -405,7 +405,8 @@ def test_mesh_pins_checked_after_loading(tmp_path):
     assert "out of range" in err.message and "6 vertices" in err.message
     err = build_error_of(write_config(tmp_path, edit_line(text, 13, "- edge: x_min")))
     assert err.key_path == "garments.0.pins.0.edge" and "need a grid" in err.message
-    err = build_error_of(write_config(tmp_path, edit_line(text, 13, "- box: {min: [5, 5, 5], max: [6, 6, 6]}")))
+    box = "- box: {min: [5, 5, 5], max: [6, 6, 6]}"
+    err = build_error_of(write_config(tmp_path, edit_line(text, 13, box)))
     assert err.key_path == "garments.0.pins.0.box" and "contains no vertex" in err.message
 
 
