@@ -55,11 +55,16 @@ out_option = click.option("--out", "out", type=click.Path(file_okay=False), defa
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="muslin")
-def main():
+@click.option("--threads", type=click.IntRange(1), default=None, envvar="MUSLIN_THREADS",
+              help="Threads for the sparse solver (MKL PARDISO), OpenMP and numba in this "
+                   "process; numpy's BLAS always gets one. Default 1: bit-reproducible bakes "
+                   "that leave the other cores to other shots. Batch workers and golden "
+                   "checks always use one.")
+def main(threads):
     """Muslin: offline batch cloth simulation. YAML shots in; USD, PC2, Rerun and NPZ out."""
-    from pipeline.run.threads import single_threaded_blas
+    from pipeline.run.threads import configure
 
-    single_threaded_blas()
+    configure(threads)
 
 
 @main.command()
@@ -93,8 +98,8 @@ def run(configs, out, overrides, quiet):
             failed = True
             click.echo(f"error: {cfg.shot} {res.status}: {res.message}", err=True)
         elif not quiet:
-            click.echo(f"{cfg.shot}: {res.frames} frames in {res.wall_time:.2f} s "
-                       f"({res.frames_per_second:.1f} frames/s), max strain "
+            click.echo(f"{cfg.shot}: {res.frames} frames ({res.steps} steps) in "
+                       f"{res.wall_time:.2f} s ({res.frames_per_second:.1f} frames/s), max strain "
                        f"{res.max_strain:.3g} -> {Path(res.report).parent}")
     sys.exit(EXIT_FAILED if failed else 0)
 

@@ -1,6 +1,6 @@
 """Compiled (numba) hot loops, used where a benchmark shows they pay.
 
-numba is an optional extra (``pip install muslin[fast]``). Without it, or with the
+numba is a dependency of the default install. Where it cannot be imported, or with the
 environment variable ``MUSLIN_NO_NUMBA=1`` set before import, ``HAVE_NUMBA`` is False and the
 callers use their vectorized numpy versions, which stay the test oracle: both give the same
 results to round-off (only the order of the floating-point sums differs).
@@ -38,6 +38,22 @@ def use_compiled(compiled: bool | None) -> bool:
         raise RuntimeError("compiled kernels requested but numba is unavailable "
                            "(not installed, or MUSLIN_NO_NUMBA is set)")
     return bool(compiled)
+
+
+def kernel_status() -> dict:
+    """How this process got its compiled kernels: ``{"numba": version or None, "off": reason
+    or None, "loaded": [...], "compiled": [...]}`` — each kernel called so far, loaded from
+    numba's on-disk cache or compiled now (a fresh install, or a changed source)."""
+    if not HAVE_NUMBA:
+        reason = "MUSLIN_NO_NUMBA is set" if _DISABLED else "numba is not installed"
+        return {"numba": None, "off": reason, "loaded": [], "compiled": []}
+    loaded, compiled = [], []
+    for name, fn in sorted(globals().items()):
+        stats = getattr(fn, "stats", None)
+        if name.startswith("_") or stats is None or not getattr(fn, "signatures", None):
+            continue
+        (compiled if sum(stats.cache_misses.values()) else loaded).append(name)
+    return {"numba": numba.__version__, "off": None, "loaded": loaded, "compiled": compiled}
 
 
 def _jit(fn):

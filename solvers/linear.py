@@ -195,21 +195,35 @@ LINEAR_SOLVERS: dict[str, type[LinearSolver]] = {
 
 
 @cache
-def pardiso_available() -> bool:
+def pardiso_unavailable() -> str | None:
+    """Why MKL PARDISO cannot be used in this process (pypardiso missing, or MKL's library
+    not loadable on this platform), or None when it can."""
     try:
         import pypardiso
 
         _remember_mkl(pypardiso.PyPardisoSolver())
-    except (ImportError, OSError):
-        return False
-    return True
+    except (ImportError, OSError) as exc:
+        return f"{type(exc).__name__}: {exc}"
+    return None
+
+
+def pardiso_available() -> bool:
+    return pardiso_unavailable() is None
+
+
+def resolve_linear_solver(name: str) -> str:
+    """The solver ``name`` stands for: ``auto`` is PARDISO where it loads, else SuperLU
+    (``direct``); any other name is itself."""
+    if name == "auto":
+        return "pardiso" if pardiso_available() else "direct"
+    return name
 
 
 def make_linear_solver(name: str = "auto", tolerance: float = 1e-6,
                        max_iterations: int = 1000) -> LinearSolver:
-    """A solver by name; ``auto`` is PARDISO where pypardiso is installed, else SuperLU."""
-    if name == "auto":
-        name = "pardiso" if pardiso_available() else "direct"
+    """A solver by name; ``auto`` is PARDISO where it loads, else SuperLU
+    (:func:`resolve_linear_solver`)."""
+    name = resolve_linear_solver(name)
     try:
         cls = LINEAR_SOLVERS[name]
     except KeyError:

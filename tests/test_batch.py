@@ -77,7 +77,8 @@ def test_batch_isolates_failures_and_reports_why(shots, tmp_path):
     assert report["counts"] == {"ok": 1, "diverged": 1, "failed": 0, "invalid": 1}
     assert not report["ok"]
 
-    assert by["good"]["status"] == "ok" and by["good"]["frames"] == 3
+    assert by["good"]["status"] == "ok" and by["good"]["frames"] == 4 \
+        and by["good"]["steps"] == 3   # frames 1-4: four frames, three steps
     assert positions(out, "good").shape == (4, 36, 3)
 
     assert by["broken"]["status"] == "invalid"

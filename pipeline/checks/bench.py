@@ -186,18 +186,12 @@ def kernel_report() -> str:
     cache, or compiled (first run of a fresh install, or after a source change)."""
     from solvers import kernels
 
-    if not kernels.HAVE_NUMBA:
-        return "compiled kernels: off (numba not installed or MUSLIN_NO_NUMBA set)"
-    loaded, compiled = [], []
-    for name in sorted(n for n in dir(kernels) if not n.startswith("_")):
-        fn = getattr(kernels, name)
-        stats = getattr(fn, "stats", None)
-        if stats is None or not fn.signatures:
-            continue
-        (compiled if sum(stats.cache_misses.values()) else loaded).append(name)
-    parts = [f"loaded from the disk cache: {', '.join(loaded) or '-'}"]
-    if compiled:
-        parts.append(f"compiled now (cached for next time): {', '.join(compiled)}")
+    status = kernels.kernel_status()
+    if status["off"]:
+        return f"compiled kernels: off ({status['off']})"
+    parts = [f"loaded from the disk cache: {', '.join(status['loaded']) or '-'}"]
+    if status["compiled"]:
+        parts.append(f"compiled now (cached for next time): {', '.join(status['compiled'])}")
     return "compiled kernels " + "; ".join(parts)
 
 

@@ -54,6 +54,7 @@ class BatchResult:
     shot: str
     status: str
     frames: int = 0
+    steps: int = 0
     wall_time: float = 0.0          # s, the shot's own time (build + simulate + export)
     max_strain: float = 0.0         # dimensionless
     message: str = ""
@@ -64,7 +65,7 @@ class BatchResult:
 
     @property
     def frames_per_second(self) -> float:
-        return self.frames / self.wall_time if self.wall_time > 0 else 0.0
+        return self.steps / self.wall_time if self.wall_time > 0 else 0.0
 
     def to_json(self) -> dict:
         return {**asdict(self), "frames_per_second": self.frames_per_second}
@@ -123,7 +124,7 @@ def run_job(job: ShotJob) -> BatchResult:
                            message=f"{type(exc).__name__}: {exc}",
                            wall_time=time.perf_counter() - t0,
                            report=str(report) if report.is_file() else "", **base)
-    return BatchResult(shot=res.shot, status=res.status, frames=res.frames,
+    return BatchResult(shot=res.shot, status=res.status, frames=res.frames, steps=res.steps,
                        wall_time=res.wall_time, max_strain=res.max_strain, message=res.message,
                        outputs=list(res.outputs), report=res.report, **base)
 

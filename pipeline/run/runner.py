@@ -22,14 +22,21 @@ from pipeline.config import ShotConfig, config_hash, dump_config
 from pipeline.exporters import make_exporter
 from pipeline.exporters.base import FrameData
 from pipeline.io.atomic import inside, write_text_atomic
+from pipeline.run import threads
 from pipeline.run.stepping import step_frames
 from pipeline.scene.build import Scene, build_scene
+from solvers import kernels
 from solvers.monitor import DivergenceError
 
 
 @dataclass
 class ShotResult:
-    """What a shot run produced. ``status`` is ``ok``, ``diverged`` or ``failed``."""
+    """What a shot run produced. ``status`` is ``ok``, ``diverged`` or ``failed``.
+
+    ``frames`` counts frames as users do (frames 1–120 are 120 frames, the start frame, the
+    rest state, included); ``steps`` the frame steps simulated (119 for 1–120), each of
+    ``substeps`` solver steps.
+    """
 
     shot: str
     status: str
@@ -40,18 +47,54 @@ class ShotResult:
     outputs: list[str] = field(default_factory=list)
     report: str = ""
     warnings: list[str] = field(default_factory=list)
+    steps: int = 0
 
     @property
     def frames_per_second(self) -> float:
-        return self.frames / self.wall_time if self.wall_time > 0 else 0.0
+        """Frame steps simulated per second of the whole run."""
+        return self.steps / self.wall_time if self.wall_time > 0 else 0.0
 
 
-def versions() -> dict[str, str]:
+# distributions whose presence changes what runs (solver, kernels) or what can be written;
+# looked up in the installed metadata, so none of them is imported for it
+OPTIONAL = ("numba", "pypardiso", "mkl", "usd-core", "rerun-sdk", "matplotlib", "imageio",
+            "imageio-ffmpeg", "dask", "distributed")
+
+
+def versions() -> dict[str, str | None]:
+    """Versions of Python, the platform, the core numerics and the optional libraries
+    (None where one is not installed)."""
+    import importlib.metadata as md
+
     import scipy
 
-    return {"muslin": __version__, "python": platform.python_version(),
-            "numpy": np.__version__, "scipy": scipy.__version__,
-            "platform": platform.platform()}
+    out: dict[str, str | None] = {
+        "muslin": __version__, "python": platform.python_version(),
+        "numpy": np.__version__, "scipy": scipy.__version__,
+        "platform": platform.platform()}
+    for dist in OPTIONAL:
+        try:
+            out[dist] = md.version(dist)
+        except md.PackageNotFoundError:
+            out[dist] = None
+    return out
+
+
+def solver_report(cfg: ShotConfig, integ) -> tuple[dict, list[str]]:
+    """What linear solver the shot asked for and which one ran, and a warning where ``auto``
+    fell back to SuperLU because PARDISO could not load."""
+    from solvers.linear import pardiso_unavailable
+
+    requested = getattr(cfg.integrator, "linear_solver", None)
+    solver = getattr(integ, "solver", None)
+    used = solver.name if solver is not None else None
+    info = {"requested": requested, "used": used}
+    warnings = []
+    if requested == "auto" and used == "direct":
+        info["fallback_reason"] = pardiso_unavailable()
+        warnings.append(f"MKL PARDISO could not be loaded ({info['fallback_reason']}): the "
+                        "implicit solves use SciPy's SuperLU, several times slower per step")
+    return info, warnings
 
 
 def _frame_stats(scene: Scene, state, iterations: int, residual: float, wall: float):
@@ -129,6 +172,7 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
         "substeps": cfg.substeps, "dt": scene.dt, "outputs": list(cfg.outputs),
         "versions": versions(),
     }
+    report["linear_solver"], solver_warnings = solver_report(cfg, integ)
     info = scene.shot_info()
     wind = scene.wind
 
@@ -172,19 +216,20 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
             write_text_atomic(out_dir / "report.json", json.dumps(report, indent=1))
         raise
     t_end = time.perf_counter()
-    n_frames = max(len(per_frame) - 1, 0)
+    n_frames = max(len(per_frame) - 1, 0)   # frame steps: the start frame is not simulated
     sim_time = t_sim - t_built
     max_strain = max((f["max_strain"] for f in per_frame), default=0.0)
     report.update(
         status=status, message=message,
         timings={"build": t_built - t_start, "simulate": sim_time, "export": t_end - t_sim,
                  "total": t_end - t_start},
-        frames_simulated=n_frames,
+        frames_baked=len(per_frame), frames_simulated=n_frames,
         frames_per_second=n_frames / sim_time if sim_time > 0 else 0.0,
         max_strain=max_strain,
         work=integ.counters(),
+        threads=threads.describe(), kernels=kernels.kernel_status(),
         written=written, per_frame=per_frame)
-    warnings = []
+    warnings = list(solver_warnings)
     unconverged = report["work"]["n_unconverged"]
     if unconverged:
         warnings.append(f"{unconverged} of {report['work']['n_steps']} steps did not "
@@ -192,8 +237,8 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
     report["warnings"] = warnings
     report_path = out_dir / "report.json"
     write_text_atomic(report_path, json.dumps(report, indent=1))
-    return ShotResult(cfg.shot, status, n_frames, t_end - t_start, max_strain, message,
-                      written, str(report_path), warnings)
+    return ShotResult(cfg.shot, status, len(per_frame), t_end - t_start, max_strain, message,
+                      written, str(report_path), warnings, steps=n_frames)
 
 
 __all__ = ["ShotResult", "run_shot", "simulate", "versions", "dump_config"]

@@ -14,7 +14,13 @@ import sys
 
 THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 
+# Threads a CLI process gives MKL PARDISO (and OpenMP, numba) unless told otherwise: one, so
+# that a bake is bit-reproducible and does not fight other processes for the cores (README,
+# Speed, has the measurements on 2 cores, quiet and busy).
+DEFAULT_THREADS = 1
+
 _LIMITS = None
+_CHOSEN: dict = {}
 
 
 def single_threaded_blas() -> None:
@@ -57,3 +63,36 @@ def pin_threads() -> dict:
         pypardiso.ps.libmkl.MKL_Set_Num_Threads(1)
         info["mkl_set_at_runtime"] = True
     return info
+
+
+def configure(threads: int | None = None) -> dict:
+    """Choose this process's thread counts before the numeric libraries load: ``threads``
+    (default :data:`DEFAULT_THREADS`) for MKL (PARDISO), OpenMP and numba, one for the BLAS
+    numpy uses (:func:`single_threaded_blas`). A variable the user set wins. Returns what was
+    chosen (also in :func:`describe`)."""
+    n = DEFAULT_THREADS if threads is None else int(threads)
+    if n < 1:
+        raise ValueError(f"threads must be at least 1, got {n}")
+    chosen = {"MKL_NUM_THREADS": str(n), "OMP_NUM_THREADS": str(n),
+              "NUMBA_NUM_THREADS": str(n), "OPENBLAS_NUM_THREADS": "1"}
+    given = {k: os.environ[k] for k in chosen if k in os.environ}
+    if threads is not None:        # an explicit --threads overrides the environment
+        given = {k: v for k, v in given.items() if k == "OPENBLAS_NUM_THREADS"}
+    os.environ.update({**chosen, **given})
+    single_threaded_blas()
+    _CHOSEN.clear()
+    _CHOSEN.update(threads=n, source="--threads" if threads is not None else "default",
+                   kept_from_environment=sorted(given))
+    return dict(_CHOSEN)
+
+
+def describe() -> dict:
+    """The thread counts in force: what :func:`configure` chose, the variables, and each
+    thread pool loaded so far (threadpoolctl: library, API, threads)."""
+    from threadpoolctl import threadpool_info
+
+    env = {k: os.environ.get(k) for k in ("MKL_NUM_THREADS", "OMP_NUM_THREADS",
+                                           "NUMBA_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    pools = [{"library": p.get("internal_api"), "api": p.get("user_api"),
+              "threads": p.get("num_threads")} for p in threadpool_info()]
+    return {**_CHOSEN, "environment": env, "pools": pools}
