@@ -9,7 +9,9 @@ integrator: {name: backward_euler}
 garments:
   - name: flag
     grid: {size: [1.5, 1.0], resolution: [31, 21], origin: [0, 0, 2], plane: xz}
-    material: cotton
+    # heavy flag cotton (bunting): bending rigidity 3e-4 N*m, KES B ~3 gf cm^2/cm; shirting
+    # cotton's 1e-5 cannot hold off the wind's short-wave flutter at this grid spacing
+    material: {preset: cotton, moduli: {bend: 3.0e-4}}
     pins:
       - edge: x_min
 wind:

@@ -13,7 +13,8 @@ from dataclasses import dataclass
 from functools import cache
 
 # MKL's conditional numerical reproducibility: PARDISO's threaded reductions otherwise differ
-# between identical runs. Set before MKL is first loaded (pypardiso loads it lazily); a user's own MKL_CBWR wins.
+# between identical runs. Set before MKL is first loaded (pypardiso loads it lazily); a user's
+# own MKL_CBWR wins.
 os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
 
 import numpy as np  # noqa: E402

@@ -103,6 +103,27 @@ def test_leave_out_what_the_scene_does_not_need(small):
     assert integ.assembler.n_assemblies == 5
 
 
+def test_moduli_bending_rigidity_holds_for_a_flat_sheet(tmp_path):
+    """A cotton sheet from moduli, rolled onto a cylinder of radius R about a grid axis (an
+    isometry up to the chords' O(h²/R²) shortening), stores ½ B A / R², B = moduli.bend: the
+    flat sheet has linear bending stiffness. The hinges of one boundary cell row are missing,
+    a 1/(N - 1) deficit (as in test_fem's cylinder); the membrane's share is O(h⁴/R⁴)."""
+    from pipeline.config.presets import PRESETS
+
+    N, R = 9, 500.0
+    p = tmp_path / "roll.yaml"
+    p.write_text(SMALL)
+    cfg = load_config(p, ["garments.0.material=cotton", "gravity=[0, 0, 0]",
+                          f"garments.0.grid.resolution=[{N},{N}]"])
+    model = build_scene(cfg).model
+    rest = model.mesh.rest
+    x = rest.copy()
+    u = rest[:, 0]
+    x[:, 0], x[:, 2] = R * np.sin(u / R), rest[:, 2] + R * (1 - np.cos(u / R))
+    expected = 0.5 * PRESETS["cotton"].bend * 1.0 / R**2 * (1 - 1 / (N - 1))
+    assert model.potential_energy(x) == pytest.approx(expected, rel=1e-3, abs=0)
+
+
 def test_reference_scene_hangs_below_its_pins(tmp_path):
     cfg = load_config(ROOT / "configs" / "hanging_sheet.yaml", ["outputs=[npz]"])
     res = run_shot(cfg, tmp_path)

@@ -14,9 +14,10 @@ import numpy as np
 from pipeline.config import ConfigError, ContinuumConfig, GarmentConfig, ShotConfig
 from pipeline.config.curves import make_translation, make_wind
 from pipeline.scene.info import GarmentTopology, ShotInfo
+from solvers.fem import HingeBending
 from solvers.forces import AirDrag, ForceTerm, Gravity, SpringSet, Wind
 from solvers.integrators import Integrator, make_integrator
-from solvers.mesh import TriMesh, grid, mesh_springs, vertex_areas
+from solvers.mesh import TriMesh, grid, interior_hinges, mesh_springs, vertex_areas
 from solvers.model import ClothModel, PinGroup, Pins
 from solvers.monitor import StabilityMonitor
 
@@ -114,9 +115,13 @@ def _spring_constants(g: GarmentConfig, mesh: TriMesh, edges: dict[str, np.ndarr
     Explicit ``springs`` give the constants directly. ``moduli`` (per unit width) convert as
     for a square lattice with diagonals, whose plane moduli are C11 = k_struct + k_shear and
     C44 = k_shear (per unit width): ``k_shear = shear``, ``k_struct = stretch - shear`` scaled
-    by (incident triangle area)/l0² (= 1 on a square grid), and ``k_bend = bend / l0²`` — a
-    heuristic, since springs cannot represent bending rigidity exactly (the continuum model
-    does). Moduli damping is a fraction of each spring's critical damping ``2 sqrt(k m)``.
+    by (incident triangle area)/l0² (= 1 on a square grid). Moduli damping is a fraction of
+    each spring's critical damping ``2 sqrt(k m)``.
+
+    ``moduli.bend`` makes no springs: a spring skipping one vertex of a flat sheet is
+    stretched only to second order by an out-of-plane displacement, so its bending energy
+    starts at the fourth power of the fold angle and the flat sheet has no bending stiffness.
+    ``_moduli_bending`` gives the rigidity to dihedral-angle hinges instead.
     """
     mat = g.material
     out = {}
@@ -135,7 +140,7 @@ def _spring_constants(g: GarmentConfig, mesh: TriMesh, edges: dict[str, np.ndarr
     n = mesh.n_vertices
     keys, inv = np.unique(e_all[:, 0] * n + e_all[:, 1], return_inverse=True)
     inc_area = np.bincount(inv, np.tile(tri_area, 3))
-    for name in SPRING_SETS:
+    for name in ("structural", "shear"):
         e = edges[name]
         if not len(e):
             continue
@@ -145,13 +150,23 @@ def _spring_constants(g: GarmentConfig, mesh: TriMesh, edges: dict[str, np.ndarr
             pos = np.searchsorted(keys, key[:, 0] * n + key[:, 1])
             scale = inc_area[np.clip(pos, 0, len(keys) - 1)] / l0**2
             k = max(mod.stretch - mod.shear, 0.05 * mod.stretch) * scale
-        elif name == "shear":
-            k = np.full(len(e), mod.shear)
         else:
-            k = mod.bend / l0**2
+            k = np.full(len(e), mod.shear)
         m_pair = 0.5 * (mass[e[:, 0]] + mass[e[:, 1]])
         out[name] = (k, mod.damping * 2.0 * np.sqrt(k * m_pair))
     return out
+
+
+def _moduli_bending(g: GarmentConfig, mesh: TriMesh, offset: int) -> list[ForceTerm]:
+    """Bending of a spring garment whose material gives ``moduli``: discrete-shell hinges on
+    its interior edges with the bending rigidity ``moduli.bend`` (N·m), so a flat sheet bent to
+    curvature κ stores ``½ bend κ²`` per unit area (``solvers.fem.HingeBending``)."""
+    if g.material.moduli is None:
+        return []
+    hinges = interior_hinges(mesh.triangles)
+    if not len(hinges):
+        return []
+    return [HingeBending(hinges, mesh.rest, g.material.moduli.bend, offset=offset)]
 
 
 def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
@@ -189,6 +204,7 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
             edges = mesh_springs(mesh)
             for name, (k, kd) in _spring_constants(g, mesh, edges, mass).items():
                 springs[name].append((edges[name] + offset, k, kd))
+            continuum.extend(_moduli_bending(g, mesh, offset))
         parts.append(GarmentPart(g.name, offset,
                                  mesh, np.sort(np.concatenate(pinned)) if pinned
                                  else np.zeros(0, np.int64)))
