@@ -1,7 +1,7 @@
 """The package layout is the architecture: stages import only stages below them, and no module
 imports itself back through others (no import circle), counting imports inside functions too.
 
-pipeline stages, lowest first: io < config < scene < exporters < run < checks < cli. solvers/
+pipeline stages, lowest first: io < config < scene < exporters < run < checks < api < cli. solvers/
 sits below all of them and never imports pipeline/ (also a ruff rule).
 """
 
@@ -11,7 +11,7 @@ import ast
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-STAGES = ("io", "config", "scene", "exporters", "run", "checks", "cli")
+STAGES = ("io", "config", "scene", "exporters", "run", "checks", "api", "cli")
 
 
 def _module_name(path: Path) -> str:
