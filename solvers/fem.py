@@ -20,6 +20,8 @@ compression.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import numpy as np
 
 from .forces import BlockPattern, ForceTerm
@@ -467,8 +469,8 @@ class HingeBending(ForceTerm):
     Plasticity (optional, ``plastic`` where ``yield_angle`` and a positive ``rate`` are given):
     ``update_plasticity(x, dt)``, called by the integrators after each step, moves θ̄ toward θ
     wherever ``|θ - θ̄|`` exceeds ``yield_angle``, by ``min(1, rate·dt)`` of the excess, so a
-    crease sets in over about ``1/rate`` seconds. θ̄ is the only state a term changes; the
-    Jacobian pattern does not depend on it.
+    crease sets in over about ``1/rate`` seconds. θ̄ is the only state a term changes
+    (``get_state``); the Jacobian pattern does not depend on it.
 
     Parameters
     ----------
@@ -571,6 +573,22 @@ class HingeBending(ForceTerm):
         d = dihedral_angles(x, self.hinges) - self.rest_angle
         excess = np.maximum(np.abs(d) - self.yield_angle, 0.0)
         self.rest_angle += min(1.0, self.rate * dt) * np.sign(d) * excess
+
+    def get_state(self) -> dict[str, np.ndarray]:
+        """``rest_angle`` (h,) in rad where ``plastic`` (it creeps); else nothing."""
+        return {"rest_angle": self.rest_angle.copy()} if self.plastic else {}
+
+    def set_state(self, saved: Mapping[str, np.ndarray]) -> None:
+        if not self.plastic:
+            super().set_state(saved)
+            return
+        if set(saved) != {"rest_angle"}:
+            raise ValueError(f"{self.name}: expected the state rest_angle, got {sorted(saved)}")
+        angle = np.asarray(saved["rest_angle"], np.float64)
+        if angle.shape != self.rest_angle.shape:
+            raise ValueError(f"{self.name}: rest_angle of shape {angle.shape}, expected "
+                             f"{self.rest_angle.shape}")
+        self.rest_angle = angle.copy()
 
 
 def continuum_terms(mesh: TriMesh, *, warp: float, weft: float, shear: float, bend: float,

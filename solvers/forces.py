@@ -16,7 +16,7 @@ finite differences.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -131,6 +131,18 @@ class ForceTerm:
     def update_plasticity(self, x: np.ndarray, dt: float) -> None:
         """Update the rest state after a step of dt s ending at positions x (n, 3); does
         nothing unless ``plastic``."""
+
+    def get_state(self) -> dict[str, np.ndarray]:
+        """The state the term changes during a run (a plastic term's rest state), as copies
+        of numpy arrays by name, for a checkpoint; empty (the default) for a term whose
+        state is fixed when it is built."""
+        return {}
+
+    def set_state(self, saved: Mapping[str, np.ndarray]) -> None:
+        """Restore what ``get_state`` returned, on a term built like this one. The default
+        accepts only an empty mapping (a ValueError otherwise)."""
+        if saved:
+            raise ValueError(f"{self.name}: keeps no state, got {sorted(saved)}")
 
 
 def _pair_pattern(edges: np.ndarray) -> BlockPattern:

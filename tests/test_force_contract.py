@@ -279,6 +279,9 @@ def test_base_hooks_do_nothing():
     assert base.strain(x).shape == (0,)
     assert base.force_rate(x, v, 0.0) is None
     assert base.update_plasticity(x, 0.1) is None
+    assert base.get_state() == {} and base.set_state({}) is None
+    with pytest.raises(ValueError, match="keeps no state"):
+        base.set_state({"rest_angle": np.zeros(3)})
     assert base.potential_form and not base.limit_strain and not base.plastic
 
 
@@ -427,3 +430,25 @@ def test_hooks(cls):
     # an overridden hook is exercised by at least one case
     assert rates_checked or cls.force_rate is ForceTerm.force_rate
     assert plastic_checked or cls.update_plasticity is ForceTerm.update_plasticity
+
+
+@pytest.mark.parametrize("cls", CLASSES, ids=_ids)
+def test_state_hook(cls):
+    """``get_state``: empty unless ``plastic`` (the only state a term changes in a run);
+    otherwise numpy arrays, copies, which ``set_state`` puts into a term built the same way
+    so that it then gives the forces and energy of the term they were taken from."""
+    for case, fresh in zip(_cases(cls), _cases(cls), strict=True):
+        term, x, v, t = case.term, case.x, case.v, case.t
+        term.update_plasticity(x, 0.1)
+        saved = term.get_state()
+        if not term.plastic:
+            assert saved == {}, case.label
+            continue
+        assert saved and all(isinstance(a, np.ndarray) for a in saved.values()), case.label
+        f = term.forces(x, v, t)
+        assert not np.array_equal(fresh.term.forces(x, v, t), f), case.label
+        fresh.term.set_state(saved)
+        term.update_plasticity(1.01 * x, 0.1)            # the saved arrays are copies
+        np.testing.assert_array_equal(fresh.term.forces(x, v, t), f, case.label)
+        with pytest.raises(ValueError):
+            fresh.term.set_state({})

@@ -8,6 +8,9 @@ symbolic analysis, BDF2's previous step).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import numpy as np
 
 from solvers.model import ClothModel, State
@@ -108,6 +111,42 @@ class Integrator:
             return 0.9 * gamma / w2, "or use an implicit integrator (backward_euler)"
         return 0.9 * self.stability_extent / np.sqrt(w2), \
             "or use an implicit integrator (backward_euler)"
+
+    def get_state(self, state: State) -> dict[str, np.ndarray | float | int]:
+        """What this integrator carries from one step to the next, for a checkpoint taken at
+        ``state`` (the state the run continues from, as ``step`` returned it or rebuilt from
+        it): the work counters, ``last_iterations``, ``last_residual``, the strain limiter's
+        counters and what each method adds (BDF2's previous step, the linear solver's warm
+        start). Numpy arrays (copies) and scalars by name; the keys are the same for every
+        instance of a class.
+        """
+        saved = {"n_steps": int(self.n_steps), "n_force_evals": int(self.n_force_evals),
+                 "n_unconverged": int(self.n_unconverged),
+                 "last_iterations": int(self.last_iterations),
+                 "last_residual": float(self.last_residual)}
+        if self.limiter is not None:
+            saved["limiter_projections"] = int(self.limiter.n_projections)
+            saved["limiter_iterations"] = int(self.limiter.n_iterations)
+        return saved
+
+    def set_state(self, saved: Mapping[str, Any], state: State) -> None:
+        """Restore ``get_state(state)`` of an integrator made like this one (same model and
+        options) into this fresh one, which then continues from ``state`` (equal in value to
+        the state it was taken at) exactly as the original would have. A key missing or
+        extra is a ValueError naming them. Subclasses call this first, then restore theirs.
+        """
+        expected = set(self.get_state(state))
+        if set(saved) != expected:
+            raise ValueError(f"{self.name}: integrator state keys {sorted(saved)}, expected "
+                             f"{sorted(expected)}")
+        self.n_steps = int(saved["n_steps"])
+        self.n_force_evals = int(saved["n_force_evals"])
+        self.n_unconverged = int(saved["n_unconverged"])
+        self.last_iterations = int(saved["last_iterations"])
+        self.last_residual = float(saved["last_residual"])
+        if self.limiter is not None:
+            self.limiter.n_projections = int(saved["limiter_projections"])
+            self.limiter.n_iterations = int(saved["limiter_iterations"])
 
     def counters(self) -> dict[str, int]:
         """The work done so far, by counter name (the keys of a shot report's ``work``).

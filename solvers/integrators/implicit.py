@@ -51,6 +51,25 @@ class ImplicitIntegrator(Integrator):
                 "linear_iterations": int(self.linear_iterations),
                 "n_newton": int(self.n_newton)}
 
+    def get_state(self, state):
+        """The base state plus ``n_linear_solves``, ``linear_iterations``, ``n_newton``,
+        ``n_assemblies`` and ``warm_start``, the last reduced solution (3 n_free,), from
+        which CG starts the next solve (empty before the first solve)."""
+        return {**super().get_state(state), "n_linear_solves": int(self.n_linear_solves),
+                "linear_iterations": int(self.linear_iterations),
+                "n_newton": int(self.n_newton),
+                "n_assemblies": int(self.assembler.n_assemblies),
+                "warm_start": np.zeros(0) if self._warm is None else self._warm.copy()}
+
+    def set_state(self, saved, state):
+        super().set_state(saved, state)
+        self.n_linear_solves = int(saved["n_linear_solves"])
+        self.linear_iterations = int(saved["linear_iterations"])
+        self.n_newton = int(saved["n_newton"])
+        self.assembler.n_assemblies = int(saved["n_assemblies"])
+        warm = np.asarray(saved["warm_start"], np.float64)
+        self._warm = warm.copy() if warm.size else None
+
     def _pinned_velocity(self, x_base, t_new, scale):
         """Velocities (k, 3) that land the pins exactly on target: ``x_base + scale v``."""
         pins = self.model.pins
@@ -156,6 +175,29 @@ class BDF2(ImplicitIntegrator):
         new = super().step(state, h)
         self._last = new
         return new
+
+    def get_state(self, state):
+        """The implicit methods' state plus the history: ``history`` (1 where ``state`` is
+        the one this integrator produced last, so the next step is a BDF2 step; 0 where it
+        is a backward-Euler step), the previous step's ``prev_x``, ``prev_v`` (n, 3) and
+        ``prev_t`` (empty and NaN before the first step) and the step ``h`` it was taken
+        with (NaN before the first step)."""
+        p = self._prev
+        return {**super().get_state(state),
+                "history": int(self._last is state and p is not None),
+                "prev_x": np.zeros((0, 3)) if p is None else p.x.copy(),
+                "prev_v": np.zeros((0, 3)) if p is None else p.v.copy(),
+                "prev_t": np.nan if p is None else float(p.t),
+                "h": np.nan if self._h is None else float(self._h)}
+
+    def set_state(self, saved, state):
+        super().set_state(saved, state)
+        px = np.asarray(saved["prev_x"], np.float64)
+        self._prev = (State(px.copy(), np.asarray(saved["prev_v"], np.float64).copy(),
+                            float(saved["prev_t"])) if px.size else None)
+        h = float(saved["h"])
+        self._h = None if np.isnan(h) else h
+        self._last = state if int(saved["history"]) else None
 
 
 class ImplicitEulerNewton(ImplicitIntegrator):

@@ -594,6 +594,32 @@ class Projective(Integrator):
         self.last_potentials = phis
         return State(x, (x - x0) / h, t_new)
 
+    def get_state(self, state):
+        """The base state plus the counters ``n_iterations``, ``n_linear_solves``,
+        ``n_factorizations``, ``n_restarts``, ``last_potentials`` and the step ``h`` of the
+        factorization (NaN before the first step). The iterations themselves carry nothing
+        from one step to the next."""
+        return {**super().get_state(state), "n_iterations": int(self.n_iterations),
+                "n_linear_solves": int(self.n_linear_solves),
+                "n_factorizations": int(self.n_factorizations),
+                "n_restarts": int(self.n_restarts),
+                "last_potentials": np.array(self.last_potentials, np.float64),
+                "h": np.nan if self._h is None else float(self._h)}
+
+    def set_state(self, saved, state):
+        """As ``Integrator.set_state``; the matrix is factored here for the saved ``h`` and
+        ``n_factorizations`` then set to the saved count, so the counters stay those of one
+        uninterrupted run."""
+        super().set_state(saved, state)
+        h = float(saved["h"])
+        if not np.isnan(h):
+            self._factor(h)
+        self.n_iterations = int(saved["n_iterations"])
+        self.n_linear_solves = int(saved["n_linear_solves"])
+        self.n_factorizations = int(saved["n_factorizations"])
+        self.n_restarts = int(saved["n_restarts"])
+        self.last_potentials = [float(p) for p in saved["last_potentials"]]
+
     def counters(self) -> dict[str, int]:
         """The base counters plus ``n_iterations``, ``n_linear_solves``, ``n_factorizations``
         and ``n_restarts`` (see the class docstring)."""
