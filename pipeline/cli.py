@@ -3,16 +3,17 @@
 from __future__ import annotations
 
 import json
-import signal
 import sys
 from pathlib import Path
 
 import click
 
 from pipeline import __version__
+from pipeline.run import interrupt
 
 EXIT_FAILED = 1     # a shot diverged or failed
 EXIT_INVALID = 2    # bad input (config errors), as click does for bad usage
+# SIGINT exits 130 and SIGTERM 143 (128 + the signal, pipeline.run.interrupt)
 
 
 def _load(config: str, overrides: tuple[str, ...]):
@@ -37,13 +38,9 @@ def _build(config: str, cfg):
         sys.exit(EXIT_INVALID)
 
 
-def _terminate_as_interrupt() -> None:
-    """Let SIGTERM (a farm pre-empting a job) unwind like Ctrl-C, so exporters remove their
-    temporary files instead of leaving them behind."""
-    def handler(signum, frame):
-        raise KeyboardInterrupt(f"signal {signum}")
-
-    signal.signal(signal.SIGTERM, handler)
+def _interrupted(exc: interrupt.Interrupted, where: str) -> None:
+    click.echo(f"{exc}: {where}", err=True)
+    sys.exit(exc.exit_code)
 
 
 set_option = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
@@ -51,6 +48,16 @@ set_option = click.option("--set", "overrides", multiple=True, metavar="KEY=VALU
                                " (repeatable).")
 out_option = click.option("--out", "out", type=click.Path(file_okay=False), default="outputs",
                           show_default=True, help="Output folder; each shot writes <out>/<shot>/.")
+resume_option = click.option(
+    "--resume", is_flag=True,
+    help="Continue each shot from its checkpoint (<out>/<shot>/checkpoint/); a shot without "
+         "one starts from its first frame.")
+
+
+checkpoint_option = click.option(
+    "--checkpoint-every", "checkpoint_every", type=click.IntRange(0),
+    default=interrupt.CHECKPOINT_EVERY, show_default=True, metavar="FRAMES",
+    help="Write a checkpoint every FRAMES frames and on SIGINT/SIGTERM; 0: no checkpoints.")
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -66,24 +73,51 @@ def main():
 @click.argument("configs", nargs=-1, required=True, type=click.Path(dir_okay=False))
 @out_option
 @set_option
+@resume_option
+@checkpoint_option
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar or summary.")
-def run(configs, out, overrides, quiet):
+def run(configs, out, overrides, resume, checkpoint_every, quiet):
     """Simulate each CONFIG in turn and write its outputs under OUT/<shot>/.
 
-    Exits 2 on an invalid config (before anything is simulated), 1 if a shot diverged.
+    Exits 2 on an invalid config or a checkpoint of another config (before anything is
+    simulated), 1 if a shot diverged, 130 on SIGINT and 143 on SIGTERM (after writing the
+    running shot's checkpoint).
     """
-    from pipeline.config import ConfigError
+    interrupt.install()
+    try:
+        _run(configs, out, overrides, resume, checkpoint_every, quiet)
+    except interrupt.Interrupted as exc:
+        _interrupted(exc, f"checkpoints under {out}; continue with --resume"
+                     if checkpoint_every else "no checkpoint (--checkpoint-every 0)")
+
+
+def _run(configs, out, overrides, resume, checkpoint_every, quiet):
+    from pipeline.config import ConfigError, config_hash
+    from pipeline.run import checkpoint
     from pipeline.run.runner import run_shot
 
     cfgs = [(c, _load(c, overrides)) for c in configs]
     # every shot's scene first: a mesh that does not load stops the run before any shot
     scenes = [_build(c, cfg) for c, cfg in cfgs]
-    _terminate_as_interrupt()
+    checkpoints = [None] * len(cfgs)
+    if resume:   # every checkpoint is checked before any shot runs
+        for k, (path, cfg) in enumerate(cfgs):
+            try:
+                checkpoints[k] = checkpoint.load(Path(out) / cfg.shot, config_hash(cfg), path)
+            except checkpoint.CheckpointError as exc:
+                click.echo(f"error: {exc}", err=True)
+                sys.exit(EXIT_INVALID)
+            if not quiet:
+                ck = checkpoints[k]
+                click.echo(f"{cfg.shot}: no checkpoint, starting from frame "
+                           f"{cfg.frames.start}" if ck is None else
+                           f"{cfg.shot}: resuming after frame {ck.frame}", err=True)
     progress = not quiet and sys.stderr.isatty()
     failed = False
-    for (path, cfg), scene in zip(cfgs, scenes, strict=True):
+    for (path, cfg), scene, ck in zip(cfgs, scenes, checkpoints, strict=True):
         try:
-            res = run_shot(cfg, Path(out), source=path, progress=progress, scene=scene)
+            res = run_shot(cfg, Path(out), source=path, progress=progress, scene=scene,
+                           checkpoint_every=checkpoint_every, resume=ck)
         except ConfigError as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(EXIT_INVALID)
@@ -182,13 +216,28 @@ def bench(sizes, frames, integrators, linear_solvers, no_reference, out, project
                    "pool.")
 @out_option
 @set_option
+@click.option("--resume", is_flag=True,
+              help="Skip finished shots (report ok for the same config, outputs present) and "
+                   "continue the others from their checkpoints.")
+@checkpoint_option
 @click.option("--quiet", "-q", is_flag=True, help="No per-shot lines or summary table.")
-def batch(paths, jobs, scheduler, out, overrides, quiet):
+def batch(paths, jobs, scheduler, out, overrides, resume, checkpoint_every, quiet):
     """Run every shot in PATHS (config files, or folders whose *.yaml are taken in name order)
     in parallel and write OUT/batch_report.json.
 
-    A shot that is invalid, fails or diverges does not stop the others. Exits 1 if any did.
+    A shot that is invalid, fails or diverges does not stop the others. Exits 1 if any did,
+    130 on SIGINT and 143 on SIGTERM (the workers write their shots' checkpoints and stop;
+    no batch report is written).
     """
+    interrupt.install()
+    try:
+        _batch(paths, jobs, scheduler, out, overrides, resume, checkpoint_every, quiet)
+    except interrupt.Interrupted as exc:
+        _interrupted(exc, f"checkpoints under {out}; continue with --resume"
+                     if checkpoint_every else "no checkpoints (--checkpoint-every 0)")
+
+
+def _batch(paths, jobs, scheduler, out, overrides, resume, checkpoint_every, quiet):
     from pipeline.run.batch import collect_configs, run_batch, summary_table
 
     configs = collect_configs(paths)
@@ -202,7 +251,8 @@ def batch(paths, jobs, scheduler, out, overrides, quiet):
                        err=True)
 
     report = run_batch(configs, Path(out), jobs=jobs, scheduler=scheduler,
-                       overrides=overrides, on_done=on_done)
+                       overrides=overrides, on_done=on_done, resume=resume,
+                       checkpoint_every=checkpoint_every)
     if not quiet:
         click.echo(summary_table(report["results"]))
         click.echo(f"report: {Path(out) / 'batch_report.json'}")

@@ -157,11 +157,13 @@ def test_interrupted_run_leaves_no_final_file(tmp_path, sig):
     assert p.poll() is None and [f.name for f in shot_dir.iterdir()]
     p.send_signal(sig)
     p.wait(timeout=60)
-    assert p.returncode != 0
-    left = [f.name for f in shot_dir.iterdir()]
-    assert not [f for f in left if not f.startswith(".")], left   # no final-named file
-    if sig != signal.SIGKILL:   # a handled interrupt also removes its temporaries
-        assert not left, left
+    assert p.returncode == {signal.SIGINT: 130, signal.SIGTERM: 143,
+                            signal.SIGKILL: -signal.SIGKILL}[sig]
+    left = sorted(f.name for f in shot_dir.iterdir())
+    # no final-named file (the checkpoint folder is no cache)
+    assert not [f for f in left if not f.startswith(".") and f != "checkpoint"], left
+    if sig != signal.SIGKILL:   # a handled interrupt removes its temporaries, keeps a checkpoint
+        assert left == ["checkpoint"], left
 
 
 @pytest.mark.parametrize("config", CONFIGS, ids=[c.stem for c in CONFIGS])

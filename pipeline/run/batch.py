@@ -15,12 +15,19 @@ the variables too, and the result records (``thread_env``) whether numpy was alr
 when it did, so an ineffective setting is visible in the batch report.
 
 A shot that fails validation, raises or diverges is recorded as such; the other shots still run.
+On SIGINT or SIGTERM (``pipeline.run.interrupt``) the parent cancels the shots not started,
+passes the signal to the local pool's workers, which write their running shots' checkpoints
+(``pipeline.run.checkpoint``) and start no other, waits for them and raises ``Interrupted``;
+on Dask the futures are cancelled and the cluster closed, and running shots keep their last
+periodic checkpoint. With ``resume`` a worker skips a finished shot and continues a partial
+one from its checkpoint.
 This module imports neither numpy nor dask at import time (the spawned workers import it before
 anything else), and dask only on the Dask path.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -28,6 +35,8 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from pipeline.run import interrupt
+from pipeline.run.interrupt import CHECKPOINT_EVERY
 from pipeline.run.threads import THREAD_ENV, pin_threads, set_thread_env
 
 STATUSES = ("ok", "diverged", "failed", "invalid")
@@ -37,12 +46,15 @@ DEFAULT_RETRIES = 1   # Dask only: re-run a shot whose worker died (not one that
 @dataclass(frozen=True)
 class ShotJob:
     """One shot to run: the config file and overrides (workers re-load and re-validate it, so
-    only strings cross process boundaries) and the output root."""
+    only strings cross process boundaries), the output root, the checkpoint cadence (frames,
+    0 for none) and whether to resume."""
 
     index: int
     config: str
     overrides: tuple[str, ...]
     out: str
+    checkpoint_every: int = CHECKPOINT_EVERY
+    resume: bool = False
 
 
 @dataclass
@@ -92,8 +104,25 @@ _WORKER_ENV: dict = {}
 
 
 def _pool_initializer() -> None:
-    """ProcessPoolExecutor initializer: runs in each spawned worker before any task."""
+    """ProcessPoolExecutor initializer: runs in each spawned worker before any task. A
+    signal interrupts a running shot (``run_job``) and stops the worker taking another."""
     _WORKER_ENV.update(pin_threads())
+    interrupt.install(defer=True)
+
+
+def _finished(cfg, shot_dir: Path) -> dict | None:
+    """The report of a shot that finished ok with this config and whose outputs all exist,
+    else None."""
+    from pipeline.config import config_hash
+
+    try:
+        report = json.loads((shot_dir / "report.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if report.get("status") != "ok" or report.get("config_hash") != config_hash(cfg):
+        return None
+    written = report.get("written", [])
+    return report if written and all(Path(p).is_file() for p in written) else None
 
 
 def run_job(job: ShotJob) -> BatchResult:
@@ -103,7 +132,8 @@ def run_job(job: ShotJob) -> BatchResult:
     worker = f"{os.uname().nodename}:{os.getpid()}"
     base = dict(index=job.index, config=job.config, worker=worker, thread_env=env)
 
-    from pipeline.config import ConfigError, load_config
+    from pipeline.config import ConfigError, config_hash, load_config
+    from pipeline.run import checkpoint
     from pipeline.run.runner import run_shot
 
     t0 = time.perf_counter()
@@ -112,8 +142,23 @@ def run_job(job: ShotJob) -> BatchResult:
     except ConfigError as exc:
         return BatchResult(shot=_shot_name(job.config), status="invalid", message=str(exc),
                            **base)
+    shot_dir = Path(job.out) / cfg.shot
+    resume = None
+    if job.resume:
+        done = _finished(cfg, shot_dir)
+        if done is not None:
+            return BatchResult(shot=cfg.shot, status="ok", frames=done["frames_simulated"],
+                               max_strain=done["max_strain"], message="finished already",
+                               outputs=list(done["written"]),
+                               report=str(shot_dir / "report.json"), **base)
+        try:
+            resume = checkpoint.load(shot_dir, config_hash(cfg), job.config)
+        except checkpoint.CheckpointError as exc:
+            return BatchResult(shot=cfg.shot, status="invalid", message=str(exc), **base)
     try:
-        res = run_shot(cfg, Path(job.out), source=job.config)
+        with interrupt.interruptible():
+            res = run_shot(cfg, Path(job.out), source=job.config,
+                           checkpoint_every=job.checkpoint_every, resume=resume)
     except ConfigError as exc:      # e.g. a mesh the scene builder cannot use
         return BatchResult(shot=cfg.shot, status="invalid", message=str(exc),
                            wall_time=time.perf_counter() - t0, **base)
@@ -184,13 +229,22 @@ def _run_local(jobs: Sequence[ShotJob], n_jobs: int,
     with ProcessPoolExecutor(max_workers=max(1, min(n_jobs, len(jobs))), mp_context=ctx,
                              initializer=_pool_initializer) as pool:
         futures = {pool.submit(run_job, job): job for job in jobs}
-        for fut in as_completed(futures):
-            try:
-                res = fut.result()
-            except Exception as exc:   # BrokenProcessPool etc.: this shot failed, go on
-                res = _crashed(futures[fut], exc)
-            results.append(res)
-            on_done(res)
+        try:
+            for fut in as_completed(futures):
+                try:
+                    res = fut.result()
+                except Exception as exc:   # BrokenProcessPool etc.: this shot failed, go on
+                    res = _crashed(futures[fut], exc)
+                results.append(res)
+                on_done(res)
+        except interrupt.Interrupted as exc:
+            for fut in futures:
+                fut.cancel()
+            for worker in multiprocessing.active_children():   # the pool's processes
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(worker.pid, exc.signum)
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
     return results
 
 
@@ -211,13 +265,17 @@ def _run_dask(jobs: Sequence[ShotJob], n_jobs: int, scheduler: str, retries: int
         keys = [f"muslin-{job.index}-{Path(job.config).stem}" for job in jobs]
         futures = client.map(run_job, list(jobs), key=keys, retries=retries, pure=False)
         by_key = {f.key: job for f, job in zip(futures, jobs, strict=True)}
-        for fut in as_completed(futures):
-            try:
-                res = fut.result()
-            except Exception as exc:   # KilledWorker after the retries, lost worker, ...
-                res = _crashed(by_key[fut.key], exc)
-            results.append(res)
-            on_done(res)
+        try:
+            for fut in as_completed(futures):
+                try:
+                    res = fut.result()
+                except Exception as exc:   # KilledWorker after the retries, lost worker, ...
+                    res = _crashed(by_key[fut.key], exc)
+                results.append(res)
+                on_done(res)
+        except interrupt.Interrupted:
+            client.cancel(futures)
+            raise
     finally:
         client.close()
         if cluster is not None:
@@ -228,7 +286,8 @@ def _run_dask(jobs: Sequence[ShotJob], n_jobs: int, scheduler: str, retries: int
 def run_batch(configs: Sequence[str], out: Path, *, jobs: int | None = None,
               scheduler: str | None = None, overrides: Sequence[str] = (),
               retries: int = DEFAULT_RETRIES,
-              on_done: Callable[[BatchResult], None] | None = None) -> dict:
+              on_done: Callable[[BatchResult], None] | None = None,
+              checkpoint_every: int = CHECKPOINT_EVERY, resume: bool = False) -> dict:
     """Validate and run every config; write ``<out>/batch_report.json``; return the report.
 
     Parameters
@@ -249,6 +308,11 @@ def run_batch(configs: Sequence[str], out: Path, *, jobs: int | None = None,
         Dask only: how often to re-run a shot whose worker was lost.
     on_done : callable, optional
         Called with each :class:`BatchResult` as it completes (invalid ones first).
+    checkpoint_every : int
+        Frames between each shot's checkpoints (0: none).
+    resume : bool
+        Skip finished shots (report ok for the same config hash, every output present) and
+        continue partial ones from their checkpoints.
     """
     from pipeline.io.atomic import write_text_atomic
 
@@ -256,7 +320,8 @@ def run_batch(configs: Sequence[str], out: Path, *, jobs: int | None = None,
     n_jobs = jobs or os.cpu_count() or 1
     on_done = on_done or (lambda r: None)
     t0 = time.perf_counter()
-    all_jobs = [ShotJob(i, c, tuple(overrides), str(out)) for i, c in enumerate(configs)]
+    all_jobs = [ShotJob(i, c, tuple(overrides), str(out), checkpoint_every, resume)
+                for i, c in enumerate(configs)]
     runnable, results = _validate(all_jobs)
     for r in results:
         on_done(r)

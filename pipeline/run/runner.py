@@ -3,7 +3,10 @@
 Every output file is written under a temporary name and renamed only when the shot
 completes, so an interrupted, failed or diverged run never leaves a partial cache under a
 final name. The report (``<out>/<shot>/report.json``) is written in every case but an
-interrupt.
+interrupt. An interrupt (KeyboardInterrupt, ``pipeline.run.interrupt.Interrupted``) and every
+``checkpoint_every`` frames write a checkpoint (``pipeline.run.checkpoint``) from which
+``run_shot(..., resume=...)`` continues the shot to the outputs of an uninterrupted bake; a
+shot that finishes (ok or diverged) removes it.
 """
 
 from __future__ import annotations
@@ -22,8 +25,11 @@ from pipeline.config import ShotConfig, config_hash, dump_config
 from pipeline.exporters import make_exporter
 from pipeline.exporters.base import FrameData
 from pipeline.io.atomic import inside, write_text_atomic
+from pipeline.run import checkpoint
+from pipeline.run.checkpoint import Checkpoint, Recorder
 from pipeline.run.stepping import step_frames
 from pipeline.scene.build import Scene, build_scene
+from solvers.model import State
 from solvers.monitor import DivergenceError
 
 
@@ -40,6 +46,7 @@ class ShotResult:
     outputs: list[str] = field(default_factory=list)
     report: str = ""
     warnings: list[str] = field(default_factory=list)
+    resumed_from: int | None = None    # the checkpoint's frame, for a resumed shot
 
     @property
     def frames_per_second(self) -> float:
@@ -66,11 +73,16 @@ def _frame_stats(scene: Scene, state, iterations: int, residual: float, wall: fl
     }
 
 
-def simulate(scene: Scene, on_frame=None, progress: bool = False, integ=None):
+def simulate(scene: Scene, on_frame=None, progress: bool = False, integ=None,
+             start: tuple[int, State] | None = None):
     """Run the shot's frames; call ``on_frame(frame, state, stats)`` for each, the start frame
     (the initial state) included. Returns the integrator (for its work counters); ``integ``
     is one made by ``scene.make_integrator()`` already, else one is made here. A frame's
     ``wall_time`` is the time (s) spent in its steps.
+
+    ``start``: ``(frame, state)`` to continue from a finished frame (a checkpoint's, with
+    ``integ`` restored to it) instead of the initial state; ``on_frame`` is called for the
+    frames after it only.
 
     Raises DivergenceError with ``frame`` and ``substep`` set on the exception.
     """
@@ -78,15 +90,19 @@ def simulate(scene: Scene, on_frame=None, progress: bool = False, integ=None):
     model = scene.model
     if integ is None:
         integ = scene.make_integrator()
-    state = model.initial_state(t=0.0)
-    start, end = cfg.frames.start, cfg.frames.end
-    if on_frame is not None:
-        on_frame(start, state, _frame_stats(scene, state, 0, 0.0, 0.0))
+    end = cfg.frames.end
+    if start is None:
+        first, state = cfg.frames.start, model.initial_state(t=0.0)
+        if on_frame is not None:
+            on_frame(first, state, _frame_stats(scene, state, 0, 0.0, 0.0))
+    else:
+        first, state = start
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=end - start, desc=cfg.shot, unit="frame", file=sys.stderr, leave=False)
+        bar = tqdm(total=end - cfg.frames.start, initial=first - cfg.frames.start,
+                   desc=cfg.shot, unit="frame", file=sys.stderr, leave=False)
 
     def frame_done(frame, state, work):
         if on_frame is not None:
@@ -96,7 +112,7 @@ def simulate(scene: Scene, on_frame=None, progress: bool = False, integ=None):
             bar.update(1)
 
     try:
-        run = step_frames(integ, state, scene.dt, range(start + 1, end + 1), cfg.substeps,
+        run = step_frames(integ, state, scene.dt, range(first + 1, end + 1), cfg.substeps,
                           scene.time_of, frame_done)
     finally:
         if bar is not None:
@@ -107,11 +123,17 @@ def simulate(scene: Scene, on_frame=None, progress: bool = False, integ=None):
 
 
 def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
-             progress: bool = False, scene: Scene | None = None) -> ShotResult:
+             progress: bool = False, scene: Scene | None = None,
+             checkpoint_every: int = checkpoint.DEFAULT_EVERY,
+             resume: Checkpoint | None = None) -> ShotResult:
     """Simulate one shot and write its outputs and report under ``out_root/<shot>/``.
 
     ``scene`` is ``build_scene(cfg, source)`` if the caller built it already (then the
     report's ``timings.build`` counts only the integrator's setup); else it is built here.
+    ``checkpoint_every``: frames between checkpoints (0: no checkpoint, not even on an
+    interrupt). ``resume``: the shot's checkpoint (``checkpoint.load``, which checks its
+    config hash) to continue from: its frames are replayed into the exporters and the
+    report, then the simulation continues from its state.
     """
     out_dir = inside(out_root, Path(out_root) / cfg.shot)
     t_start = time.perf_counter()
@@ -131,24 +153,39 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
     }
     info = scene.shot_info()
     wind = scene.wind
+    recorder = Recorder(out_dir, report["config_hash"], integ, scene.model.terms,
+                        checkpoint_every, resume) if checkpoint_every else None
 
-    def on_frame(frame, state, stats):
+    def export(frame, x, t, stats):
         per_frame.append({"frame": frame, **stats})
-        data = FrameData(frame=frame, positions=scene.split(state.x),
+        data = FrameData(frame=frame, positions=scene.split(x),
                          kinetic_energy=stats["kinetic_energy"],
                          potential_energy=stats["potential_energy"],
                          max_strain=stats["max_strain"],
                          solver_iterations=stats["solver_iterations"],
-                         wind=None if wind is None else np.asarray(wind.velocity(state.t)))
+                         wind=None if wind is None else np.asarray(wind.velocity(t)))
         for e in exporters:
             e.write_frame(data)
 
+    def on_frame(frame, state, stats):
+        export(frame, state.x, state.t, stats)
+        if recorder is not None:
+            recorder.frame_done(frame, state, stats)
+
     status, message = "ok", ""
     written: list[str] = []
+    start = None
     try:
         for e in exporters:
             e.begin(info)
-        integ = simulate(scene, on_frame, progress, integ)
+        if resume is not None:
+            for rec in resume.frames():
+                export(rec.frame, rec.x, rec.t, rec.stats)
+            start = (resume.frame, State(resume.x.copy(), resume.v.copy(), resume.t))
+            integ.set_state(resume.integrator, start[1])
+            for term, saved in zip(scene.model.terms, resume.terms, strict=True):
+                term.set_state(saved)
+        integ = simulate(scene, on_frame, progress, integ, start)
         t_sim = time.perf_counter()
         for e in exporters:
             written += [str(p) for p in e.close()]
@@ -166,6 +203,8 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
     except BaseException as exc:
         for e in exporters:
             e.abort()
+        if isinstance(exc, KeyboardInterrupt) and recorder is not None:
+            recorder.write()
         if isinstance(exc, Exception):
             report.update(status="failed", error=f"{type(exc).__name__}: {exc}",
                           per_frame=per_frame)
@@ -173,6 +212,7 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
         raise
     t_end = time.perf_counter()
     n_frames = max(len(per_frame) - 1, 0)
+    stepped = n_frames - (0 if resume is None else resume.frame - cfg.frames.start)
     sim_time = t_sim - t_built
     max_strain = max((f["max_strain"] for f in per_frame), default=0.0)
     report.update(
@@ -180,7 +220,8 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
         timings={"build": t_built - t_start, "simulate": sim_time, "export": t_end - t_sim,
                  "total": t_end - t_start},
         frames_simulated=n_frames,
-        frames_per_second=n_frames / sim_time if sim_time > 0 else 0.0,
+        frames_per_second=stepped / sim_time if sim_time > 0 else 0.0,
+        resumed_from=None if resume is None else resume.frame,
         max_strain=max_strain,
         work=integ.counters(),
         written=written, per_frame=per_frame)
@@ -192,8 +233,9 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
     report["warnings"] = warnings
     report_path = out_dir / "report.json"
     write_text_atomic(report_path, json.dumps(report, indent=1))
+    checkpoint.remove(out_dir)
     return ShotResult(cfg.shot, status, n_frames, t_end - t_start, max_strain, message,
-                      written, str(report_path), warnings)
+                      written, str(report_path), warnings, report["resumed_from"])
 
 
 __all__ = ["ShotResult", "run_shot", "simulate", "versions", "dump_config"]
