@@ -1,0 +1,234 @@
+"""Bakes survive interrupts: ``muslin run`` and ``muslin batch`` in real processes, stopped by
+SIGTERM or SIGINT half way through a shot, exit 143 or 130 with a checkpoint and no cache
+under a final name, and ``--resume`` then gives exactly the arrays (NPZ), PC2 bytes, per-frame
+report data and work counters of an uninterrupted bake of the same config.
+
+Each shot is interrupted right after its first periodic checkpoint (``--checkpoint-every
+3``), so the signal lands while it is still baking and the resumed run replays frames from
+more than one frame file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+SHEET = """\
+shot: {shot}
+fps: 24
+frames: {{start: 1, end: {end}}}
+integrator: {{name: {integrator}}}
+garments:
+  - name: sheet
+    grid: {{size: [1.0, 1.0], resolution: [15, 15], origin: [0, 0, 1]}}
+    material:
+      mass: 0.1
+      springs:
+        structural: {{stiffness: 1000, damping: 0.001}}
+        shear: {{stiffness: 1000, damping: 0.001}}
+        bend: {{stiffness: 100, damping: 0.001}}
+    pins:
+      - corner: [x_min, y_min]
+      - corner: [x_max, y_min]
+outputs: [npz, pc2]
+"""
+
+PLASTIC = """\
+shot: plastic
+fps: 24
+frames: {start: 1, end: 90}
+integrator: {name: backward_euler}
+garments:
+  - name: sheet
+    grid: {size: [1.0, 1.0], resolution: [13, 13], origin: [0.0, 0.0, 1.0]}
+    material:
+      preset: wool
+      model: continuum
+      continuum:
+        damping: 0.002
+        plasticity: {yield_angle: 0.05, rate: 5.0}
+    pins:
+      - corner: [x_min, y_max]
+      - corner: [x_max, y_max]
+outputs: [npz, pc2]
+"""
+
+CONTACT = """\
+shot: contact
+fps: 24
+frames: {start: 1, end: 60}
+substeps: 2
+integrator: {name: backward_euler, linear_solver: cg}
+garments:
+  - name: sheet
+    grid: {size: [1.0, 1.0], resolution: [13, 13], origin: [-0.5, -0.5, 0.6]}
+    material:
+      density: 0.15
+      springs:
+        structural: {stiffness: 1500, damping: 0.01}
+        shear:      {stiffness: 400,  damping: 0.01}
+        bend:       {stiffness: 2,    damping: 0.005}
+colliders:
+  - {name: ball, type: sphere, center: [0, 0, 0.3], radius: 0.25, thickness: 0.008,
+     friction: 0.3}
+outputs: [npz, pc2]
+"""
+
+
+def muslin(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "pipeline.cli", *map(str, args)], cwd=ROOT,
+                          env=ENV, capture_output=True, text=True, timeout=timeout)
+
+
+def interrupt_after_first_checkpoint(args, shot_dirs, sig=signal.SIGTERM, also=()):
+    """Start ``muslin *args``; once one of ``shot_dirs`` has a checkpoint and the files
+    ``also`` exist, send ``sig``; return the exit code and stderr."""
+    p = subprocess.Popen([sys.executable, "-m", "pipeline.cli", *map(str, args)], cwd=ROOT,
+                         env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and p.poll() is None and \
+            not (any((d / "checkpoint" / "state.npz").exists() for d in shot_dirs)
+                 and all(Path(f).exists() for f in also)):
+        time.sleep(0.01)
+    assert p.poll() is None, "the shot ended before the interrupt: " + p.stderr.read()
+    p.send_signal(sig)
+    _, err = p.communicate(timeout=120)
+    return p.returncode, err
+
+
+def saved_state(shot_dir: Path) -> dict:
+    with np.load(shot_dir / "checkpoint" / "state.npz") as z:
+        return {k: z[k] for k in z.files}
+
+
+def assert_same_bake(ref: Path, new: Path, shot: str):
+    """NPZ arrays, PC2 bytes, per-frame report data (but the wall times) and work counters."""
+    with np.load(ref / shot / f"{shot}.npz") as a, np.load(new / shot / f"{shot}.npz") as b:
+        assert a.files == b.files
+        for k in a.files:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert (ref / shot / f"{shot}.pc2").read_bytes() == (new / shot / f"{shot}.pc2").read_bytes()
+    ra = json.loads((ref / shot / "report.json").read_text())
+    rb = json.loads((new / shot / "report.json").read_text())
+
+    def frames(r):
+        return [{k: v for k, v in f.items() if k != "wall_time"} for f in r["per_frame"]]
+
+    assert frames(ra) == frames(rb) and ra["work"] == rb["work"]
+    assert rb["status"] == "ok" and rb["resumed_from"] is not None
+    assert not (new / shot / "checkpoint").exists()      # a finished shot removes it
+
+
+@pytest.mark.parametrize("name, text", [
+    ("backward_euler", SHEET.format(shot="sheet", end=120, integrator="backward_euler")),
+    ("bdf2", SHEET.format(shot="sheet", end=120, integrator="bdf2")),
+    ("plastic", PLASTIC),
+    ("contact", CONTACT),
+])
+def test_sigterm_then_resume_gives_the_uninterrupted_bake(tmp_path, name, text):
+    cfg = tmp_path / f"{name}.yaml"
+    cfg.write_text(text)
+    shot = text.split("\n")[0].split(": ")[1]
+    ref, out = tmp_path / "ref", tmp_path / "out"
+    r = muslin("run", cfg, "--out", ref, "-q")
+    assert r.returncode == 0, r.stderr
+
+    code, err = interrupt_after_first_checkpoint(
+        ["run", cfg, "--out", out, "-q", "--checkpoint-every", 3], [out / shot])
+    assert code == 143, err
+    assert sorted(f.name for f in (out / shot).iterdir()) == ["checkpoint"]
+    state = saved_state(out / shot)
+    end = int(text.split("end: ")[1].split("}")[0])
+    assert 3 <= int(state["frame"]) < end
+    if name == "bdf2":   # the history flag is saved (0: the runner rebuilds frame-end states)
+        assert "integrator/history" in state and "integrator/prev_x" in state
+    if name == "plastic":   # the creases had begun to set: rest angles moved off the flat 0
+        creep = [v for k, v in state.items() if k.endswith("/rest_angle")]
+        assert creep and np.abs(creep[0]).max() > 0
+    if name == "contact":
+        assert state["integrator/warm_start"].size > 0
+
+    r = muslin("run", cfg, "--out", out, "--resume")
+    assert r.returncode == 0, r.stderr
+    assert f"{shot}: resuming after frame {int(state['frame'])}" in r.stderr
+    assert_same_bake(ref, out, shot)
+
+
+def test_sigint_exits_130_with_a_checkpoint(tmp_path):
+    cfg = tmp_path / "sheet.yaml"
+    cfg.write_text(SHEET.format(shot="sheet", end=120, integrator="backward_euler"))
+    code, err = interrupt_after_first_checkpoint(
+        ["run", cfg, "--out", tmp_path, "-q", "--checkpoint-every", 3], [tmp_path / "sheet"],
+        signal.SIGINT)
+    assert code == 130, err
+    assert "SIGINT" in err and "--resume" in err
+    assert sorted(f.name for f in (tmp_path / "sheet").iterdir()) == ["checkpoint"]
+
+
+def test_checkpoint_of_an_edited_config_is_refused(tmp_path):
+    cfg = tmp_path / "sheet.yaml"
+    cfg.write_text(SHEET.format(shot="sheet", end=120, integrator="backward_euler"))
+    code, _ = interrupt_after_first_checkpoint(
+        ["run", cfg, "--out", tmp_path, "-q", "--checkpoint-every", 3], [tmp_path / "sheet"])
+    assert code == 143
+    cfg.write_text(cfg.read_text().replace("mass: 0.1", "mass: 0.2"))
+    saved_hash = str(saved_state(tmp_path / "sheet")["config_hash"])
+    r = muslin("run", cfg, "--out", tmp_path, "--resume")
+    assert r.returncode == 2
+    state = tmp_path / "sheet" / "checkpoint" / "state.npz"
+    assert str(state) in r.stderr and saved_hash in r.stderr
+    other = r.stderr.split("has hash ")[1][:64]
+    assert len(other) == 64 and other != saved_hash
+    assert state.exists() and not (tmp_path / "sheet" / "sheet.npz").exists()
+
+
+def test_resume_without_checkpoint_starts_from_the_first_frame(tmp_path):
+    cfg = tmp_path / "sheet.yaml"
+    cfg.write_text(SHEET.format(shot="sheet", end=4, integrator="backward_euler"))
+    r = muslin("run", cfg, "--out", tmp_path, "--resume")
+    assert r.returncode == 0, r.stderr
+    assert "sheet: no checkpoint, starting from frame 1" in r.stderr
+    rep = json.loads((tmp_path / "sheet" / "report.json").read_text())
+    assert rep["resumed_from"] is None and len(rep["per_frame"]) == 4
+
+
+def test_batch_sigterm_then_resume_skips_finished_and_resumes_partial(tmp_path):
+    shots = tmp_path / "shots"
+    shots.mkdir()
+    (shots / "a_done.yaml").write_text(SHEET.format(shot="done", end=4,
+                                                    integrator="backward_euler"))
+    (shots / "b_long.yaml").write_text(SHEET.format(shot="long", end=150, integrator="bdf2"))
+    ref, out = tmp_path / "ref", tmp_path / "out"
+    r = muslin("batch", shots, "--out", ref, "-q", "-j", 2)
+    assert r.returncode == 0, r.stderr
+
+    # the short shot finishes, the long one is interrupted
+    code, err = interrupt_after_first_checkpoint(
+        ["batch", shots, "--out", out, "-q", "-j", 2, "--checkpoint-every", 3], [out / "long"],
+        also=[out / "done" / "report.json"])
+    assert code == 143, err
+    assert sorted(f.name for f in (out / "long").iterdir()) == ["checkpoint"]
+    assert not (out / "batch_report.json").exists()
+    done_report = out / "done" / "report.json"
+    assert json.loads(done_report.read_text())["status"] == "ok"
+    before = done_report.stat().st_mtime_ns
+
+    r = muslin("batch", shots, "--out", out, "-j", 2, "--resume")
+    assert r.returncode == 0, r.stderr
+    report = json.loads((out / "batch_report.json").read_text())
+    by_shot = {s["shot"]: s for s in report["shots"]}
+    assert by_shot["done"]["status"] == "ok" and by_shot["done"]["message"] == "finished already"
+    assert done_report.stat().st_mtime_ns == before                 # not baked again
+    assert by_shot["long"]["status"] == "ok"
+    assert_same_bake(ref, out, "long")
