@@ -23,8 +23,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pipeline.config import ShotConfig, load_config
-from pipeline.run import runner
+from pipeline.config import ShotConfig, config_hash, load_config
+from pipeline.run import checkpoint, runner
+from pipeline.run.checkpoint import Checkpoint
 from pipeline.scene import Scene, build_scene
 
 
@@ -59,17 +60,32 @@ def load_shot(path: str | Path, overrides: Sequence[str] = ()) -> Shot:
     return Shot(cfg, str(path), build_scene(cfg, str(path)))
 
 
+def find_checkpoint(shot: Shot, out: str | Path = "outputs") -> Checkpoint | None:
+    """The checkpoint an interrupted bake of ``shot`` left under ``<out>/<shot>/``, or None.
+    Raises ``pipeline.run.checkpoint.CheckpointError`` for one of another config."""
+    return checkpoint.load(Path(out) / shot.name, config_hash(shot.config), shot.source)
+
+
 def run_shot(shot: Shot | str | Path, out: str | Path = "outputs", *,
-             overrides: Sequence[str] = (), progress: bool = False) -> dict:
+             overrides: Sequence[str] = (), progress: bool = False,
+             checkpoint_every: int = checkpoint.DEFAULT_EVERY,
+             resume: bool | Checkpoint | None = False) -> dict:
     """Bake ``shot`` (a :class:`Shot`, or a config path loaded with ``overrides``) into
-    ``<out>/<shot>/`` and return its report (the contents of ``report.json``)."""
+    ``<out>/<shot>/`` and return its report (the contents of ``report.json``).
+
+    ``checkpoint_every``: frames between checkpoints (0: none, not even on an interrupt).
+    ``resume``: True continues from the shot's checkpoint where there is one
+    (:func:`find_checkpoint`), or give the checkpoint itself."""
     if not isinstance(shot, Shot):
         shot = load_shot(shot, overrides)
     elif overrides:
         raise ValueError("overrides apply when loading: pass them to load_shot")
+    if resume is True:
+        resume = find_checkpoint(shot, out)
     res = runner.run_shot(shot.config, Path(out), source=shot.source, progress=progress,
-                          scene=shot.take_scene())
+                          scene=shot.take_scene(), checkpoint_every=checkpoint_every,
+                          resume=resume or None)
     return json.loads(Path(res.report).read_text(encoding="utf-8"))
 
 
-__all__ = ["Shot", "load_shot", "run_shot"]
+__all__ = ["Shot", "find_checkpoint", "load_shot", "run_shot"]

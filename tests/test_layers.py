@@ -107,4 +107,4 @@ def test_the_checker_sees_imports():
     graph = _graph()
     assert "solvers.integrators.base" in graph["solvers.integrators.implicit"]
     assert "pipeline.config.loader" in graph["pipeline.config"]
-    assert "pipeline.run.runner" in graph["pipeline.cli"]   # a lazy import inside a function
+    assert "pipeline.api" in graph["pipeline.cli"]   # a lazy import inside a function
