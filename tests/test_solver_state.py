@@ -109,15 +109,17 @@ def test_bdf2_history_crosses_the_checkpoint():
     assert not np.array_equal(after.x, whole[CUT].x)
 
 
-def test_bdf2_without_history_restarts_as_before():
-    """A state this integrator did not produce (rebuilt, as the shot runner does at frame
-    ends) is saved without history, and the resumed step is a backward-Euler step as the
-    uninterrupted one would be."""
+def test_bdf2_history_follows_its_own_arrays():
+    """A frame-end state rebuilt with the exact frame time (the shot runner's) holds the
+    integrator's own arrays and keeps the history; a state made from copies is not one this
+    integrator produced, is saved without history, and its next step is backward Euler."""
     model = spring_model()
     integ = make_integrator("bdf2", model)
     state = integ.step(integ.step(perturbed(model), H), H)
     rebuilt = type(state)(state.x, state.v, 2 * H)
-    assert integ.get_state(rebuilt)["history"] == 0
+    assert integ.get_state(rebuilt)["history"] == 1
+    copied = type(state)(state.x.copy(), state.v.copy(), state.t)
+    assert integ.get_state(copied)["history"] == 0
 
 
 @pytest.mark.parametrize("name", ["backward_euler", "bdf2"])

@@ -175,6 +175,27 @@ def test_runner_steps_through_the_loop(small, name):
     assert integ.n_steps == cfg.substeps * (cfg.frames.end - cfg.frames.start)
 
 
+def test_bdf2_keeps_its_history_across_frames(small):
+    # The runner gives each frame's last state the exact frame time; BDF2 must still take
+    # that state as its own and step on with its two-step formula. On this sheet nothing
+    # depends on t (static pins, no wind), so the runner's frames equal stepping without any
+    # frame-time rebuild bit for bit, and they differ from backward Euler's.
+    cfg = load_config(small, ["integrator.name=bdf2", "substeps=2"])
+    scene = build_scene(cfg)
+    by_runner = []
+    simulate(scene, lambda f, s, st: by_runner.append(s.x.copy()))
+    integ = scene.make_integrator()
+    free = [scene.model.initial_state(t=0.0).x.copy()]
+    step_frames(integ, scene.model.initial_state(t=0.0), scene.dt,
+                range(cfg.frames.start + 1, cfg.frames.end + 1), cfg.substeps, None,
+                lambda f, s, w: free.append(s.x.copy()))
+    np.testing.assert_array_equal(np.array(by_runner), np.array(free))
+    be = []
+    simulate(build_scene(load_config(small, ["integrator.name=backward_euler", "substeps=2"])),
+             lambda f, s, st: be.append(s.x.copy()))
+    assert np.max(np.abs(np.array(by_runner) - np.array(be))) > 1e-4   # m
+
+
 def test_report_work_is_the_counters(small, tmp_path):
     cfg = load_config(small, ["integrator.name=implicit_euler_newton"])
     rep = json.loads(Path(run_shot(cfg, tmp_path).report).read_text())

@@ -144,7 +144,9 @@ class BDF2(ImplicitIntegrator):
     """Second-order backward differentiation, linearized once per step as Choi & Ko (2002):
     ``x' = x̂ + (2h/3) v'``, ``v' = v̂ + (2h/3) a(x', v')`` with ``x̂ = (4x_n - x_{n-1})/3``,
     ``v̂ = (4v_n - v_{n-1})/3``. The first step, and any step after a change of ``h`` or a
-    state this integrator did not produce, is a backward-Euler step."""
+    state this integrator did not produce, is a backward-Euler step. A state that holds the
+    very position and velocity arrays of this integrator's last step continues it, whatever
+    its time (the frame loop rebuilds each frame's last state with the exact frame time)."""
 
     name, order = "bdf2", 2
 
@@ -154,8 +156,12 @@ class BDF2(ImplicitIntegrator):
         self._last: State | None = None
         self._h = None
 
+    def _continues(self, s: State) -> bool:
+        last = self._last
+        return last is not None and (last is s or (s.x is last.x and s.v is last.v))
+
     def _step_impl(self, s, h):
-        if self._last is not s or self._h != h or self._prev is None:
+        if not self._continues(s) or self._h != h or self._prev is None:
             zero = np.zeros_like(s.x)
             v_new = self._linearized_step(s.x, s.v, s.t, h, h * h, zero, zero, h, s.x, s.t + h)
             new = State(s.x + h * v_new, v_new, s.t + h)
@@ -184,7 +190,7 @@ class BDF2(ImplicitIntegrator):
         with (NaN before the first step)."""
         p = self._prev
         return {**super().get_state(state),
-                "history": int(self._last is state and p is not None),
+                "history": int(self._continues(state) and p is not None),
                 "prev_x": np.zeros((0, 3)) if p is None else p.x.copy(),
                 "prev_v": np.zeros((0, 3)) if p is None else p.v.copy(),
                 "prev_t": np.nan if p is None else float(p.t),
