@@ -307,12 +307,14 @@ def test_shapes_and_patterns(cls):
                 _check_pattern(pattern, raw, n, label)
 
 
-@pytest.mark.parametrize("cls", CLASSES, ids=_ids)
+# the classes whose force is a potential's (wind is not: Newton's merit function lags it)
+POTENTIAL = [cls for cls in CLASSES if any(c.term.potential_form for c in _cases(cls))]
+
+
+@pytest.mark.parametrize("cls", POTENTIAL, ids=_ids)
 def test_force_is_minus_energy_and_dissipation_gradients(cls):
     """``potential_form`` terms: ``f(x, v) = -dU/dx (x) - dR/dv (x, v)``."""
     cases = [c for c in _cases(cls) if c.term.potential_form]
-    if not cases:
-        pytest.skip(f"{cls.__qualname__} is not potential-form (lagged in Newton's merit)")
     for case in cases:
         term, x, v, t = case.term, case.x, case.v, case.t
         f = term.forces(x, v, t)
@@ -362,13 +364,15 @@ def test_assembled_jacobians_are_symmetric_negative_semidefinite(cls):
             assert np.abs(K - K.T).max() <= 1e-14 * np.abs(K).max(), case.label
 
 
-@pytest.mark.parametrize("cls", CLASSES, ids=_ids)
+# the classes with internal cases (gravity, wind, drag and contact act from outside the cloth)
+INTERNAL = [cls for cls in CLASSES if any(c.internal for c in _cases(cls))]
+
+
+@pytest.mark.parametrize("cls", INTERNAL, ids=_ids)
 def test_internal_forces_are_translation_invariant(cls):
     """Internal forces and energies do not change when the cloth is translated or given a
     uniform velocity; the forces sum to zero and K maps a translation to zero force."""
     cases = [c for c in _cases(cls) if c.internal]
-    if not cases:
-        pytest.skip(f"{cls.__qualname__} acts from outside the cloth")
     shift = np.array([0.3, -1.2, 2.0])
     for case in cases:
         term, x, v, t, n = case.term, case.x, case.v, case.t, case.n
