@@ -28,7 +28,7 @@ from __future__ import annotations
 import secrets
 import shutil
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -58,17 +58,26 @@ class FrameRecord:
 
 
 @dataclass(frozen=True)
-class Checkpoint:
-    """A checkpoint read back (see the module docstring for the fields)."""
+class FrameState:
+    """Everything a bake carries out of a finished frame: ``frame``, time ``t`` (s),
+    positions ``x`` and velocities ``v`` (n, 3), the integrator's ``get_state`` and each force
+    term's."""
 
-    folder: Path
-    config_hash: str
     frame: int
     t: float
     x: np.ndarray
     v: np.ndarray
     integrator: dict
     terms: tuple[dict, ...]
+
+
+@dataclass(frozen=True)
+class Checkpoint(FrameState):
+    """A checkpoint read back: its state at ``frame``, where it lives, the config hash it
+    was written for and its frame files (see the module docstring)."""
+
+    folder: Path
+    config_hash: str
     chunks: tuple[str, ...]
 
     def frames(self) -> Iterator[FrameRecord]:
@@ -118,10 +127,10 @@ def load(shot_dir: Path, config_hash: str, config: str = "the config") -> Checkp
                     f"{config_hash}: the config changed since; remove {path.parent} to bake "
                     "from the start")
             n_terms = int(z["n_terms"])
-            ck = Checkpoint(path.parent, saved_hash, int(z["frame"]), float(z["t"]),
-                            z["x"], z["v"], _group(z, "integrator"),
+            ck = Checkpoint(int(z["frame"]), float(z["t"]), z["x"], z["v"],
+                            _group(z, "integrator"),
                             tuple(_group(z, f"term{k}") for k in range(n_terms)),
-                            tuple(str(c) for c in z["chunks"]))
+                            path.parent, saved_hash, tuple(str(c) for c in z["chunks"]))
     except (OSError, KeyError, ValueError) as exc:
         if isinstance(exc, CheckpointError):
             raise
@@ -139,16 +148,9 @@ def remove(shot_dir: Path) -> None:
 
 
 @dataclass(frozen=True)
-class _Snapshot:
-    """The last finished frame: its state, the solver states, and how many of the pending
-    records it covers."""
+class _Snapshot(FrameState):
+    """The last finished frame's state and how many of the pending records it covers."""
 
-    frame: int
-    t: float
-    x: np.ndarray
-    v: np.ndarray
-    integrator: dict
-    terms: tuple[dict, ...]
     n_pending: int
 
 
@@ -223,8 +225,7 @@ class Recorder:
                 np.savez(tmp, **arrays)
             self._chunks = chunks
             del self._pending[:len(records)]
-            self._last = _Snapshot(snap.frame, snap.t, snap.x, snap.v, snap.integrator,
-                                   snap.terms, snap.n_pending - len(records))
+            self._last = replace(snap, n_pending=snap.n_pending - len(records))
             for stale in self.folder.glob("frames-*.npz"):
                 if stale.name not in chunks:
                     stale.unlink(missing_ok=True)
@@ -245,4 +246,4 @@ class Recorder:
 
 
 __all__ = ["DEFAULT_EVERY", "DIRNAME", "Checkpoint", "CheckpointError", "FrameRecord",
-           "Recorder", "folder", "load", "remove"]
+           "FrameState", "Recorder", "folder", "load", "remove"]
