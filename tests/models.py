@@ -123,14 +123,16 @@ def dense_terms(model, x, v, t):
     return K, D
 
 
-def sheet_shot(shot: str, resolution: int) -> str:
+def sheet_shot(shot: str, resolution: int, end: int = 6, integrator: str = "backward_euler",
+               outputs: str = "npz") -> str:
     """The YAML text of a small shot: a 1 m sheet of ``resolution``² vertices hanging from two
-    corners, 1000/1000/100 N/m springs, backward Euler, frames 1-6, NPZ out."""
+    corners, 1000/1000/100 N/m springs, ``integrator`` (default backward Euler), frames
+    1-``end``, ``outputs`` (a comma-separated list) out."""
     return f"""\
 shot: {shot}
 fps: 24
-frames: {{start: 1, end: 6}}
-integrator: {{name: backward_euler}}
+frames: {{start: 1, end: {end}}}
+integrator: {{name: {integrator}}}
 garments:
   - name: sheet
     grid: {{size: [1.0, 1.0], resolution: [{resolution}, {resolution}], origin: [0, 0, 1]}}
@@ -143,7 +145,7 @@ garments:
     pins:
       - corner: [x_min, y_min]
       - corner: [x_max, y_min]
-outputs: [npz]
+outputs: [{outputs}]
 """
 
 

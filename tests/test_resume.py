@@ -20,29 +20,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from models import sheet_shot
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
-
-SHEET = """\
-shot: {shot}
-fps: 24
-frames: {{start: 1, end: {end}}}
-integrator: {{name: {integrator}}}
-garments:
-  - name: sheet
-    grid: {{size: [1.0, 1.0], resolution: [15, 15], origin: [0, 0, 1]}}
-    material:
-      mass: 0.1
-      springs:
-        structural: {{stiffness: 1000, damping: 0.001}}
-        shear: {{stiffness: 1000, damping: 0.001}}
-        bend: {{stiffness: 100, damping: 0.001}}
-    pins:
-      - corner: [x_min, y_min]
-      - corner: [x_max, y_min]
-outputs: [npz, pc2]
-"""
 
 PLASTIC = """\
 shot: plastic
@@ -131,8 +112,8 @@ def assert_same_bake(ref: Path, new: Path, shot: str):
 
 
 @pytest.mark.parametrize("name, text", [
-    ("backward_euler", SHEET.format(shot="sheet", end=120, integrator="backward_euler")),
-    ("bdf2", SHEET.format(shot="sheet", end=120, integrator="bdf2")),
+    ("backward_euler", sheet_shot("sheet", 15, 120, "backward_euler", "npz, pc2")),
+    ("bdf2", sheet_shot("sheet", 15, 120, "bdf2", "npz, pc2")),
     ("plastic", PLASTIC),
     ("contact", CONTACT),
 ])
@@ -167,7 +148,7 @@ def test_sigterm_then_resume_gives_the_uninterrupted_bake(tmp_path, name, text):
 
 def test_sigint_exits_130_with_a_checkpoint(tmp_path):
     cfg = tmp_path / "sheet.yaml"
-    cfg.write_text(SHEET.format(shot="sheet", end=120, integrator="backward_euler"))
+    cfg.write_text(sheet_shot("sheet", 15, 120, "backward_euler", "npz, pc2"))
     code, err = interrupt_after_first_checkpoint(
         ["run", cfg, "--out", tmp_path, "-q", "--checkpoint-every", 3], [tmp_path / "sheet"],
         signal.SIGINT)
@@ -178,7 +159,7 @@ def test_sigint_exits_130_with_a_checkpoint(tmp_path):
 
 def test_checkpoint_of_an_edited_config_is_refused(tmp_path):
     cfg = tmp_path / "sheet.yaml"
-    cfg.write_text(SHEET.format(shot="sheet", end=120, integrator="backward_euler"))
+    cfg.write_text(sheet_shot("sheet", 15, 120, "backward_euler", "npz, pc2"))
     code, _ = interrupt_after_first_checkpoint(
         ["run", cfg, "--out", tmp_path, "-q", "--checkpoint-every", 3], [tmp_path / "sheet"])
     assert code == 143
@@ -195,7 +176,7 @@ def test_checkpoint_of_an_edited_config_is_refused(tmp_path):
 
 def test_resume_without_checkpoint_starts_from_the_first_frame(tmp_path):
     cfg = tmp_path / "sheet.yaml"
-    cfg.write_text(SHEET.format(shot="sheet", end=4, integrator="backward_euler"))
+    cfg.write_text(sheet_shot("sheet", 15, 4, "backward_euler", "npz, pc2"))
     r = muslin("run", cfg, "--out", tmp_path, "--resume")
     assert r.returncode == 0, r.stderr
     assert "sheet: no checkpoint, starting from frame 1" in r.stderr
@@ -206,9 +187,8 @@ def test_resume_without_checkpoint_starts_from_the_first_frame(tmp_path):
 def test_batch_sigterm_then_resume_skips_finished_and_resumes_partial(tmp_path):
     shots = tmp_path / "shots"
     shots.mkdir()
-    (shots / "a_done.yaml").write_text(SHEET.format(shot="done", end=4,
-                                                    integrator="backward_euler"))
-    (shots / "b_long.yaml").write_text(SHEET.format(shot="long", end=150, integrator="bdf2"))
+    (shots / "a_done.yaml").write_text(sheet_shot("done", 15, 4, "backward_euler", "npz, pc2"))
+    (shots / "b_long.yaml").write_text(sheet_shot("long", 15, 150, "bdf2", "npz, pc2"))
     ref, out = tmp_path / "ref", tmp_path / "out"
     r = muslin("batch", shots, "--out", ref, "-q", "-j", 2)
     assert r.returncode == 0, r.stderr
