@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from models import sheet_shot
 
 from pipeline.api import Shot, load_shot, run_shot
 from pipeline.config import ConfigError
@@ -15,15 +14,8 @@ from pipeline.config import ConfigError
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture
-def shot_file(tmp_path):
-    path = tmp_path / "tiny.yaml"
-    path.write_text(sheet_shot("tiny", 5))
-    return path
-
-
-def test_run_shot_returns_the_written_report(shot_file, tmp_path):
-    shot = load_shot(shot_file, ["frames.end=4"])
+def test_run_shot_returns_the_written_report(tiny_shot, tmp_path):
+    shot = load_shot(tiny_shot, ["frames.end=4"])
     assert isinstance(shot, Shot) and shot.name == "tiny" and shot.scene.model.n == 25
     report = run_shot(shot, tmp_path / "out")
     assert report == json.loads((tmp_path / "out" / "tiny" / "report.json").read_text())
@@ -32,24 +24,24 @@ def test_run_shot_returns_the_written_report(shot_file, tmp_path):
         assert z["positions"].shape == (4, 25, 3)
 
 
-def test_run_shot_takes_a_path_and_overrides(shot_file, tmp_path):
-    report = run_shot(shot_file, tmp_path / "out", overrides=["shot=other", "frames.end=3"])
+def test_run_shot_takes_a_path_and_overrides(tiny_shot, tmp_path):
+    report = run_shot(tiny_shot, tmp_path / "out", overrides=["shot=other", "frames.end=3"])
     assert report["shot"] == "other" and report["frames_simulated"] == 2
     with pytest.raises(ValueError, match="load_shot"):
-        run_shot(load_shot(shot_file), tmp_path / "out", overrides=["frames.end=3"])
+        run_shot(load_shot(tiny_shot), tmp_path / "out", overrides=["frames.end=3"])
 
 
-def test_invalid_shots_raise_config_errors_before_anything_is_written(shot_file, tmp_path):
+def test_invalid_shots_raise_config_errors_before_anything_is_written(tiny_shot, tmp_path):
     with pytest.raises(ConfigError) as info:
-        load_shot(shot_file, ["garments.0.material.springs.shear.stifness=1"])
+        load_shot(tiny_shot, ["garments.0.material.springs.shear.stifness=1"])
     assert info.value.key_path == "garments.0.material.springs.shear.stifness"
     with pytest.raises(ConfigError):
-        run_shot(shot_file, tmp_path / "out", overrides=["garments.0.pins.0.indices=[99]"])
+        run_shot(tiny_shot, tmp_path / "out", overrides=["garments.0.pins.0.indices=[99]"])
     assert not (tmp_path / "out").exists()
 
 
-def test_a_diverged_shot_is_a_report_not_an_exception(shot_file, tmp_path):
-    report = run_shot(shot_file, tmp_path / "out",
+def test_a_diverged_shot_is_a_report_not_an_exception(tiny_shot, tmp_path):
+    report = run_shot(tiny_shot, tmp_path / "out",
                       overrides=["integrator={name: explicit_euler}"])
     assert report["status"] == "diverged"
     assert report["divergence"]["frame"] >= 2 and report["divergence"]["suggested_dt"] > 0

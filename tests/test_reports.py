@@ -10,7 +10,6 @@ import sys
 from pathlib import Path
 
 import pytest
-from models import sheet_shot
 
 import solvers.linear as linear
 from pipeline.config import load_config
@@ -23,15 +22,8 @@ def _report(res) -> dict:
     return json.loads(Path(res.report).read_text())
 
 
-@pytest.fixture
-def shot(tmp_path):
-    path = tmp_path / "tiny.yaml"
-    path.write_text(sheet_shot("tiny", 5))
-    return path
-
-
-def test_report_names_the_solver_threads_versions_and_kernels(shot, tmp_path):
-    res = run_shot(load_config(shot), tmp_path / "out", str(shot))
+def test_report_names_the_solver_threads_versions_and_kernels(tiny_shot, tmp_path):
+    res = run_shot(load_config(tiny_shot), tmp_path / "out", str(tiny_shot))
     rep = _report(res)
     assert rep["linear_solver"]["requested"] == "auto"
     assert rep["linear_solver"]["used"] == linear.resolve_linear_solver("auto")
@@ -49,9 +41,9 @@ def test_report_names_the_solver_threads_versions_and_kernels(shot, tmp_path):
         assert {"spring_forces", "spring_jacobians"} <= set(kern["loaded"] + kern["compiled"])
 
 
-def test_a_fallback_to_superlu_is_reported_and_warned(shot, tmp_path, monkeypatch):
+def test_a_fallback_to_superlu_is_reported_and_warned(tiny_shot, tmp_path, monkeypatch):
     monkeypatch.setattr(linear, "pardiso_unavailable", lambda: "OSError: libmkl_rt.so missing")
-    res = run_shot(load_config(shot), tmp_path / "out", str(shot))
+    res = run_shot(load_config(tiny_shot), tmp_path / "out", str(tiny_shot))
     rep = _report(res)
     assert rep["linear_solver"] == {"requested": "auto", "used": "direct",
                                     "fallback_reason": "OSError: libmkl_rt.so missing"}
@@ -60,28 +52,28 @@ def test_a_fallback_to_superlu_is_reported_and_warned(shot, tmp_path, monkeypatc
     assert rep["warnings"] == res.warnings
 
 
-def test_an_explicit_solver_is_no_fallback(shot, tmp_path, monkeypatch):
+def test_an_explicit_solver_is_no_fallback(tiny_shot, tmp_path, monkeypatch):
     monkeypatch.setattr(linear, "pardiso_unavailable", lambda: "OSError: libmkl_rt.so missing")
-    res = run_shot(load_config(shot, ["integrator.linear_solver=direct"]), tmp_path / "o",
-                   str(shot))
+    res = run_shot(load_config(tiny_shot, ["integrator.linear_solver=direct"]), tmp_path / "o",
+                   str(tiny_shot))
     assert _report(res)["linear_solver"] == {"requested": "direct", "used": "direct"}
     assert not res.warnings
 
 
-def test_an_explicit_integrator_without_linear_solves_reports_none(shot, tmp_path):
-    res = run_shot(load_config(shot, ["integrator={name: symplectic_euler}", "substeps=200"]),
-                   tmp_path / "o", str(shot))
+def test_an_explicit_integrator_without_linear_solves_reports_none(tiny_shot, tmp_path):
+    res = run_shot(load_config(tiny_shot, ["integrator={name: symplectic_euler}", "substeps=200"]),
+                   tmp_path / "o", str(tiny_shot))
     assert _report(res)["linear_solver"] == {"requested": None, "used": None}
 
 
 @pytest.mark.parametrize("threads", [1, 2])
-def test_cli_threads_reach_the_report(shot, tmp_path, threads):
+def test_cli_threads_reach_the_report(tiny_shot, tmp_path, threads):
     env = {k: v for k, v in os.environ.items()
            if k not in ("MKL_NUM_THREADS", "OMP_NUM_THREADS", "NUMBA_NUM_THREADS",
                         "MUSLIN_THREADS")}
     env["PYTHONPATH"] = str(ROOT)
     r = subprocess.run([sys.executable, "-m", "pipeline.cli", "--threads", str(threads), "run",
-                        str(shot), "--out", str(tmp_path / "out"), "-q"], env=env,
+                        str(tiny_shot), "--out", str(tmp_path / "out"), "-q"], env=env,
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     rep = json.loads((tmp_path / "out" / "tiny" / "report.json").read_text())
