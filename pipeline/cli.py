@@ -133,11 +133,10 @@ def _run(configs, out, overrides, resume, checkpoint_every, quiet):
 def _summary(shot, rep: dict, folder: Path) -> str:
     """``flag: 96 frames (95 steps) in 4.20 s (22.6 frames/s), max strain 0.1 -> outputs/flag``
     (frames as users count them; steps simulated by this run)."""
-    steps, resumed = rep["frames_simulated"], ""
-    if rep.get("resumed_from") is not None:
-        steps -= rep["resumed_from"] - shot.config.frames.start
-        resumed = f", resumed after frame {rep['resumed_from']}"
-    return (f"{shot.name}: {rep['frames_baked']} frames ({steps} steps{resumed}) in "
+    resumed = "" if rep["resumed_from"] is None else \
+        f", resumed after frame {rep['resumed_from']}"
+    return (f"{shot.name}: {rep['frames_baked']} frames ({rep['frames_stepped']} steps"
+            f"{resumed}) in "
             f"{rep['timings']['total']:.2f} s ({rep['frames_per_second']:.1f} frames/s), max "
             f"strain {rep['max_strain']:.3g} -> {folder}")
 
