@@ -185,8 +185,10 @@ def _counts(ctx, param, text):
 @main.command()
 @click.option("--sizes", default="33,65,129", show_default=True, callback=_counts,
               help="Grid resolutions, comma separated.")
-@click.option("--frames", default=120, show_default=True, type=click.IntRange(1))
-@click.option("--integrators", default=None, help="Comma-separated integrator names.")
+@click.option("--frames", default=120, show_default=True, type=click.IntRange(1),
+              help="Frames (--solver-error).")
+@click.option("--integrators", default=None,
+              help="Comma-separated integrator names (--solver-error).")
 @click.option("--solvers", "linear_solvers", default=None,
               help="Comma-separated linear solvers (direct, cg, pardiso); default all available.")
 @click.option("--no-reference", is_flag=True,
@@ -198,12 +200,27 @@ def _counts(ctx, param, text):
 @click.option("--newton-iterations", default=None, callback=_counts,
               help="Comma-separated counts: implicit_euler_newton runs with exactly that many "
                    "Newton iterations a step (default: one run at its tolerance).")
+@click.option("--solver-error", is_flag=True,
+              help="Instead of the work-precision table: each method at one step a frame "
+                   "against converged implicit Euler at the same step (how well a step's "
+                   "equations are solved, not how close the bake is to the true motion); "
+                   "the options above apply to it.")
+@click.option("--no-blender", is_flag=True,
+              help="Do not bake in Blender even where MUSLIN_BLENDER_PYTHON is set.")
 def bench(sizes, frames, integrators, linear_solvers, no_reference, out, projective_iterations,
-          newton_iterations):
-    """Benchmark the reference sheet (1 m, two corners pinned, k = 1000/1000/100 N/m, 0.1 kg,
-    one step per frame): ms per frame for each integrator and linear solver, and the RMS
-    deviation from converged implicit Euler, of the last frame and the worst over the shot.
-    Writes OUT/bench.csv and, with the reference, OUT/bench_deviation.csv (every frame)."""
+          newton_iterations, solver_error, no_blender):
+    """Benchmark the reference sheet (1 m, two corners pinned, k = 1000/1000/100 N/m, 0.1 kg).
+
+    By default the work-precision table: every integrator × substeps (× iterations) and
+    substeps: auto at several tolerances, ms per frame against the worst-frame RMS error from
+    the true motion over its predictable window, with Blender at qualities 1-200 where
+    MUSLIN_BLENDER_PYTHON names a Python with bpy; writes OUT/work_precision.csv and .png.
+    Time it with the threads you bake with: muslin --threads 2 bench."""
+    if not solver_error:
+        from pipeline.checks.work_precision import main as work_precision
+
+        work_precision(sizes, Path(out), blender=not no_blender, echo=click.echo)
+        return
     from pipeline.checks.bench import main as bench_main
 
     def names(text):

@@ -27,6 +27,8 @@ except ImportError:
     numba = None
 
 HAVE_NUMBA = numba is not None
+# the parallel loop of the compiled kernels (the plain range where numba is absent)
+prange = numba.prange if HAVE_NUMBA else range
 
 
 def use_compiled(compiled: bool | None) -> bool:
@@ -316,3 +318,129 @@ spring_jacobians = _jit(_spring_jacobians)
 membrane_projection_rhs = _jit(_membrane_projection_rhs)
 system_values = _jit(_system_values)
 spring_forces = _jit(_spring_forces)
+
+
+def _spring_coefficient(s, x, v, ei, ej, l0, ks, kd, with_d, coef, inv_l):
+    """Spring s = (i, j), ``e = x_i - x_j``, ``l = |e|``: sets ``inv_l[s] = 1/l`` and
+    ``coef[s] = [k_s (l - l0) + k_d (v_i - v_j)·e / l] / l``, so that the spring's force on i
+    is ``-coef_s e`` (one square root a spring)."""
+    i = ei[s]
+    j = ej[s]
+    e0, e1, e2, length = _edge(x, i, j)
+    inv = 1.0 / length
+    c = ks[s] * (length - l0[s])
+    if with_d:
+        c += kd[s] * ((v[i, 0] - v[j, 0]) * e0 + (v[i, 1] - v[j, 1]) * e1
+                      + (v[i, 2] - v[j, 2]) * e2) * inv
+    coef[s] = c * inv
+    inv_l[s] = inv
+
+
+def _damping_coefficient(s, x, w, ei, ej, kd, inv_l, coef):
+    """``coef[s] = k_d (w_i - w_j)·e / l²``: spring s's damper on a velocity field ``w``
+    (linear in it), at the length ``1/inv_l[s]`` of the last ``_spring_coefficient``."""
+    i = ei[s]
+    j = ej[s]
+    coef[s] = kd[s] * ((w[i, 0] - w[j, 0]) * (x[i, 0] - x[j, 0])
+                       + (w[i, 1] - w[j, 1]) * (x[i, 1] - x[j, 1])
+                       + (w[i, 2] - w[j, 2]) * (x[i, 2] - x[j, 2])) * inv_l[s] * inv_l[s]
+
+
+def _gather_vertex(i, x, v, coef, ptr, nbr, spr, inv_m, base, drag, free, out):
+    """``out_i = base_i - drag_i v_i - inv_m_i Σ_s coef_s (x_i - x_j)`` over the springs at
+    vertex i (``ptr``/``nbr``/``spr``: vertex → neighbour and spring adjacency); 0 at a fixed
+    pin. Each vertex sums its own springs: no atomics, and the sums do not depend on the
+    thread count."""
+    if not free[i]:
+        out[i, 0] = 0.0
+        out[i, 1] = 0.0
+        out[i, 2] = 0.0
+        return
+    f0 = 0.0
+    f1 = 0.0
+    f2 = 0.0
+    for p in range(ptr[i], ptr[i + 1]):
+        j = nbr[p]
+        c = coef[spr[p]]
+        f0 -= c * (x[i, 0] - x[j, 0])
+        f1 -= c * (x[i, 1] - x[j, 1])
+        f2 -= c * (x[i, 2] - x[j, 2])
+    out[i, 0] = base[i, 0] + inv_m[i] * f0 - drag[i] * v[i, 0]
+    out[i, 1] = base[i, 1] + inv_m[i] * f1 - drag[i] * v[i, 1]
+    out[i, 2] = base[i, 2] + inv_m[i] * f2 - drag[i] * v[i, 2]
+
+
+def _inline(fn):
+    return numba.njit(cache=True, fastmath=False, nogil=True, inline="always")(fn) \
+        if HAVE_NUMBA else fn
+
+
+_spring_coefficient_c = _inline(_spring_coefficient)
+_damping_coefficient_c = _inline(_damping_coefficient)
+_gather_vertex_c = _inline(_gather_vertex)
+
+
+def _spring_accelerations(x, v, ei, ej, l0, ks, kd, with_d, coef, inv_l, ptr, nbr, spr, inv_m,
+                          base, drag, free, out):
+    """Accelerations (n, 3) from spring sets, gravity (``base``, m/s²) and air drag (``drag``,
+    1/s) at ``(x, v)``: every spring's coefficient, then every vertex's gather."""
+    for s in prange(ei.shape[0]):
+        _spring_coefficient_c(s, x, v, ei, ej, l0, ks, kd, with_d, coef, inv_l)
+    for i in prange(x.shape[0]):
+        _gather_vertex_c(i, x, v, coef, ptr, nbr, spr, inv_m, base, drag, free, out)
+
+
+def _verlet_steps(x, v, a, steps, h, ei, ej, l0, ks, kd, with_d, coef, inv_l, ptr, nbr, spr,
+                  inv_m, base, drag, free, a_new, w, zero, est):
+    """``steps`` velocity-Verlet steps of ``h`` s in place on ``x``, ``v`` and ``a`` (the
+    acceleration at the current state, carried from step to step).
+
+    ``v½ = v + ½h a``, ``x' = x + h v½``, ``a' = a(x', ṽ)`` with the predicted ``ṽ = v + h a``,
+    ``v' = v½ + ½h a'``. The next step's opening acceleration ``a(x', v')`` is ``a'`` plus the
+    dampers' (springs' and air's) force on ``v' - ṽ``, which is linear in it: one damping pass
+    instead of a second evaluation (none without damping). ``est[k]`` gets step k's local
+    error estimate of the positions, ``h²/6 · rms_i |a'_i - a_i|`` (the leading term
+    ``h³ x⁽³⁾/6``), in m.
+    """
+    n = x.shape[0]
+    m = ei.shape[0]
+    half = 0.5 * h
+    damped = with_d or drag.max() > 0.0
+    for k in range(steps):
+        for i in prange(n):
+            for c in range(3):
+                w[i, c] = v[i, c] + h * a[i, c]        # predicted velocity
+                v[i, c] += half * a[i, c]
+                x[i, c] += h * v[i, c]
+        for s in prange(m):
+            _spring_coefficient_c(s, x, w, ei, ej, l0, ks, kd, with_d, coef, inv_l)
+        for i in prange(n):
+            _gather_vertex_c(i, x, w, coef, ptr, nbr, spr, inv_m, base, drag, free, a_new)
+        err2 = 0.0
+        for i in prange(n):
+            for c in range(3):
+                d = a_new[i, c] - a[i, c]
+                err2 += d * d
+                v[i, c] += half * a_new[i, c]
+                w[i, c] = v[i, c] - w[i, c]            # v' - ṽ
+                a[i, c] = a_new[i, c]
+        est[k] = h * h / 6.0 * np.sqrt(err2 / n)
+        if damped:
+            for s in prange(m):
+                if with_d:
+                    _damping_coefficient_c(s, x, w, ei, ej, kd, inv_l, coef)
+                else:
+                    coef[s] = 0.0
+            for i in prange(n):
+                _gather_vertex_c(i, x, w, coef, ptr, nbr, spr, inv_m, zero, drag, free, a_new)
+                for c in range(3):
+                    a[i, c] += a_new[i, c]
+
+
+def _pjit(fn):
+    return numba.njit(cache=True, fastmath=False, nogil=True, parallel=True)(fn) \
+        if HAVE_NUMBA else fn
+
+
+spring_accelerations = _pjit(_spring_accelerations)
+verlet_steps = _pjit(_verlet_steps)

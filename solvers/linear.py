@@ -51,6 +51,7 @@ class LinearSolver:
         self.total_iterations = 0
         self.n_symbolic = 0
         self._pattern = None
+        self._last = None
 
     def _new_pattern(self, A: sp.csr_matrix, pattern) -> bool:
         if pattern is None or pattern != self._pattern:
@@ -69,6 +70,7 @@ class LinearSolver:
             self.info = SolveInfo()
             return np.zeros_like(b)
         self._new_pattern(A, pattern)
+        self._last = A
         x, iterations = self._solve(A, b, x0)
         bnorm = np.linalg.norm(b)
         res = np.linalg.norm(A @ x - b) / bnorm if bnorm > 0 else float(np.linalg.norm(A @ x))
@@ -78,6 +80,20 @@ class LinearSolver:
         self.total_iterations += iterations
         self.n_failed += not ok
         return x
+
+    def resolve(self, b: np.ndarray) -> np.ndarray:
+        """Solve with the matrix of the last ``solve`` again (its factorization, where the
+        solver keeps one: a chord-Newton correction costs a back-substitution)."""
+        A = self._last
+        if A is None or A.shape[0] == 0:
+            return np.zeros_like(b)
+        x, iterations = self._resolve(A, b)
+        self.n_solves += 1
+        self.total_iterations += iterations
+        return x
+
+    def _resolve(self, A, b):
+        return self._solve(A, b, None)
 
     # direct solvers are judged against round-off, not the iterative tolerance
     _residual_floor = 0.0
@@ -95,9 +111,12 @@ class DirectSolver(LinearSolver):
     _residual_floor = 1e-8
 
     def _solve(self, A, b, x0):
-        lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                       options={"SymmetricMode": True})
-        return lu.solve(b), 1
+        self._lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                             options={"SymmetricMode": True})
+        return self._lu.solve(b), 1
+
+    def _resolve(self, A, b):
+        return self._lu.solve(b), 1
 
 
 class CGSolver(LinearSolver):
@@ -183,6 +202,11 @@ class PardisoSolver(LinearSolver):
     def _solve(self, A, b, x0):
         self._U.data[:] = A.data[self._gather]
         self._ps.set_phase(23)
+        x = self._ps._call_pardiso(self._U, np.asfortranarray(b.reshape(-1, 1)))
+        return x.reshape(-1), 1
+
+    def _resolve(self, A, b):
+        self._ps.set_phase(33)   # solve with the factors of the last phase 23
         x = self._ps._call_pardiso(self._U, np.asfortranarray(b.reshape(-1, 1)))
         return x.reshape(-1), 1
 

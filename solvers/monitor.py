@@ -95,3 +95,47 @@ class StabilityMonitor:
             "strain": f"strain {strain:.3g} beyond the limit {self.max_strain:.3g}",
             "energy": f"kinetic energy beyond {self.energy_limit:.3g} J",
         }[reason], strain, dt, suggested, advice)
+
+
+def fastest_frequency(model: ClothModel, x: np.ndarray, t: float = 0.0,
+                      iterations: int = 200, start: np.ndarray | None = None,
+                      rtol: float = 1e-4, min_iterations: int = 10) -> tuple[float, np.ndarray]:
+    """The angular frequency ω_max (1/s) of the fastest mode of the free vertices at
+    positions ``x`` (n, 3), and its shape (n, 3), by power iteration on ``M⁻¹ K`` without
+    assembling ``K``: ``K u ≈ -(f(x + εu) - f(x - εu)) / 2ε`` at zero velocity, pinned rows
+    held.
+
+    The Rayleigh quotient converges to ω_max² from below; iterations stop once it changes by
+    less than ``rtol`` relatively, after at least ``min_iterations`` (or after
+    ``iterations``). ``start`` (a previous shape) makes a re-estimate after a frame converge
+    in a few iterations. Explicit integrators are
+    stable up to ``h ω_max = stability_extent`` (2 for Verlet, 2√2 for RK4).
+    """
+    free = model.free
+    n = model.n
+    u = np.array(start, np.float64) if start is not None else \
+        np.random.default_rng(0).standard_normal((n, 3))
+    u[~free] = 0.0
+    if not free.any():
+        return 0.0, u
+    tri = model.mesh.triangles
+    rest = model.mesh.rest
+    scale = float(np.mean(np.linalg.norm(rest[tri[:, 0]] - rest[tri[:, 1]], axis=1)))
+    zero = np.zeros_like(x)
+    w2 = 0.0
+    for k in range(int(iterations)):
+        # M-weighted normalisation: the iteration runs on M^-1 K, symmetric in the M inner product
+        norm = float(np.sqrt(np.sum(model.mass[:, None] * u * u)))
+        if norm == 0.0:
+            break
+        u /= norm
+        eps = 1e-6 * scale / max(float(np.max(np.abs(u))), 1e-300)
+        ku = -(model.forces(x + eps * u, zero, t) - model.forces(x - eps * u, zero, t)) / (2 * eps)
+        ku[~free] = 0.0
+        w2_new = float(np.sum(u * ku))
+        u = ku / model.mass[:, None]
+        done = k + 1 >= min_iterations and w2 > 0 and abs(w2_new - w2) <= rtol * w2_new
+        w2 = w2_new
+        if done:
+            break
+    return float(np.sqrt(max(w2, 0.0))), u

@@ -74,7 +74,7 @@ def test_cli_newton_iterations(tmp_path):
     from pipeline.cli import main
 
     r = CliRunner().invoke(main, ["bench", "--sizes", "5", "--frames", "6", "--integrators",
-                                  "implicit_euler_newton", "--solvers", "direct",
+                                  "implicit_euler_newton", "--solvers", "direct", "--solver-error",
                                   "--newton-iterations", "1,30", "--out", str(tmp_path)])
     assert r.exit_code == 0, r.output
     with open(tmp_path / "bench.csv") as fh:

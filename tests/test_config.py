@@ -332,7 +332,9 @@ def test_integrator_models_are_made_from_the_declarations():
     assert set(INTEGRATOR_MODELS) == set(INTEGRATORS)
     for name, model in INTEGRATOR_MODELS.items():
         declared = INTEGRATORS[name].options
-        assert list(model.model_fields) == ["name", *declared]
+        # and the error tolerance of substeps: auto, for the methods it can control
+        control = ["error_tolerance"] if INTEGRATORS[name].error_control is not None else []
+        assert list(model.model_fields) == ["name", *control, *declared]
         section = model(name=name)
         assert section.options() == {k: o.default for k, o in declared.items()}
 
@@ -480,7 +482,7 @@ def test_schema_is_valid_json_schema_and_accepts_the_configs():
     assert "m/s^2" in props["gravity"]["description"]
     # the integrator section: one model per method, keyed on name, options with units
     tags = props["integrator"]["discriminator"]["mapping"]
-    assert set(tags) == set(INTEGRATORS)
+    assert set(tags) == set(INTEGRATORS) | {"auto"}   # auto: the method substeps: auto picks
     projective = schema["$defs"]["ProjectiveOptions"]["properties"]
     assert set(projective) == {"name", *INTEGRATORS["projective"].options}
     stop = projective["min_relative_decrease"]

@@ -182,7 +182,8 @@ def test_bdf2_step_is_choi_ko():
     model = pinned_sheet()
     s0 = perturbed(model, dx=0.02, dv=0.3, seed=5)
     h = 0.01
-    integ = make_integrator("bdf2", model, **tight("bdf2"))
+    # corrections=0: Choi–Ko's single linearized solve (the corrections are checked below)
+    integ = make_integrator("bdf2", model, corrections=0, **tight("bdf2"))
     be = make_integrator("backward_euler", model, **tight("backward_euler"))
     s1 = integ.step(s0, h)
     # the first step is a backward-Euler step
@@ -202,6 +203,15 @@ def test_bdf2_step_is_choi_ko():
     # a state it did not produce (or a new h) restarts with backward Euler
     s3 = integ.step(s1, h)
     np.testing.assert_array_equal(s3.x, be.step(s1, h).x)
+    # a chord correction lowers the BDF2 residual M (v2 - v̂) - a f(x̂ + a v2, v2) of that step
+    corrected = make_integrator("bdf2", model, corrections=1, **tight("bdf2"))
+    c2 = corrected.step(corrected.step(s0, h), h)
+
+    def residual(v):
+        g = model.mass[:, None] * (v - vh) - a * model.forces(xh + a * v, v, s1.t + h)
+        return np.linalg.norm(g[free])
+
+    assert residual(c2.v) < 0.1 * residual(s2.v)
 
 
 def test_newton_solves_implicit_euler():
@@ -378,7 +388,7 @@ PROJECTIVE_COUNTERS = BASE_COUNTERS | {"n_iterations", "n_linear_solves", "n_fac
 # force evaluations a step of the methods that take a fixed number (RK4: its four stages;
 # the linearized implicit methods and projective: one at the linearization point)
 FORCE_EVALS_PER_STEP = {"explicit_euler": 1, "symplectic_euler": 1, "verlet": 2, "rk4": 4,
-                        "backward_euler": 1, "bdf2": 1, "projective": 1}
+                        "backward_euler": 1, "projective": 1}
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -394,10 +404,19 @@ def test_counters_after_a_few_steps(name):
     if name in FORCE_EVALS_PER_STEP:
         assert c["n_force_evals"] == FORCE_EVALS_PER_STEP[name] * steps
     if isinstance(integ, ImplicitIntegrator):
-        assert set(c) == IMPLICIT_COUNTERS
+        assert set(c) == IMPLICIT_COUNTERS | ({"n_rejected_corrections"} if name == "bdf2"
+                                              else set())
         # the linear solver's own counts agree with the integrator's
         assert c["n_linear_solves"] == integ.solver.n_solves >= steps
         assert c["linear_iterations"] == integ.solver.total_iterations > c["n_linear_solves"]
+        if name == "bdf2":
+            # one assembly a step; each step after the first (backward-Euler) one evaluates
+            # the residual of its linearized solution, back-substitutes with the step's
+            # factorization for its one correction and evaluates the residual again
+            assert c["n_assemblies"] == steps
+            assert c["n_linear_solves"] == steps + (steps - 1)
+            assert c["n_force_evals"] == steps + 2 * (steps - 1)
+            return
         # one assembly (Jacobians at the linearization point) for every linear solve
         assert c["n_assemblies"] == c["n_linear_solves"]
         if name == "implicit_euler_newton":

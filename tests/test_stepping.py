@@ -249,5 +249,6 @@ def test_studies_record_divergence_rather_than_raise():
     assert run.counters["n_steps"] == run.diverged_step + 1     # the step that overflowed
     # a run that finishes takes every step and reports the counters by their names
     run = run_integrator(model, "bdf2", {"linear_solver": "direct"}, H, 10, None, energy=True)
-    assert run.diverged is None and run.steps == 10 and run.counters["n_linear_solves"] == 10
+    # (one solve a step, and one back-substitution for each BDF2 step's chord correction)
+    assert run.diverged is None and run.steps == 10 and run.counters["n_linear_solves"] == 19
     assert np.isfinite(run.energy_excess) and run.wall > 0

@@ -20,7 +20,7 @@ from pydantic import (
 )
 
 from pipeline.config.errors import ConfigError, ConfigSource, KeyPath
-from pipeline.config.schema import _COLLIDER_TYPES, INTEGRATOR_MODELS, ShotConfig
+from pipeline.config.schema import _COLLIDER_TYPES, SECTION_MODELS, ShotConfig
 
 
 # --------------------------------------------------------------------------- YAML + lines
@@ -213,7 +213,7 @@ def _short(value: Any) -> str:
 
 # Sections that are unions keyed on a tag (colliders on ``type``, the integrator on ``name``):
 # top-level key -> (position of the tag in an error location, the models by tag).
-_TAGGED = {"colliders": (2, _COLLIDER_TYPES), "integrator": (1, INTEGRATOR_MODELS)}
+_TAGGED = {"colliders": (2, _COLLIDER_TYPES), "integrator": (1, SECTION_MODELS)}
 
 
 def _map_errors(exc: ValidationError, source: ConfigSource) -> list[ConfigError]:

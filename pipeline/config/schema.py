@@ -54,7 +54,8 @@ from pipeline.config.curves import Curve, Gusts
 from pipeline.config.errors import ConfigError, ConfigSource, KeyPath, _At, _unknown
 from pipeline.config.presets import PRESETS
 from pipeline.io.formats import USD_SUFFIXES
-from solvers.integrators import INTEGRATORS, Option
+from solvers.integrators import AUTO, INTEGRATORS, Option
+from solvers.integrators.adaptive import DEFAULT_TOLERANCE
 from solvers.mesh import TriMesh, grid, grid_coordinates
 
 # --------------------------------------------------------------------------- field types
@@ -131,11 +132,27 @@ class IntegratorConfig(_Model):
 
     def options(self) -> dict[str, Any]:
         """Every option of the method (given or default), for ``make_integrator``."""
-        return self.model_dump(exclude={"name"})
+        return self.model_dump(exclude={"name", "error_tolerance"})
 
     def given_options(self) -> dict[str, Any]:
         """The options the config sets (in the file or by ``--set``), without defaults."""
-        return {k: getattr(self, k) for k in self.model_fields_set if k != "name"}
+        return {k: getattr(self, k) for k in self.model_fields_set
+                if k not in ("name", "error_tolerance")}
+
+    @property
+    def tolerance_or_default(self) -> float:
+        """``error_tolerance`` (methods with error control), or its default (m)."""
+        given = getattr(self, "error_tolerance", None)
+        return DEFAULT_TOLERANCE if given is None else given
+
+
+# the ``error_tolerance`` of the methods ``substeps: auto`` can control, and of ``auto``
+_ERROR_TOLERANCE = (
+    Optional[Annotated[float, Strict(), Field(gt=0)]],  # noqa: UP007
+    Field(None, description="With substeps: auto, the error the steps may make, in m (RMS "
+          "over the vertices; local error budgeted per unit of simulated time, see README "
+          f"Accuracy); default {DEFAULT_TOLERANCE} m. Only with substeps: auto.",
+          json_schema_extra={"unit": "m"}))
 
 
 DEFAULT_INTEGRATOR = "backward_euler"
@@ -165,13 +182,27 @@ def _integrator_model(name: str, cls: type) -> type[IntegratorConfig]:
     tag = Literal[name]
     name_field = (tag, Field(name, description="Integrator name.")) \
         if name == DEFAULT_INTEGRATOR else (tag, Field(description="Integrator name."))
+    extra = {"error_tolerance": _ERROR_TOLERANCE} if cls.error_control is not None else {}
     return create_model(title, __base__=IntegratorConfig, __doc__=" ".join(summary.split()),
-                        name=name_field,
+                        name=name_field, **extra,
                         **{o.name: _option_field(o) for o in cls.options.values()})
 
 
 INTEGRATOR_MODELS: dict[str, type[IntegratorConfig]] = {
     name: _integrator_model(name, cls) for name, cls in INTEGRATORS.items()}
+
+
+class AutoOptions(IntegratorConfig):
+    """The integrator that meets ``error_tolerance`` at the least cost on this shot, chosen
+    when the scene is built (``solvers.integrators.choose_integrator``); with substeps: auto
+    only, and its default there."""
+
+    name: Literal[AUTO]
+    error_tolerance: _ERROR_TOLERANCE[0] = _ERROR_TOLERANCE[1]
+
+
+# the section's models: every registered method, and ``auto``
+SECTION_MODELS: dict[str, type[IntegratorConfig]] = {**INTEGRATOR_MODELS, AUTO: AutoOptions}
 
 
 def _default_integrator(data: Any) -> Any:
@@ -180,13 +211,13 @@ def _default_integrator(data: Any) -> Any:
     if not isinstance(data, dict):
         return data
     name = data.get("name", DEFAULT_INTEGRATOR)
-    if not isinstance(name, str) or name not in INTEGRATOR_MODELS:
-        raise _At(("name",), _unknown("integrator", str(name), INTEGRATOR_MODELS))
+    if not isinstance(name, str) or name not in SECTION_MODELS:
+        raise _At(("name",), _unknown("integrator", str(name), SECTION_MODELS))
     return {**data, "name": name}
 
 
 IntegratorSection = Annotated[
-    Annotated[Union[tuple(INTEGRATOR_MODELS.values())],  # noqa: UP007
+    Annotated[Union[tuple(SECTION_MODELS.values())],  # noqa: UP007
               Field(discriminator="name")],
     BeforeValidator(_default_integrator),
 ]
@@ -745,8 +776,10 @@ class ShotConfig(_Model):
                              "letters, digits, _ . -, not starting with a dot.")
     fps: PositiveFloat = Field(24.0, description="Frames per second (1/s), > 0.")
     frames: FrameRange = Field(description="Frame range (frames), end > start.")
-    substeps: Annotated[int, Strict(), Field(ge=1)] = Field(
-        1, description="Solver steps per frame (count); dt = 1 / (fps * substeps) s."
+    substeps: Union[Annotated[int, Strict(), Field(ge=1)], Literal["auto"]] = Field(  # noqa: UP007
+        1, description="Solver steps per frame (count); dt = 1 / (fps * substeps) s. auto: "
+        "chosen frame by frame to keep integrator.error_tolerance (the integrator defaults "
+        "to auto, the method that meets it at the least cost)."
     )
     gravity: Vec3 = Field((0.0, 0.0, -9.81), description="Gravitational acceleration in m/s^2.")
     air_drag: NonNegativeFloat = Field(
@@ -809,6 +842,37 @@ class ShotConfig(_Model):
             seen[c.name] = k
         return colliders
 
+    @model_validator(mode="before")
+    @classmethod
+    def _auto_integrator(cls, data: Any) -> Any:
+        """With ``substeps: auto`` an integrator section without a name (or no section) is
+        ``auto``."""
+        if isinstance(data, dict) and data.get("substeps") == "auto":
+            section = data.get("integrator")
+            if section is None:
+                return {**data, "integrator": {"name": AUTO}}
+            if isinstance(section, dict) and "name" not in section:
+                return {**data, "integrator": {**section, "name": AUTO}}
+        return data
+
+    @model_validator(mode="after")
+    def _error_control(self) -> ShotConfig:
+        integ = self.integrator
+        if self.substeps != "auto":
+            if getattr(integ, "error_tolerance", None) is not None:
+                raise _At(("integrator", "error_tolerance"), "error_tolerance applies with "
+                          "substeps: auto only (the substeps are fixed here)")
+            if integ.name == AUTO:
+                raise _At(("integrator", "name"), "integrator auto chooses the method for "
+                          "substeps: auto; with fixed substeps name one of "
+                          f"{', '.join(sorted(INTEGRATORS))}")
+        elif integ.name != AUTO and INTEGRATORS[integ.name].error_control is None:
+            able = sorted(n for n, c in INTEGRATORS.items() if c.error_control is not None)
+            raise _At(("substeps",), f"substeps: auto needs an integrator with an error "
+                      f"estimate; {integ.name} has none (use auto or one of "
+                      f"{', '.join(able)})")
+        return self
+
     @model_validator(mode="after")
     def _remember_source(self, info: ValidationInfo) -> ShotConfig:
         self._source = (info.context or {}).get("source")
@@ -831,5 +895,11 @@ class ShotConfig(_Model):
 
     @property
     def dt(self) -> float:
-        """Solver time step in s: ``1 / (fps * substeps)``."""
-        return 1.0 / (self.fps * self.substeps)
+        """Solver time step in s: ``1 / (fps * substeps)``; with ``substeps: auto`` the frame,
+        ``1 / fps`` (the controller divides it)."""
+        return 1.0 / (self.fps * self.fixed_substeps)
+
+    @property
+    def fixed_substeps(self) -> int:
+        """``substeps``, or 1 with ``substeps: auto`` (a frame is one controlled interval)."""
+        return 1 if self.substeps == "auto" else int(self.substeps)

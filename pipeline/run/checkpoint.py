@@ -88,7 +88,13 @@ class Checkpoint(FrameState):
                 cols = {k: z[f"stat/{k}"] for k in keys}
                 for i, (frame, t) in enumerate(zip(z["frame"], z["t"], strict=True)):
                     yield FrameRecord(int(frame), float(t), z["x"][i],
-                                      {k: cols[k][i].item() for k in keys})
+                                      {k: _value(cols[k][i]) for k in keys})
+
+
+def _value(entry):
+    """A stat read back: a Python scalar, NaN (written for a missing value) as None."""
+    value = entry.item()
+    return None if isinstance(value, float) and value != value else value
 
 
 def folder(shot_dir: Path) -> Path:
@@ -240,7 +246,9 @@ class Recorder:
                   "x": np.stack([r.x for r in records]),
                   "stat_keys": np.array(keys, dtype=str)}
         for k in keys:
-            arrays[f"stat/{k}"] = np.array([r.stats[k] for r in records])
+            # a missing value (None, such as a frame without an error estimate) as NaN
+            arrays[f"stat/{k}"] = np.array([np.nan if r.stats[k] is None else r.stats[k]
+                                            for r in records])
         with atomic_path(path) as tmp:
             np.savez(tmp, **arrays)
 

@@ -27,9 +27,11 @@ from pipeline.exporters.base import FrameData
 from pipeline.io.atomic import inside, write_text_atomic
 from pipeline.run import checkpoint, threads
 from pipeline.run.checkpoint import Checkpoint, Recorder
-from pipeline.run.stepping import step_frames
+from pipeline.run.stepping import FrameWork, step_frames
 from pipeline.scene.build import Scene, build_scene
 from solvers import kernels
+from solvers.integrators import AUTO
+from solvers.integrators.adaptive import SubstepController
 from solvers.model import State
 from solvers.monitor import DivergenceError
 
@@ -103,20 +105,28 @@ def solver_report(cfg: ShotConfig, integ) -> tuple[dict, list[str]]:
     return info, warnings
 
 
-def _frame_stats(scene: Scene, state, iterations: int, residual: float, wall: float):
+def _frame_stats(scene: Scene, state, work: FrameWork | None = None):
+    """A frame's entry of ``per_frame``: energies, strain, and what its steps cost (zeros and
+    no estimate for the start frame)."""
     m = scene.model
+    work = work if work is not None else FrameWork(substeps=0)
+    error = work.error_estimate
     return {
         "kinetic_energy": m.kinetic_energy(state.v),
         "potential_energy": m.potential_energy(state.x, state.t),
         "max_strain": m.max_strain(state.x),
-        "solver_iterations": int(iterations),
-        "solver_residual": float(residual),
-        "wall_time": wall,
+        "solver_iterations": int(work.iterations),
+        "solver_residual": float(work.residual),
+        "wall_time": work.seconds,
+        "substeps": int(work.substeps),
+        # m, summed local error estimates of the frame's steps (null where there is none)
+        "error_estimate": float(error) if np.isfinite(error) else None,
     }
 
 
 def simulate(scene: Scene, on_frame=None, progress: bool = False, integ=None,
-             start: tuple[int, State] | None = None):
+             start: tuple[int, State] | None = None,
+             controller: SubstepController | None = None):
     """Run the shot's frames; call ``on_frame(frame, state, stats)`` for each, the start frame
     (the initial state) included. Returns the integrator (for its work counters); ``integ``
     is one made by ``scene.make_integrator()`` already, else one is made here. A frame's
@@ -126,17 +136,22 @@ def simulate(scene: Scene, on_frame=None, progress: bool = False, integ=None,
     ``integ`` restored to it) instead of the initial state; ``on_frame`` is called for the
     frames after it only.
 
+    ``controller``: the substep controller of a ``substeps: auto`` shot, made by
+    ``scene.make_controller(integ)`` if not given.
+
     Raises DivergenceError with ``frame`` and ``substep`` set on the exception.
     """
     cfg = scene.config
     model = scene.model
     if integ is None:
         integ = scene.make_integrator()
+    if controller is None:
+        controller = scene.make_controller(integ)
     end = cfg.frames.end
     if start is None:
         first, state = cfg.frames.start, model.initial_state(t=0.0)
         if on_frame is not None:
-            on_frame(first, state, _frame_stats(scene, state, 0, 0.0, 0.0))
+            on_frame(first, state, _frame_stats(scene, state))
     else:
         first, state = start
     bar = None
@@ -148,14 +163,13 @@ def simulate(scene: Scene, on_frame=None, progress: bool = False, integ=None,
 
     def frame_done(frame, state, work):
         if on_frame is not None:
-            on_frame(frame, state, _frame_stats(scene, state, work.iterations, work.residual,
-                                                work.seconds))
+            on_frame(frame, state, _frame_stats(scene, state, work))
         if bar is not None:
             bar.update(1)
 
     try:
-        run = step_frames(integ, state, scene.dt, range(first + 1, end + 1), cfg.substeps,
-                          scene.time_of, frame_done)
+        run = step_frames(integ, state, scene.dt, range(first + 1, end + 1),
+                          cfg.fixed_substeps, scene.time_of, frame_done, controller)
     finally:
         if bar is not None:
             bar.close()
@@ -182,6 +196,7 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
     if scene is None:
         scene = build_scene(cfg, source)
     integ = scene.make_integrator()   # a ConfigError here, before anything is written
+    controller = scene.make_controller(integ)
     t_built = time.perf_counter()
     exporters = [make_exporter(kind, out_dir) for kind in cfg.outputs]
     per_frame: list[dict] = []
@@ -194,6 +209,10 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
         "versions": versions(),
     }
     report["linear_solver"], solver_warnings = solver_report(cfg, integ)
+    if controller is not None:
+        report["error_control"] = {"tolerance": controller.tolerance, "integrator": integ.name}
+        if cfg.integrator.name == AUTO:
+            report["error_control"]["chosen_because"] = scene.chosen_integrator()[1]
     info = scene.shot_info()
     wind = scene.wind
     recorder = Recorder(out_dir, report["config_hash"], integ, scene.model.terms,
@@ -228,7 +247,7 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
             integ.set_state(resume.integrator, start[1])
             for term, saved in zip(scene.model.terms, resume.terms, strict=True):
                 term.set_state(saved)
-        integ = simulate(scene, on_frame, progress, integ, start)
+        integ = simulate(scene, on_frame, progress, integ, start, controller)
         t_sim = time.perf_counter()
         for e in exporters:
             written += [str(p) for p in e.close()]
@@ -270,6 +289,14 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
         threads=threads.describe(), kernels=kernels.kernel_status(),
         written=written, per_frame=per_frame)
     warnings = list(solver_warnings)
+    if controller is not None:
+        errors = [f["error_estimate"] for f in per_frame[1:] if f["error_estimate"] is not None]
+        report["error_control"].update(
+            rejected_frames=controller.rejected,
+            max_error_estimate=max(errors, default=None),
+            substeps={"min": min((f["substeps"] for f in per_frame[1:]), default=0),
+                      "max": max((f["substeps"] for f in per_frame[1:]), default=0)})
+        warnings += [text for _frame, text in controller.warnings]
     unconverged = report["work"]["n_unconverged"]
     if unconverged:
         warnings.append(f"{unconverged} of {report['work']['n_steps']} steps did not "

@@ -13,7 +13,10 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
+import numpy as np
+
 from solvers.integrators import Integrator
+from solvers.integrators.adaptive import SubstepController
 from solvers.model import State
 from solvers.monitor import DivergenceError
 
@@ -24,12 +27,19 @@ class FrameWork:
 
     iterations : solver iterations summed over the frame's substeps (``last_iterations``).
     residual : the largest solver residual of the substeps (``last_residual``).
-    seconds : s inside ``Integrator.step`` for this frame.
+    seconds : s inside ``Integrator.step`` for this frame (rejected attempts included).
+    substeps : the steps the frame took (its last attempt's, with a controller).
+    error_estimate : m, the summed local error estimates of the frame's steps (NaN for an
+        integrator without an estimate).
+    attempts : how many times the frame was taken (more than 1 where a controller redid it).
     """
 
     iterations: int = 0
     residual: float = 0.0
     seconds: float = 0.0
+    substeps: int = 0
+    error_estimate: float = float("nan")
+    attempts: int = 1
 
 
 @dataclass
@@ -51,19 +61,56 @@ class Stepped:
     stopped: bool = False
 
 
+def _frame(integ: Integrator, state: State, h: float, n: int, work: FrameWork) -> State:
+    """``n`` steps of ``h`` from ``state`` (``Integrator.advance`` where the method has it),
+    adding their cost to ``work``; a DivergenceError propagates with ``substep`` set."""
+    t0 = time.perf_counter()
+    try:
+        fast = integ.advance(state, h, n)
+    except DivergenceError as exc:
+        exc.substep = n - 1
+        work.seconds += time.perf_counter() - t0
+        raise
+    if fast is not None:
+        work.seconds += time.perf_counter() - t0
+        work.iterations += n * integ.last_iterations
+        work.residual = max(work.residual, integ.last_residual)
+        work.error_estimate = integ.frame_error
+        work.substeps = n
+        return fast
+    work.seconds += time.perf_counter() - t0
+    error = 0.0
+    new = state
+    for sub in range(n):
+        t0 = time.perf_counter()
+        try:
+            new = integ.step(new, h)
+        except DivergenceError as exc:
+            exc.substep = sub
+            work.seconds += time.perf_counter() - t0
+            raise
+        work.seconds += time.perf_counter() - t0
+        work.iterations += integ.last_iterations
+        work.residual = max(work.residual, integ.last_residual)
+        error += integ.error_estimate
+    work.error_estimate = error
+    work.substeps = n
+    return new
+
+
 def step_frames(integ: Integrator, state: State, h: float, frames: Iterable[int],
                 substeps: int = 1, frame_time: Callable[[int], float] | None = None,
-                on_frame: Callable[[int, State, FrameWork], bool | None] | None = None
-                ) -> Stepped:
+                on_frame: Callable[[int, State, FrameWork], bool | None] | None = None,
+                controller: SubstepController | None = None) -> Stepped:
     """Step ``integ`` from ``state`` by ``h`` s, ``substeps`` times for each frame number in
     ``frames``.
 
     Parameters
     ----------
-    integ : the integrator; its ``last_iterations`` and ``last_residual`` are read after
-        every step.
+    integ : the integrator; its ``last_iterations``, ``last_residual`` and
+        ``error_estimate`` are read after every step.
     state : the state at the start (the frame before the first of ``frames``).
-    h : s, the substep.
+    h : s, the substep (with a controller, a frame lasts ``h * substeps``).
     frames : the frame numbers to reach, in order; they label the frames for ``on_frame``
         and ``frame_time`` and do not enter the arithmetic otherwise.
     substeps : steps per frame.
@@ -73,6 +120,10 @@ def step_frames(integ: Integrator, state: State, h: float, frames: Iterable[int]
         integrator returned).
     on_frame : called as ``on_frame(frame, state, work)`` after each frame; a true return
         value ends the run after that frame.
+    controller : a ``SubstepController`` that chooses each frame's substeps (``substeps: auto``):
+        a frame it rejects, or one that diverges while it can still add substeps, is redone
+        from the frame's start. With step doubling the frame is taken at half the substeps
+        first, then at all of them (kept), both from the frame's start.
 
     Returns
     -------
@@ -81,20 +132,31 @@ def step_frames(integ: Integrator, state: State, h: float, frames: Iterable[int]
     """
     seconds = 0.0
     done = 0
+    frame_dt = h * substeps
     for frame in frames:
         work = FrameWork()
-        new = state
-        for sub in range(substeps):
-            t0 = time.perf_counter()
+        attempts = 0
+        while True:
+            attempts += 1
+            n = controller.propose(state) if controller is not None else substeps
+            step = frame_dt / n if controller is not None else h
             try:
-                new = integ.step(new, h)
+                if controller is not None and controller.doubling:
+                    coarse = _frame(integ, state, 2.0 * step, n // 2, work)
+                    new = _frame(integ, state, step, n, work)
+                    d = new.x - coarse.x
+                    work.error_estimate = float(np.sqrt(np.mean(np.einsum("ij,ij->i", d, d)))
+                                                / (2.0 ** integ.order - 1.0))
+                else:
+                    new = _frame(integ, state, step, n, work)
             except DivergenceError as exc:
-                exc.frame, exc.substep = frame, sub
-                return Stepped(state, done, seconds + work.seconds + time.perf_counter() - t0,
-                               exc)
-            work.seconds += time.perf_counter() - t0
-            work.iterations += integ.last_iterations
-            work.residual = max(work.residual, integ.last_residual)
+                if controller is not None and not controller.diverged(frame, n, str(exc.kind)):
+                    continue
+                exc.frame = frame
+                return Stepped(state, done, seconds + work.seconds, exc)
+            if controller is None or controller.judge(frame, n, work.error_estimate):
+                break
+        work.attempts = attempts
         seconds += work.seconds
         if frame_time is not None:
             new = type(new)(new.x, new.v, frame_time(frame))

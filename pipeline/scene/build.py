@@ -24,7 +24,8 @@ from pipeline.scene.info import GarmentTopology, ShotInfo
 from pipeline.scene.mesh_files import MeshFiles
 from solvers.fem import HingeBending
 from solvers.forces import AirDrag, ForceTerm, Gravity, SpringSet, Wind
-from solvers.integrators import Integrator, make_integrator
+from solvers.integrators import AUTO, Integrator, choose_integrator, make_integrator
+from solvers.integrators.adaptive import SubstepController
 from solvers.mesh import TriMesh, interior_hinges, mesh_springs, vertex_areas
 from solvers.model import ClothModel, PinGroup, Pins
 from solvers.monitor import StabilityMonitor
@@ -62,7 +63,8 @@ class Scene:
 
     @property
     def dt(self) -> float:
-        return 1.0 / (self.config.fps * self.config.substeps)
+        """The step in s (with ``substeps: auto`` the frame, which the controller divides)."""
+        return self.config.dt
 
     def time_of(self, frame: int) -> float:
         """Time in s of a frame: the start frame is t = 0."""
@@ -82,14 +84,28 @@ class Scene:
         """Per-garment views (n_g, 3) of merged positions."""
         return tuple(x[g.offset:g.offset + g.mesh.n_vertices] for g in self.garments)
 
+    def chosen_integrator(self) -> tuple[str, str]:
+        """The method ``integrator: {name: auto}`` stands for on this scene, and why."""
+        cfg = self.config
+        return choose_integrator(self.model, 1.0 / cfg.fps, cfg.integrator.tolerance_or_default)
+
+    def make_controller(self, integ: Integrator) -> SubstepController | None:
+        """The substep controller of a ``substeps: auto`` shot (None for fixed substeps)."""
+        cfg = self.config
+        if cfg.substeps != "auto":
+            return None
+        return SubstepController(integ, 1.0 / cfg.fps, cfg.integrator.tolerance_or_default)
+
     def make_integrator(self) -> Integrator:
         cfg = self.config
         mon = cfg.monitor
         monitor = (StabilityMonitor(self.model, mon.max_strain, mon.max_speed)
                    if mon is not None else None)
+        name, options = cfg.integrator.name, cfg.integrator.options()
+        if name == AUTO:
+            name, _why = self.chosen_integrator()
         try:   # the section was validated against the method's own options
-            return make_integrator(cfg.integrator.name, self.model, monitor,
-                                   **cfg.integrator.options())
+            return make_integrator(name, self.model, monitor, **options)
         except (ValueError, TypeError) as exc:
             # an integrator that cannot run this scene (projective with bending plasticity)
             raise ConfigError(self.source, None, "integrator.name",

@@ -26,6 +26,37 @@ INTEGRATORS: dict[str, type[Integrator]] = {
 }
 
 
+# the config name of "the method that meets the tolerance at the least cost"
+AUTO = "auto"
+
+# Measured on the reference sheet (README, Accuracy): one implicit step (assembly, PARDISO
+# factorization and solve) costs about as much as this many compiled Verlet steps, and
+# backward Euler needs about this many steps a frame, times (1 cm / tolerance), to keep a
+# tolerance. Verlet is the cheaper while its stability limit needs fewer steps than the two
+# multiplied.
+IMPLICIT_STEP_COST = 300          # compiled Verlet steps
+IMPLICIT_STEPS_AT_1CM = 1000      # backward-Euler steps a frame for a 1 cm tolerance
+
+
+def choose_integrator(model: ClothModel, frame_dt: float, tolerance: float) -> tuple[str, str]:
+    """The registered method that keeps ``tolerance`` (m) on ``model`` over frames of
+    ``frame_dt`` s at the least cost, and why: ``verlet`` (second order, compiled) while the
+    substeps its stability limit needs at the fastest mode cost less than the implicit steps
+    the tolerance needs, else ``backward_euler`` (unconditionally stable)."""
+    from solvers.monitor import fastest_frequency
+
+    omega, _ = fastest_frequency(model, model.mesh.rest)
+    explicit = frame_dt * omega / (0.9 * Verlet.stability_extent)
+    implicit = IMPLICIT_STEP_COST * IMPLICIT_STEPS_AT_1CM * (0.01 / tolerance)
+    if explicit <= implicit:
+        return "verlet", (f"verlet: its stability limit needs about {explicit:.0f} steps a "
+                          f"frame, cheaper than about {implicit:.0f} steps' worth of implicit "
+                          f"solves for {tolerance:g} m")
+    return "backward_euler", (f"backward_euler: verlet would need about {explicit:.0f} steps "
+                              f"a frame (stiff cloth), more than about {implicit:.0f} steps' "
+                              f"worth of implicit solves for {tolerance:g} m")
+
+
 def _registered(name: str) -> type[Integrator]:
     try:
         return INTEGRATORS[name]
@@ -59,6 +90,6 @@ def options_for(name: str, options: Mapping[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in options.items() if k in cls.options}
 
 
-__all__ = ["BDF2", "INTEGRATORS", "RK4", "BackwardEuler", "ExplicitEuler", "ImplicitEulerNewton",
-           "ImplicitIntegrator", "Integrator", "Option", "Projective", "SymplecticEuler",
-           "Verlet", "make_integrator", "options_for"]
+__all__ = ["AUTO", "BDF2", "INTEGRATORS", "RK4", "BackwardEuler", "ExplicitEuler",
+           "ImplicitEulerNewton", "ImplicitIntegrator", "Integrator", "Option", "Projective",
+           "SymplecticEuler", "Verlet", "choose_integrator", "make_integrator", "options_for"]

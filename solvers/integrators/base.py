@@ -40,6 +40,10 @@ class Integrator:
     name = "base"
     order = 0
     implicit = False
+    # how ``substeps: auto`` estimates this method's error: "embedded" (each step sets
+    # ``error_estimate``, the local error of its positions, RMS over the vertices, m),
+    # "doubling" (each frame is taken twice, at n/2 and n substeps, and compared), or None
+    error_control: str | None = None
     options: dict[str, Option] = {}
 
     def __init__(self, model: ClothModel, monitor: StabilityMonitor | None = None, **options):
@@ -63,6 +67,9 @@ class Integrator:
         self.last_iterations = 0
         self.last_residual = 0.0
         self.n_unconverged = 0
+        self.error_estimate = float("nan")
+        # the summed local error estimates of the last ``advance`` (m)
+        self.frame_error = float("nan")
         self._plastic = [t for t in model.terms if t.plastic]
 
     def step(self, state: State, h: float) -> State:
@@ -80,6 +87,13 @@ class Integrator:
 
     def _step_impl(self, state: State, h: float) -> State:
         raise NotImplementedError
+
+    def advance(self, state: State, h: float, n: int) -> State | None:
+        """``n`` steps of ``h`` at once, where a method has a faster path for whole frames
+        than ``n`` calls of ``step`` (the same steps; the monitor checks the last state only;
+        ``frame_error`` gets the sum of the steps' error estimates); None where it has not,
+        and the caller steps one at a time."""
+        return None
 
     def _post_step(self, new: State, h: float) -> State:
         """A correction applied to every step's result before pins and the monitor: the

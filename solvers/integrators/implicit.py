@@ -133,6 +133,7 @@ class BackwardEuler(ImplicitIntegrator):
     ``(M - h ∂f/∂v - h² ∂f/∂x) Δv = h (f + h ∂f/∂x v)``, ``x' = x + h (v + Δv)``."""
 
     name, order = "backward_euler", 1
+    error_control = "doubling"
 
     def _step_impl(self, s, h):
         zero = np.zeros_like(s.x)
@@ -141,20 +142,30 @@ class BackwardEuler(ImplicitIntegrator):
 
 
 class BDF2(ImplicitIntegrator):
-    """Second-order backward differentiation, linearized once per step as Choi & Ko (2002):
-    ``x' = x̂ + (2h/3) v'``, ``v' = v̂ + (2h/3) a(x', v')`` with ``x̂ = (4x_n - x_{n-1})/3``,
-    ``v̂ = (4v_n - v_{n-1})/3``. The first step, and any step after a change of ``h`` or a
-    state this integrator did not produce, is a backward-Euler step. A state that holds the
-    very position and velocity arrays of this integrator's last step continues it, whatever
-    its time (the frame loop rebuilds each frame's last state with the exact frame time)."""
+    """Second-order backward differentiation: ``x' = x̂ + (2h/3) v'``,
+    ``v' = v̂ + (2h/3) a(x', v')`` with ``x̂ = (4x_n - x_{n-1})/3``, ``v̂ = (4v_n - v_{n-1})/3``,
+    linearized as Choi & Ko (2002), then corrected by chord-Newton iterations that reuse the
+    step's factorization (``corrections``; the linearization uses the definite part of the
+    stiffness, so a single solve is first order where springs are compressed). The first
+    step, and any step after a change of ``h`` or a state this integrator did not produce, is
+    a backward-Euler step. A state that holds the very position and velocity arrays of this
+    integrator's last step continues it, whatever its time (the frame loop rebuilds each
+    frame's last state with the exact frame time)."""
 
     name, order = "bdf2", 2
+    options = declare(
+        *ImplicitIntegrator.options.values(),
+        Option("corrections", int, "count", 1,
+               "Chord-Newton corrections of each BDF2 step (back-substitutions with the step's "
+               "factorization, one force evaluation each); 0 = Choi-Ko's single linearized "
+               "solve.", minimum=0))
 
     def __init__(self, model, monitor=None, **options):
         super().__init__(model, monitor, **options)
         self._prev: State | None = None
         self._last: State | None = None
         self._h = None
+        self.n_rejected_corrections = 0
 
     def _continues(self, s: State) -> bool:
         last = self._last
@@ -173,14 +184,52 @@ class BDF2(ImplicitIntegrator):
             a = beta * h
             v_new = self._linearized_step(s.x, s.v, s.t, a, a * a, x_hat - s.x, v_hat - s.v,
                                           a, x_hat, s.t + h)
+            v_new = self._correct(x_hat, v_hat, a, v_new, s.t + h)
             new = State(x_hat + a * v_new, v_new, s.t + h)
         self._prev, self._h = s, h
         return new
+
+    def _correct(self, x_hat, v_hat, a, v_new, t_new):
+        """Chord-Newton on ``g(v') = M (v' - v̂) - a f(x̂ + a v', v')``: ``A δ = -g`` with the
+        step's matrix ``A`` (already factorized), pinned rows held. A correction that does not
+        lower ``|g|`` (the definite matrix far from the true Jacobian: large steps on stiff,
+        compressed cloth) is undone and the corrections stop there."""
+        m = self.model
+        fdof = self._fdof
+
+        def residual(v):
+            self.n_force_evals += 1
+            g = m.mass[:, None] * (v - v_hat) - a * m.forces(x_hat + a * v, v, t_new)
+            return g.reshape(-1)[fdof]
+
+        if not self.opts["corrections"]:
+            return v_new
+        g = residual(v_new)
+        norm = np.linalg.norm(g)
+        for _ in range(self.opts["corrections"]):
+            delta = np.zeros(3 * m.n)
+            before = self.solver.total_iterations
+            delta[fdof] = self.solver.resolve(-g)
+            self.n_linear_solves += 1
+            self.linear_iterations += self.solver.total_iterations - before
+            trial = v_new + delta.reshape(-1, 3)
+            g_trial = residual(trial)
+            norm_trial = np.linalg.norm(g_trial)
+            if not norm_trial < norm:
+                self.n_rejected_corrections += 1
+                break
+            v_new, g, norm = trial, g_trial, norm_trial
+        return v_new
 
     def step(self, state, h):
         new = super().step(state, h)
         self._last = new
         return new
+
+    def counters(self) -> dict[str, int]:
+        """The implicit methods' counters plus ``n_rejected_corrections`` (chord corrections
+        undone because they raised the residual)."""
+        return {**super().counters(), "n_rejected_corrections": int(self.n_rejected_corrections)}
 
     def get_state(self, state):
         """The implicit methods' state plus the history: ``history`` (1 where ``state`` is
@@ -194,7 +243,8 @@ class BDF2(ImplicitIntegrator):
                 "prev_x": np.zeros((0, 3)) if p is None else p.x.copy(),
                 "prev_v": np.zeros((0, 3)) if p is None else p.v.copy(),
                 "prev_t": np.nan if p is None else float(p.t),
-                "h": np.nan if self._h is None else float(self._h)}
+                "h": np.nan if self._h is None else float(self._h),
+                "n_rejected_corrections": int(self.n_rejected_corrections)}
 
     def set_state(self, saved, state):
         super().set_state(saved, state)
@@ -203,6 +253,7 @@ class BDF2(ImplicitIntegrator):
                             float(saved["prev_t"])) if px.size else None)
         h = float(saved["h"])
         self._h = None if np.isnan(h) else h
+        self.n_rejected_corrections = int(saved["n_rejected_corrections"])
         self._last = state if int(saved["history"]) else None
 
 
@@ -221,6 +272,7 @@ class ImplicitEulerNewton(ImplicitIntegrator):
     """
 
     name, order = "implicit_euler_newton", 1
+    error_control = "doubling"
     options = declare(
         *ImplicitIntegrator.options.values(),
         Option("newton_tolerance", float, "dimensionless", 1e-6,

@@ -1,0 +1,330 @@
+"""Work–precision bench: every integrator's ms per frame against its error from the true
+motion, on the reference sheet, with Blender side by side where it is installed.
+
+Error is the worst-frame RMS distance (m, over the vertices) from ``pipeline.checks.truth``
+over the predictable window (and the last frame where the shot comes to rest); cost is the
+wall time in the steps per frame, in this process's threads (``muslin --threads N bench``).
+For each size the ladders are: the implicit methods at 1…16 substeps, projective at 10 and 40
+iterations, the explicit ones at multiples of their stability limit, ``substeps: auto`` at a
+ladder of tolerances (the integrator ``auto`` picks), and Blender's qualities 1…200 against
+its own quality-400 bake when ``MUSLIN_BLENDER_PYTHON`` names a Python with ``bpy``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.checks.bench import DAMPING, DENSITY, GRAVITY, STIFFNESS, reference_sheet
+from pipeline.checks.truth import Truth, rms, stability_substeps, true_motion
+from pipeline.io.atomic import atomic_path
+from pipeline.run.stepping import step_frames
+from solvers.integrators import AUTO, INTEGRATORS, choose_integrator, make_integrator
+from solvers.integrators.adaptive import SubstepController
+from solvers.monitor import StabilityMonitor
+
+FPS = 24.0
+TOLERANCES = (0.03, 0.01, 0.005, 0.001)          # m, the substeps: auto runs
+IMPLICIT_SUBSTEPS = (1, 2, 4, 8, 16)
+PROJECTIVE = ((10, 1), (10, 2), (10, 4), (10, 8), (40, 1), (40, 4))   # (iterations, substeps)
+EXPLICIT_MULTIPLES = (1, 2)                     # of the stability limit's substeps
+# the explicit methods without a compiled path (numpy steps) only up to this size
+NUMPY_EXPLICIT_MAX_SIZE = 65
+BLENDER_QUALITIES = (1, 2, 5, 10, 20, 50, 100, 200)
+BLENDER_REFERENCE = 400
+BLENDER_ENV = "MUSLIN_BLENDER_PYTHON"
+# Blender's angular bending stiffness that matches the bend springs' energy at 0.1 rad
+BLENDER_BENDING = 0.00217
+
+COLUMNS = ("size", "method", "integrator", "substeps", "options", "tolerance_m", "status",
+           "ms_per_frame", "error_m", "worst_frame", "final_error_m", "window", "note")
+
+
+def _runs(size: int):
+    """(method label, integrator name, substeps or "auto", options, tolerance) of every
+    Muslin run at ``size``."""
+    model = reference_sheet(size)
+    limit = stability_substeps(model, FPS)
+    for name in ("backward_euler", "bdf2"):
+        for n in IMPLICIT_SUBSTEPS:
+            yield name, name, n, {}, None
+    for iterations, n in PROJECTIVE:
+        yield f"projective {iterations} it.", "projective", n, {"iterations": iterations}, None
+    for name in ("verlet", "rk4", "symplectic_euler"):
+        if name != "verlet" and size > NUMPY_EXPLICIT_MAX_SIZE:
+            continue
+        floor = math.ceil(limit * 2.0 / INTEGRATORS[name].stability_extent)
+        for k in EXPLICIT_MULTIPLES:
+            yield name, name, floor * k, {}, None
+    for tol in TOLERANCES:
+        yield "auto", AUTO, "auto", {}, tol
+
+
+def _bake(model, name, substeps, options, tolerance, frames):
+    """Positions (frames + 1, n, 3), seconds in the steps, the integrator, and the divergence
+    (or None) of one run."""
+    if name == AUTO:
+        name, _ = choose_integrator(model, 1.0 / FPS, tolerance)
+    integ = make_integrator(name, model, StabilityMonitor(model), **options)
+    controller = None
+    if substeps == "auto":
+        controller = SubstepController(integ, 1.0 / FPS, tolerance)
+        h, n = 1.0 / FPS, 1
+    else:
+        h, n = 1.0 / (FPS * substeps), int(substeps)
+    record = [model.initial_state().x.copy()]
+    used = []
+
+    def keep(_frame, state, work):
+        record.append(state.x.copy())
+        used.append(work.substeps)
+
+    run = step_frames(integ, model.initial_state(), h, range(1, frames + 1), n,
+                      on_frame=keep, controller=controller)
+    return np.array(record), run, integ, used
+
+
+def _warm_up():
+    """Compile or load the kernels and libraries every run uses, untimed."""
+    model = reference_sheet(5)
+    for _label, name, substeps, options, tol in _runs(5):
+        _bake(model, name, substeps if substeps == "auto" else 2, options, tol, 1)
+
+
+def muslin_rows(size: int, truth: Truth, progress=None) -> list[dict]:
+    """The bench rows of every Muslin run at ``size`` against ``truth``."""
+    rows = []
+    frames = truth.window
+    for label, name, substeps, options, tol in _runs(size):
+        model = reference_sheet(size)
+        positions, run, integ, used = _bake(model, name, substeps, options, tol, frames)
+        row = dict.fromkeys(COLUMNS, "")
+        row.update(size=size, method=label, integrator=integ.name, window=frames,
+                   substeps=substeps if substeps != "auto" else
+                   f"auto {min(used, default=0)}-{max(used, default=0)}",
+                   options=" ".join(f"{k}={v}" for k, v in options.items()),
+                   tolerance_m="" if tol is None else tol)
+        steps = run.frames + (run.divergence is not None)
+        if steps:
+            row["ms_per_frame"] = 1e3 * run.seconds / steps
+        if run.divergence is not None:
+            exc = run.divergence
+            row.update(status="diverged", note=f"frame {exc.frame}: {exc.kind}")
+        else:
+            err = truth.errors(positions)
+            row.update(status="ok", error_m=err["worst"], worst_frame=err["worst_frame"],
+                       final_error_m="" if err["final"] is None else err["final"])
+            if tol is not None and err["worst"] > tol:
+                row["note"] = "tolerance not met"
+        rows.append(row)
+        if progress is not None:
+            progress(row)
+    return rows
+
+
+def blender_python() -> str | None:
+    """The Python with Blender's ``bpy`` that ``MUSLIN_BLENDER_PYTHON`` names, or None."""
+    path = os.environ.get(BLENDER_ENV, "").strip()
+    return path or None
+
+
+def blender_bake(python: str, size: int, frames: int, qualities) -> dict:
+    """Blender's bakes of the sheet at ``size`` over frames 0..frames (Blender's 1..F+1) at
+    each quality: ``{"positions": (q, frames + 1, n, 3), "seconds": (q,)}``."""
+    spec = {"resolution": size, "frames": frames + 1, "qualities": list(qualities),
+            "mass_kg": DENSITY * 1.0, "stiffness": STIFFNESS["structural"],
+            "damping": DAMPING, "bending_stiffness": BLENDER_BENDING, "fps": FPS,
+            "gravity": list(GRAVITY)}
+    script = Path(__file__).with_name("blender_sheet.py")
+    with tempfile.TemporaryDirectory() as tmp:
+        spec_path, out = Path(tmp) / "spec.json", Path(tmp) / "out.npz"
+        spec_path.write_text(json.dumps(spec))
+        done = subprocess.run([python, str(script), str(spec_path), str(out)],
+                              capture_output=True, text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"Blender bake failed ({python}): {done.stderr[-2000:]}")
+        with np.load(out) as z:
+            return {"positions": z["positions"], "seconds": z["seconds"]}
+
+
+def blender_rows(python: str, size: int, truth: Truth) -> list[dict]:
+    """Blender's rows at ``size``: each quality against Blender's own quality-400 bake over
+    the truth's window; the note of the reference row gives its distance from the truth."""
+    frames = truth.window
+    qualities = (*BLENDER_QUALITIES, BLENDER_REFERENCE)
+    baked = blender_bake(python, size, frames, qualities)
+    ref = baked["positions"][-1]
+    rows = []
+    for q, positions, seconds in zip(qualities, baked["positions"], baked["seconds"]):
+        row = dict.fromkeys(COLUMNS, "")
+        row.update(size=size, method="blender", integrator="blender 5.0", substeps=q,
+                   status="ok", ms_per_frame=1e3 * seconds / frames, window=frames)
+        per_frame = rms(positions[1:] - ref[1:])
+        if q == BLENDER_REFERENCE:
+            own = rms(positions[1:] - truth.positions[1:frames + 1])
+            row.update(note=f"reference; {1e3 * own.max():.1f} mm from Muslin's truth")
+        else:
+            row.update(error_m=float(per_frame.max()),
+                       worst_frame=int(np.argmax(per_frame)) + 1)
+        rows.append(row)
+    return rows
+
+
+def _front(rows):
+    """(ms, error) of the rows with both, by cost."""
+    pts = [(r["ms_per_frame"], r["error_m"]) for r in rows
+           if r["ms_per_frame"] != "" and r["error_m"] != "" and r["error_m"] > 0]
+    return sorted(pts)
+
+
+def time_at_error(rows, target: float) -> float | None:
+    """ms per frame at which a method's rows (by increasing cost) first reach ``target`` m,
+    interpolated in log-log between the two rows around it; None if none reaches it."""
+    pts = _front(rows)
+    for (t0, e0), (t1, e1) in zip(pts, pts[1:]):
+        if e0 > target >= e1:
+            w = math.log(e0 / target) / math.log(e0 / e1)
+            return math.exp(math.log(t0) + w * math.log(t1 / t0))
+    if pts and pts[0][1] <= target:
+        return pts[0][0]
+    return None
+
+
+def ratios(rows) -> list[str]:
+    """The comparisons with Blender, per size, in words (the issue's targets)."""
+    lines = []
+    for size in sorted({r["size"] for r in rows}):
+        mine = [r for r in rows if r["size"] == size and r["method"] != "blender"]
+        blender = [r for r in rows if r["size"] == size and r["method"] == "blender"
+                   and r["error_m"] != ""]
+        if not blender:
+            continue
+        b10 = time_at_error(blender, 0.01)
+        q5 = next((r for r in blender if r["substeps"] == 5), None)
+        lines.append(f"{size}²: Blender reaches 10 mm at "
+                     + (f"{b10:.0f} ms/frame" if b10 else "no quality tried"))
+        for tol in (0.01, 0.001):
+            auto = next((r for r in mine if r["method"] == "auto" and r["tolerance_m"] == tol
+                         and r["status"] == "ok"), None)
+            if auto and b10:
+                lines.append(f"  auto at {tol * 1e3:g} mm: {auto['error_m'] * 1e3:.2f} mm in "
+                             f"{auto['ms_per_frame']:.0f} ms/frame = "
+                             f"{auto['ms_per_frame'] / b10:.3f} x Blender's 10-mm time")
+        if q5 is not None:
+            cheap = [r for r in mine if r["status"] == "ok" and r["error_m"] != ""
+                     and r["ms_per_frame"] <= q5["ms_per_frame"]]
+            if cheap:
+                best = min(cheap, key=lambda r: r["error_m"])
+                lines.append(f"  at Blender q5's cost ({q5['ms_per_frame']:.0f} ms): "
+                             f"{best['method']} x{best['substeps']} {best['error_m'] * 1e3:.2f}"
+                             f" mm, {q5['error_m'] / best['error_m']:.1f} x lower error than "
+                             f"q5's {q5['error_m'] * 1e3:.0f} mm")
+            good = [r for r in mine if r["status"] == "ok" and r["error_m"] != ""
+                    and r["error_m"] <= q5["error_m"]]
+            if good:
+                fast = min(good, key=lambda r: r["ms_per_frame"])
+                lines.append(f"  at Blender q5's error ({q5['error_m'] * 1e3:.0f} mm): "
+                             f"{fast['method']} x{fast['substeps']} in "
+                             f"{fast['ms_per_frame']:.1f} ms, "
+                             f"{q5['ms_per_frame'] / fast['ms_per_frame']:.1f} x less time")
+    return lines
+
+
+def write_csv(rows, path: Path) -> None:
+    with atomic_path(Path(path)) as tmp, open(tmp, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=COLUMNS, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+
+
+def plot(rows, path: Path) -> None:
+    """A log-log figure per size: error against ms per frame, one line per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sizes = sorted({r["size"] for r in rows})
+    fig, axes = plt.subplots(1, len(sizes), figsize=(5.5 * len(sizes), 4.5), squeeze=False)
+    for ax, size in zip(axes[0], sizes):
+        here = [r for r in rows if r["size"] == size]
+        for method in dict.fromkeys(r["method"] for r in here):
+            pts = _front([r for r in here if r["method"] == method])
+            if pts:
+                t, e = zip(*pts)
+                style = "k--o" if method == "blender" else "-o"
+                ax.loglog(t, np.array(e) * 1e3, style, label=method, ms=4)
+        ax.axhline(10, color="grey", lw=0.5)
+        ax.set_title(f"{size}² sheet, window of {here[0]['window']} frames")
+        ax.set_xlabel("ms per frame")
+        ax.set_ylabel("worst-frame RMS error from the true motion, mm")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    with atomic_path(Path(path)) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+
+
+def format_table(rows) -> str:
+    keys = ("size", "method", "substeps", "options", "tolerance_m", "status", "ms_per_frame",
+            "error_m", "worst_frame", "final_error_m", "note")
+    heads = ("size", "method", "substeps", "options", "tol", "status", "ms/frame", "error",
+             "at frame", "final", "note")
+
+    def fmt(key, v):
+        if v == "" or v is None:
+            return "-" if key in ("error_m", "ms_per_frame", "final_error_m") else ""
+        if key == "ms_per_frame":
+            return f"{v:.1f}"
+        if key in ("error_m", "final_error_m", "tolerance_m"):
+            return f"{v * 1e3:.3g} mm"
+        return str(v)
+
+    cells = [heads] + [tuple(fmt(k, r.get(k, "")) for k in keys) for r in rows]
+    widths = [max(len(c[i]) for c in cells) for i in range(len(keys))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in cells]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def main(sizes=(33, 65, 129), out_dir: Path = Path("outputs/bench"), blender: bool = True,
+         echo=print) -> list[dict]:
+    """Run the work–precision bench, print its table and the comparisons with Blender, write
+    ``work_precision.csv`` and ``work_precision.png`` in ``out_dir`` (the truths are cached
+    there)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    python = blender_python() if blender else None
+    if python is None:
+        echo(f"Blender: not run ({BLENDER_ENV} does not name a Python with bpy==5.0.1)"
+             if blender else "Blender: not run (--no-blender)")
+    t0 = time.perf_counter()
+    _warm_up()
+    echo(f"warm-up {time.perf_counter() - t0:.1f} s (untimed)")
+    rows = []
+    for size in sizes:
+        truth = true_motion(reference_sheet(size), FPS, 120,
+                            cache=out_dir / f"truth_{size}.npz")
+        echo(f"{size}²: truth = verlet at {truth.substeps} substeps a frame (halving changes "
+             f"a window frame by at most {1e3 * truth.halving[:truth.window + 1].max():.3f} mm);"
+             f" predictable window frames 1-{truth.window} ({truth.seconds:.0f} s)")
+        rows += muslin_rows(size, truth, progress=lambda r: print(
+            f"  {r['method']} x{r['substeps']}: {r['status']}", file=sys.stderr))
+        if python is not None:
+            rows += blender_rows(python, size, truth)
+    echo(format_table(rows))
+    for line in ratios(rows):
+        echo(line)
+    write_csv(rows, out_dir / "work_precision.csv")
+    plot(rows, out_dir / "work_precision.png")
+    echo(f"wrote {out_dir / 'work_precision.csv'} and {out_dir / 'work_precision.png'}")
+    return rows

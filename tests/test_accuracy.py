@@ -1,0 +1,263 @@
+"""Accuracy against the true motion: the truth's convergence and window, the substep
+controller keeping its tolerance, the integrator ``auto`` picks, orders where the definite
+Jacobian is not the true one, and the compiled Verlet path."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from models import G, sheet
+
+from pipeline.checks.truth import CONVERGED, WINDOW_DRIFT, rms, stability_substeps, true_motion
+from pipeline.run.stepping import step_frames
+from solvers.forces import SpringSet
+from solvers.integrators import choose_integrator, make_integrator
+from solvers.integrators.adaptive import SubstepController
+from solvers.mesh import TriMesh
+from solvers.model import ClothModel, PinGroup, Pins
+from solvers.monitor import fastest_frequency
+
+FPS = 24.0
+
+
+def hanging(res=9, k=1000.0, kd=0.001, drag=0.0):
+    """The reference sheet's physics at ``res``²: 1 m, 0.1 kg, bend springs at k/10, the two
+    corners of one edge pinned."""
+    model = sheet(res, k=k, kd=kd, gravity=G, drag=drag, pins=[PinGroup(np.array([0, res - 1]))])
+    bend = [t for t in model.terms if t.name == "bend"][0]
+    bend.ks *= 0.1
+    return model
+
+
+def bake(model, name, frames, tolerance=None, substeps=None, **options):
+    """Positions (frames + 1, n, 3), the Stepped run, the per-frame work and the controller."""
+    integ = make_integrator(name, model, **options)
+    controller = None if tolerance is None else SubstepController(integ, 1 / FPS, tolerance)
+    record, works = [model.initial_state().x.copy()], []
+
+    def keep(_f, s, w):
+        record.append(s.x.copy())
+        works.append(w)
+
+    n = 1 if substeps is None else substeps
+    run = step_frames(integ, model.initial_state(), 1 / (FPS * n), range(1, frames + 1), n,
+                      on_frame=keep, controller=controller)
+    return np.array(record), run, works, controller
+
+
+@pytest.fixture(scope="module")
+def truth9():
+    return true_motion(hanging(9), FPS, 60)
+
+
+def test_truth_is_converged_and_its_window_ends_where_the_motion_stops_being_predictable(truth9):
+    t = truth9
+    w = t.window
+    assert 3 <= w < t.frames
+    # inside the window: halving the step moves no frame by more than CONVERGED, a 1e-6 m
+    # change of the start no frame by more than WINDOW_DRIFT; the next frame breaks one
+    assert t.halving[:w + 1].max() <= CONVERGED and t.drift[:w + 1].max() <= WINDOW_DRIFT
+    assert t.drift[w + 1] > WINDOW_DRIFT or t.halving[w + 1] > CONVERGED
+    # Verlet converges to it at its order. With errors C/N² from the exact motion, runs at L
+    # and 1.5 L substeps are (1 - 1/4) C/L² and (1/2.25 - 1/4) C/L² from the truth at 2 L:
+    # a ratio of 3.86, and the truth itself is e(L)/3 from the exact motion
+    limit = stability_substeps(hanging(9), FPS)
+    assert t.substeps == 2 * limit
+    e1, e2 = (t.errors(bake(hanging(9), "verlet", w, substeps=k)[0])["worst"]
+              for k in (limit, 3 * limit // 2))
+    assert e1 / e2 == pytest.approx((1 - 1 / 4) / (1 / 2.25 - 1 / 4), rel=0.25), (e1, e2)
+    assert e1 / 3 < CONVERGED
+
+
+def test_a_shot_that_comes_to_rest_is_compared_at_its_last_frame_too():
+    model = hanging(5, k=200.0, kd=0.05, drag=0.8)
+    t = true_motion(model, FPS, 120, to_end=True)
+    assert t.at_rest and t.frames == 120
+    positions = bake(model, "backward_euler", 120, substeps=4, strain_limit=0.0)[0]
+    err = t.errors(positions)
+    assert err["final"] is not None and err["final"] == pytest.approx(
+        float(rms(positions[-1] - t.positions[-1])))
+
+
+@pytest.fixture(scope="module")
+def damped_truth():
+    return true_motion(damped(), FPS, 48)
+
+
+def damped():
+    """The 9² sheet with spring damping and air drag: a perturbation of its start decays, so
+    its whole motion is predictable."""
+    return hanging(9, kd=0.01, drag=0.3)
+
+
+@pytest.mark.parametrize("name,tolerance", [("verlet", 0.03), ("verlet", 0.001)])
+def test_substeps_auto_keeps_its_tolerance_against_the_truth(truth9, name, tolerance):
+    positions, run, works, controller = bake(hanging(9), name, truth9.window, tolerance)
+    assert run.divergence is None and not controller.warnings
+    assert truth9.errors(positions)["worst"] <= tolerance
+    # and every frame reports what it estimated
+    assert all(np.isfinite(w.error_estimate) and w.substeps >= 1 for w in works)
+
+
+@pytest.mark.parametrize("tolerance", [0.03, 0.01, 0.003])
+def test_backward_euler_under_substeps_auto_keeps_its_tolerance_on_a_damped_shot(
+        damped_truth, tolerance):
+    """Backward Euler's error is estimated by step doubling and controlled per frame. That
+    holds the tolerance where the motion is predictable; on the undamped sheet's window,
+    whose motion amplifies a 1e-6 m change 500-fold, errors made early grow past any local
+    budget (README, Accuracy)."""
+    assert damped_truth.window == damped_truth.frames
+    positions, run, works, controller = bake(damped(), "backward_euler", damped_truth.frames,
+                                             tolerance, strain_limit=0.0)
+    assert run.divergence is None and not controller.warnings
+    assert damped_truth.errors(positions)["worst"] <= tolerance
+    assert all(w.substeps % 2 == 0 and w.error_estimate > 0 for w in works)
+
+
+def test_a_tolerance_the_substep_cap_cannot_meet_is_a_warning_naming_the_frame():
+    model = hanging(5)
+    integ = make_integrator("backward_euler", model, strain_limit=0.0)
+    controller = SubstepController(integ, 1 / FPS, 1e-7, max_substeps=4)
+    step_frames(integ, model.initial_state(), 1 / FPS, range(1, 4), 1, controller=controller)
+    frames = [f for f, _ in controller.warnings]
+    assert frames == [1, 2, 3]
+    assert "frame 2:" in controller.warnings[1][1] and "not met" in controller.warnings[1][1]
+
+
+def test_auto_picks_verlet_for_cloth_and_backward_euler_where_its_limit_is_too_costly():
+    assert choose_integrator(hanging(9), 1 / FPS, 0.01)[0] == "verlet"
+    assert choose_integrator(hanging(9, k=1e14), 1 / FPS, 0.01)[0] == "backward_euler"
+
+
+def test_a_1e9_sheet_under_substeps_auto_falls_as_the_true_motion():
+    """1e9 N/m on a 5² sheet: auto takes Verlet at its (tiny) stability step and follows the
+    truth, where backward Euler at one step a frame falls in slow motion."""
+    model = hanging(5, k=1e9)
+    truth = true_motion(model, FPS, 3)
+    frames = truth.window
+    assert frames >= 2
+    assert choose_integrator(model, 1 / FPS, 0.01)[0] == "verlet"
+    positions, run, _, controller = bake(model, "verlet", frames, 0.01)
+    assert run.divergence is None and not controller.warnings
+    assert truth.errors(positions)["worst"] <= 0.001
+    slow = truth.errors(bake(model, "backward_euler", frames, substeps=1)[0])["worst"]
+    assert slow > 0.01
+
+
+def test_bdf2_is_second_order_on_a_sheet_whose_springs_compress():
+    """On a 7² sheet at 20 N/m the compressed springs make the definite Jacobian differ from
+    the true one: one linearized solve a step is first order there; a chord correction
+    reusing the factorization restores the declared order 2."""
+    def run(n, **options):
+        model = hanging(7, k=20.0)
+        integ = make_integrator("bdf2", model, strain_limit=0.0, **options)
+        s = model.initial_state()
+        for _ in range(n):
+            s = integ.step(s, 0.5 / n)
+        return s.x
+
+    ref = run(6144, corrections=3)
+    ns = (96, 192, 384)
+
+    def order(**options):
+        errs = [float(rms(run(n, **options) - ref)) for n in ns]
+        return -np.polyfit(np.log(ns), np.log(errs), 1)[0]
+
+    assert order(corrections=1) > 1.85
+    assert order(corrections=0) < 1.5
+
+
+def test_compiled_verlet_frames_match_its_steps():
+    model = hanging(9)
+    h, n = 1 / (FPS * 200), 200
+    fast = make_integrator("verlet", model)
+    assert fast._gather is not None
+    whole = fast.advance(model.initial_state(), h, n)
+    slow = make_integrator("verlet", model)
+    s = model.initial_state()
+    for _ in range(n):
+        s = slow.step(s, h)
+    assert np.abs(whole.x - s.x).max() < 1e-12 and np.abs(whole.v - s.v).max() < 1e-9
+    assert fast.counters()["n_steps"] == n
+
+
+def test_fastest_frequency_of_a_chain_is_the_closed_form():
+    """A chain of N free masses m between two pinned ends, springs k: the fastest mode has
+    ω = 2 √(k/m) sin(Nπ / (2(N + 1)))."""
+    N, m, k = 12, 0.01, 50.0
+    x = np.zeros((N + 2, 3))
+    x[:, 0] = np.arange(N + 2) * 0.1
+    edges = np.array([[i, i + 1] for i in range(N + 1)])
+    mesh = TriMesh(x, np.array([[0, 1, 2]]))
+    springs = SpringSet.at_rest("structural", edges, x, k, 0.0)
+    model = ClothModel(mesh, np.full(N + 2, m), (springs,), Pins(x, [PinGroup([0, N + 1])]))
+    omega, _ = fastest_frequency(model, x)
+    exact = 2 * math.sqrt(k / m) * math.sin(N * math.pi / (2 * (N + 1)))
+    # the Rayleigh quotient approaches from below
+    assert exact * (1 - 1e-3) < omega <= exact * (1 + 1e-9)
+
+
+# --------------------------------------------------------------- config, report, bench
+def _load(tiny_shot, *overrides):
+    from pipeline.config import load_config
+
+    return load_config(tiny_shot, list(overrides))
+
+
+def test_substeps_auto_defaults_to_the_integrator_auto(tiny_shot):
+    cfg = _load(tiny_shot, "substeps=auto", "integrator={error_tolerance: 0.002}")
+    assert cfg.integrator.name == "auto" and cfg.integrator.error_tolerance == 0.002
+    assert _load(tiny_shot, "substeps=auto", "integrator={name: backward_euler}"
+                 ).integrator.tolerance_or_default == 0.01
+
+
+@pytest.mark.parametrize("overrides,where,says", [
+    (["integrator={name: backward_euler, error_tolerance: 0.01}"], "integrator.error_tolerance",
+     "substeps: auto only"),
+    (["integrator={name: auto}"], "integrator.name", "chooses the method for substeps: auto"),
+    (["substeps=auto", "integrator={name: bdf2}"], "substeps", "bdf2 has none"),
+    (["substeps=auto", "integrator={error_tolerance: -1}"], "integrator", "greater than 0"),
+])
+def test_error_control_settings_that_cannot_work_are_config_errors(tiny_shot, overrides, where,
+                                                                   says):
+    from pipeline.config import ConfigError
+
+    with pytest.raises(ConfigError) as exc:
+        _load(tiny_shot, *overrides)
+    assert where in str(exc.value) and says in str(exc.value)
+
+
+def test_report_has_the_error_control_and_each_frames_estimate(tiny_shot, tmp_path):
+    import json
+
+    from pipeline.api import run_shot
+
+    report = run_shot(tiny_shot, tmp_path / "out", overrides=["substeps=auto", "integrator={}"])
+    assert report["status"] == "ok"
+    ec = report["error_control"]
+    assert ec["integrator"] == "verlet" and ec["tolerance"] == 0.01 and "verlet" in \
+        ec["chosen_because"]
+    frames = report["per_frame"][1:]
+    assert all(f["substeps"] >= ec["substeps"]["min"] > 1 and f["error_estimate"] > 0
+               for f in frames)
+    assert report["per_frame"][0]["error_estimate"] is None
+    on_disk = json.loads((tmp_path / "out" / "tiny" / "report.json").read_text())
+    assert on_disk["error_control"] == ec
+
+
+def test_work_precision_bench_without_blender(tmp_path, monkeypatch):
+    from pipeline.checks import work_precision
+
+    monkeypatch.delenv(work_precision.BLENDER_ENV, raising=False)
+    lines = []
+    rows = work_precision.main(sizes=(5,), out_dir=tmp_path, echo=lines.append)
+    assert any("Blender: not run" in line for line in lines)
+    assert (tmp_path / "work_precision.csv").is_file()
+    assert (tmp_path / "work_precision.png").stat().st_size > 0
+    methods = {r["method"] for r in rows}
+    assert {"backward_euler", "bdf2", "verlet", "auto"} <= methods and "blender" not in methods
+    # every run that finished has an error against the truth, and auto keeps its tolerances
+    assert all(r["error_m"] != "" for r in rows if r["status"] == "ok")
+    assert all(r["error_m"] <= r["tolerance_m"] for r in rows if r["method"] == "auto")
