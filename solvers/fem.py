@@ -125,18 +125,25 @@ class Membrane(ForceTerm):
     shear : in-plane shear stiffness G, N/m (per radian), > 0.
     poisson : coupling ratio ``C12 / √(C11 C22)``, in [0, 1).
     damping : β in s, >= 0.
-    uvs : (n, 2) texture coordinates or None.
+    uvs : (n, 2) texture coordinates per vertex, (m, 3) x 2 per triangle corner (a mesh with
+        UV seams), or None.
     warp_direction : (3,) fallback warp direction in world space.
     offset : the term acts on vertices ``offset + triangles`` of the full state (one garment
         of a merged scene); ``rest`` and ``uvs`` are indexed by ``triangles``.
     limit_strain : whether the triangles' stretch is measured and limited (see
         ``solvers.forces.ForceTerm``).
+    stretch_scale, shear_scale : (m,) factors >= 0 per triangle on C11, C22, C12 / on G
+        (weight maps of stiffness), or None for 1. They enter as ``C_t = W ∘ C ∘ W`` with
+        ``W = [[√a, √b], [√b, √a]]`` on the strain's and the stress's components (a stretch,
+        b shear factor): in Voigt form ``diag(√a, √a, √b) C_v diag(√a, √a, √b)``, positive
+        semi-definite like ``C_v``.
     """
 
     name = "membrane"
 
     def __init__(self, triangles, rest, warp, weft, shear, poisson=0.0, damping=0.0,
-                 uvs=None, warp_direction=(1.0, 0.0, 0.0), offset=0, limit_strain=True):
+                 uvs=None, warp_direction=(1.0, 0.0, 0.0), offset=0, limit_strain=True,
+                 stretch_scale=None, shear_scale=None):
         self.limit_strain = bool(limit_strain)
         local = np.ascontiguousarray(triangles, np.int64).reshape(-1, 3)
         self.tris = local + int(offset)
@@ -152,6 +159,16 @@ class Membrane(ForceTerm):
         w, V = np.linalg.eigh(self._voigt)
         self._voigt_root = V * np.sqrt(np.maximum(w, 0.0))     # C_v = R Rᵀ, (3, 3)
         self.beta = float(damping)
+        m = len(local)
+        self._W = None
+        if stretch_scale is not None or shear_scale is not None:
+            a = np.ones(m) if stretch_scale is None else np.asarray(stretch_scale, np.float64)
+            b = np.ones(m) if shear_scale is None else np.asarray(shear_scale, np.float64)
+            if a.shape != (m,) or b.shape != (m,) or np.any(~(a >= 0)) or np.any(~(b >= 0)):
+                raise ValueError("membrane: stretch and shear scales must be (m,) and >= 0")
+            ra, rb = np.sqrt(a), np.sqrt(b)
+            self._W = np.stack([np.stack([ra, rb], 1), np.stack([rb, ra], 1)], 1)  # (m, 2, 2)
+            self._voigt_scale = np.stack([ra, ra, rb])                             # (3, m)
 
         X = rest[local]
         d1, d2 = X[:, 1] - X[:, 0], X[:, 2] - X[:, 0]
@@ -164,7 +181,9 @@ class Membrane(ForceTerm):
 
         axis = np.broadcast_to(np.asarray(warp_direction, np.float64), d1.shape).copy()
         if uvs is not None:
-            du = np.asarray(uvs, np.float64)[local]
+            uvs = np.asarray(uvs, np.float64)
+            # per vertex (n, 2), or per triangle corner (m, 3, 2) where UV seams split vertices
+            du = uvs if uvs.ndim == 3 else uvs[local]
             du1, du2 = du[:, 1] - du[:, 0], du[:, 2] - du[:, 0]
             det = du1[:, 0] * du2[:, 1] - du2[:, 0] * du1[:, 1]
             ok = np.abs(det) > 1e-12
@@ -208,17 +227,26 @@ class Membrane(ForceTerm):
     def _stress(self, F, v):
         """Second Piola–Kirchhoff stress S (m, 2, 2) in N/m, elastic plus viscous, and Ḟ."""
         E = 0.5 * (np.einsum("mik,mil->mkl", F, F) - np.eye(2))
-        S = np.einsum("abcd,mcd->mab", self.C, E)
+        S = self._stress_of(E)
         Fdot = None
         if self.beta > 0 and v is not None:
             Fdot = np.einsum("mai,mak->mik", v[self.tris], self.B)
             G = np.einsum("mik,mil->mkl", F, Fdot)
-            S = S + self.beta * np.einsum("abcd,mcd->mab", self.C, 0.5 * (G + G.transpose(0, 2, 1)))
+            S = S + self.beta * self._stress_of(0.5 * (G + G.transpose(0, 2, 1)))
         return S, Fdot
 
     # ForceTerm ----------------------------------------------------------------------------
+    def _scaled(self, E):
+        """``W ∘ E`` (m, 2, 2) where the stiffness is scaled per triangle, else E."""
+        return E if self._W is None else self._W * E
+
+    def _stress_of(self, E):
+        """``C_t : E`` per triangle (m, 2, 2) (see ``stretch_scale``)."""
+        S = np.einsum("abcd,mcd->mab", self.C, self._scaled(E))
+        return self._scaled(S)
+
     def energy(self, x, t=0.0):
-        E = self.green_strain(x)
+        E = self._scaled(self.green_strain(x))
         return 0.5 * float(np.einsum("m,mab,abcd,mcd->", self.area, E, self.C, E))
 
     def dissipation(self, x, v):
@@ -226,7 +254,7 @@ class Membrane(ForceTerm):
             return 0.0
         F = self.deformation_gradient(x)
         G = np.einsum("mik,mil->mkl", F, np.einsum("mai,mak->mik", v[self.tris], self.B))
-        Ed = 0.5 * (G + G.transpose(0, 2, 1))
+        Ed = self._scaled(0.5 * (G + G.transpose(0, 2, 1)))
         return 0.5 * self.beta * float(np.einsum("m,mab,abcd,mcd->", self.area, Ed, self.C, Ed))
 
     def forces(self, x, v, t=0.0):
@@ -237,7 +265,10 @@ class Membrane(ForceTerm):
         return _scatter(self.tris, f, len(x))
 
     def _material(self, F, G):
-        """``F_iγ C_γαβε G_jε`` (m, 3, 2, 3, 2)."""
+        """``F_iγ C_γαβε G_jε`` (m, 3, 2, 3, 2), with ``C_t`` where scaled."""
+        if self._W is not None:
+            return np.einsum("mig,mga,gabe,mbe,mje->miajb", F, self._W, self.C, self._W, G,
+                             optimize=True)
         return np.einsum("mig,gabe,mje->miajb", F, self.C, G, optimize=True)
 
     def _to_vertices(self, dPdF):
@@ -281,7 +312,11 @@ class Membrane(ForceTerm):
         e = np.stack([0.5 * (np.einsum("im,im->m", F[:, 0], F[:, 0]) - 1.0),
                       0.5 * (np.einsum("im,im->m", F[:, 1], F[:, 1]) - 1.0),
                       np.einsum("im,im->m", F[:, 0], F[:, 1])])
+        if self._W is not None:
+            e = e * self._voigt_scale
         s00, s11, s01 = self._voigt @ e
+        if self._W is not None:
+            s00, s11, s01 = (s00, s11, s01) * self._voigt_scale
         s00, s01, s11 = _positive_part_2x2(s00, s01, s11)
         # geometric stiffness A0 (B S₊ Bᵀ)_ab
         T0 = Bs[:, 0] * s00 + Bs[:, 1] * s01                              # (B S₊)_a0
@@ -293,6 +328,8 @@ class Membrane(ForceTerm):
         np.multiply(Bs[:, None, 1], F[None, :, 1], out=D[1])
         np.multiply(Bs[:, None, 1], F[None, :, 0], out=D[2])
         D[2] += Bs[:, None, 0] * F[None, :, 1]
+        if self._W is not None:
+            D *= self._voigt_scale[:, None, None, :]
         R = (self._voigt_root.T @ D.reshape(3, -1)).reshape(3, 3, 3, m)
         H = np.empty((3, 3, 3, 3, m))                                     # (a, b, i, j, m)
         tmp = np.empty_like(H)
@@ -476,23 +513,26 @@ class HingeBending(ForceTerm):
     ----------
     hinges : (h, 4) int, rows ``(e0, e1, o0, o1)`` as from ``solvers.mesh.interior_hinges``.
     rest : (n, 3) rest positions in m.
-    stiffness : bending rigidity k in N·m, >= 0.
+    stiffness : bending rigidity k in N·m, >= 0, a scalar or one per hinge (h,).
     damping : β in s, >= 0.
     rest_angle : (h,) rest angles in rad, or None for those of ``rest``.
     yield_angle : plastic yield in rad (> 0), or None for purely elastic bending.
     rate : plastic flow rate in 1/s, >= 0.
     offset : the term acts on vertices ``offset + hinges`` of the full state; ``rest`` is
         indexed by ``hinges``.
+    rest_area : (h,) the two wings' rest areas summed (m²), for hinges whose wings do not
+        meet at rest (across an open seam); default from ``rest``.
     """
 
     name = "hinge_bending"
 
     def __init__(self, hinges, rest, stiffness, damping=0.0, rest_angle=None,
-                 yield_angle=None, rate=0.0, offset=0):
+                 yield_angle=None, rate=0.0, offset=0, rest_area=None):
         local = np.ascontiguousarray(hinges, np.int64).reshape(-1, 4)
         self.hinges = local + int(offset)
         rest = np.asarray(rest, np.float64)
-        if stiffness < 0 or damping < 0 or rate < 0:
+        stiffness = np.asarray(stiffness, np.float64)
+        if np.any(stiffness < 0) or damping < 0 or rate < 0:
             raise ValueError("hinge_bending: stiffness, damping and rate must be non-negative")
         if yield_angle is not None and not yield_angle > 0:
             raise ValueError("hinge_bending: yield_angle must be positive")
@@ -500,9 +540,10 @@ class HingeBending(ForceTerm):
         e = X[:, 1] - X[:, 0]
         a0 = 0.5 * np.linalg.norm(np.cross(e, X[:, 2] - X[:, 0]), axis=1)
         a1 = 0.5 * np.linalg.norm(np.cross(e, X[:, 3] - X[:, 0]), axis=1)
-        if np.any(a0 + a1 <= 0):
+        area = a0 + a1 if rest_area is None else np.asarray(rest_area, np.float64)
+        if np.any(area <= 0):
             raise ValueError("hinge_bending: hinge with zero rest area")
-        self.k = float(stiffness) * np.einsum("ij,ij->i", e, e) / (a0 + a1)
+        self.k = stiffness * np.einsum("ij,ij->i", e, e) / area
         self.beta = float(damping)
         self.rest_angle = (dihedral_angles(rest, local) if rest_angle is None else
                            np.broadcast_to(np.asarray(rest_angle, np.float64),
@@ -595,12 +636,15 @@ def continuum_terms(mesh: TriMesh, *, warp: float, weft: float, shear: float, be
                     poisson: float = 0.0, damping: float = 0.0,
                     yield_angle: float | None = None, plastic_rate: float = 0.0,
                     triangles: np.ndarray | None = None, offset: int = 0,
-                    n_total: int | None = None) -> list[ForceTerm]:
+                    n_total: int | None = None, stretch_scale: np.ndarray | None = None,
+                    shear_scale: np.ndarray | None = None,
+                    bend_scale: np.ndarray | None = None) -> list[ForceTerm]:
     """The continuum cloth force terms of a mesh: a ``Membrane`` and a ``HingeBending``.
 
     Parameters
     ----------
-    mesh : the rest mesh (its UVs, where present, orient the warp).
+    mesh : the rest mesh (its UVs, where present, orient the warp: per triangle corner where
+        it has them, so UV seams are honoured).
     warp, weft, shear : membrane stiffness in N/m (see ``Membrane``).
     bend : bending rigidity in N·m (0 switches bending off).
     poisson : warp–weft coupling ratio in [0, 1).
@@ -610,15 +654,23 @@ def continuum_terms(mesh: TriMesh, *, warp: float, weft: float, shear: float, be
     offset : where ``mesh``'s vertices start in the full state (a garment's mesh inside a
         merged scene); the terms index vertices ``offset + i``.
     n_total : vertex count of the full state, only checked (forces take it from ``x``).
+    stretch_scale, shear_scale : (m,) factors per triangle on warp and weft / on shear
+        (``Membrane``), or None.
+    bend_scale : (h,) factors per hinge of ``interior_hinges(triangles)``, or None.
     """
     tris = mesh.triangles if triangles is None else np.asarray(triangles, np.int64)
     if n_total is not None and offset + mesh.n_vertices > n_total:
         raise ValueError(f"garment vertices {offset}..{offset + mesh.n_vertices - 1} lie "
                          f"outside a state of {n_total} vertices")
+    uvs = mesh.uvs
+    if mesh.corner_uvs is not None and triangles is None:
+        uvs = mesh.corner_uvs
     terms: list[ForceTerm] = [Membrane(tris, mesh.rest, warp, weft, shear, poisson, damping,
-                                       uvs=mesh.uvs, offset=offset)]
+                                       uvs=uvs, offset=offset, stretch_scale=stretch_scale,
+                                       shear_scale=shear_scale)]
     hinges = interior_hinges(tris)
     if bend > 0 and len(hinges):
-        terms.append(HingeBending(hinges, mesh.rest, bend, damping, yield_angle=yield_angle,
+        k = bend if bend_scale is None else bend * np.asarray(bend_scale, np.float64)
+        terms.append(HingeBending(hinges, mesh.rest, k, damping, yield_angle=yield_angle,
                                   rate=plastic_rate, offset=offset))
     return terms

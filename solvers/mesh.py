@@ -29,6 +29,8 @@ class TriMesh:
         Texture coordinates, where the mesh has them.
     grid_shape : (nx, ny) or None
         Set for procedural grids, whose vertex ``j * nx + i`` sits at column i, row j.
+    corner_uvs : (m, 3, 2) float64 or None
+        Texture coordinates per triangle corner, where UV seams give a vertex several.
     """
 
     rest: np.ndarray
@@ -36,6 +38,7 @@ class TriMesh:
     quads: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), np.int64))
     uvs: np.ndarray | None = None
     grid_shape: tuple[int, int] | None = None
+    corner_uvs: np.ndarray | None = None
 
     def __post_init__(self):
         rest = np.ascontiguousarray(self.rest, dtype=np.float64)
@@ -56,6 +59,12 @@ class TriMesh:
         object.__setattr__(self, "quads", quads)
         if self.uvs is not None:
             object.__setattr__(self, "uvs", np.ascontiguousarray(self.uvs, dtype=np.float64))
+        if self.corner_uvs is not None:
+            cuv = np.ascontiguousarray(self.corner_uvs, dtype=np.float64)
+            if cuv.shape != (len(tris), 3, 2):
+                raise ValueError(f"corner_uvs must have shape ({len(tris)}, 3, 2), got "
+                                 f"{cuv.shape}")
+            object.__setattr__(self, "corner_uvs", cuv)
 
     @property
     def n_vertices(self) -> int:
@@ -216,3 +225,91 @@ def lumped_masses(mesh: TriMesh, density: float) -> np.ndarray:
     if np.any(m <= 0):
         raise ValueError("some vertices belong to no triangle of positive area and get no mass")
     return m
+
+
+def boundary_chain(triangles: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+    """The vertices (k,) of a set ordered along the mesh boundary edges joining them.
+
+    The set must be a path (or a closed loop, started at its smallest index) of boundary
+    edges (edges of one triangle): the sewing edge of a panel.
+
+    Raises
+    ------
+    ValueError
+        The set is not such a chain.
+    """
+    vertices = np.unique(np.asarray(vertices, np.int64))
+    if len(vertices) < 2:
+        return vertices
+    t = np.asarray(triangles, np.int64)
+    e = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
+    edges, count = np.unique(e, axis=0, return_counts=True)
+    b = edges[(count == 1) & np.isin(edges, vertices).all(axis=1)]
+    neighbours: dict[int, list[int]] = {int(v): [] for v in vertices}
+    for i, j in b:
+        neighbours[int(i)].append(int(j))
+        neighbours[int(j)].append(int(i))
+    degree = np.array([len(neighbours[int(v)]) for v in vertices])
+    ends = vertices[degree == 1]
+    if np.any(degree == 0) or np.any(degree > 2) or len(ends) not in (0, 2):
+        raise ValueError(f"the vertex group of {len(vertices)} vertices is not one chain of "
+                         "boundary edges (a panel edge)")
+    order = [int(ends[0]) if len(ends) else int(vertices[0])]
+    prev = -1
+    while len(order) < len(vertices):
+        nxt = [w for w in neighbours[order[-1]] if w != prev]
+        if not nxt or nxt[0] in order[:-1]:
+            raise ValueError(f"the vertex group of {len(vertices)} vertices is not one chain "
+                             "of boundary edges (a panel edge)")
+        prev = order[-1]
+        order.append(nxt[0])
+    return np.array(order, np.int64)
+
+
+def seam_hinges(triangles: np.ndarray, pairs: np.ndarray, rest: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The hinges a seam adds: interior edges of the mesh with each stitched pair welded
+    into one vertex that are not interior edges of the unwelded mesh.
+
+    Parameters
+    ----------
+    triangles : (m, 3) the mesh's triangles.
+    pairs : (k, 2) stitched vertex pairs; the second of each is welded onto the first.
+    rest : (n, 3) rest positions, m.
+
+    Returns
+    -------
+    hinges : (h, 4) rows ``(e0, e1, o0, o1)`` as ``interior_hinges``, the edge on the first
+        vertices of the pairs, the wings each triangle's own vertex.
+    wing_area : (h,) m², the sum of the two wings' rest areas (their triangles do not meet
+        at rest while the seam is open).
+    """
+    t = np.asarray(triangles, np.int64)
+    n = len(rest)
+    rep = np.arange(n)
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    for _ in range(len(pairs) + 1):      # chains of stitches weld onto one vertex
+        new = rep.copy()
+        new[pairs[:, 1]] = rep[pairs[:, 0]]
+        new = new[new]
+        if np.array_equal(new, rep):
+            break
+        rep = new
+    welded = rep[t]
+    local = np.array([[0, 1, 2], [1, 2, 0], [2, 0, 1]])
+    e = welded[:, local[:, :2]].reshape(-1, 2)
+    opp = t[:, local[:, 2]].reshape(-1)
+    tri = np.repeat(np.arange(len(t)), 3)
+    key = np.sort(e, axis=1)
+    order = np.lexsort((key[:, 1], key[:, 0]))
+    key, opp, tri = key[order], opp[order], tri[order]
+    _, start, counts = np.unique(key, axis=0, return_index=True, return_counts=True)
+    two = start[counts == 2]
+    t0, t1 = tri[two], tri[two + 1]
+    shared = (t[t0][:, :, None] == t[t1][:, None, :]).sum(axis=(1, 2))
+    new = shared < 2                   # the two triangles meet only once welded
+    two, t0, t1 = two[new], t0[new], t1[new]
+    hinges = np.stack([key[two, 0], key[two, 1], opp[two], opp[two + 1]], axis=1)
+    x = rest[t]
+    area = 0.5 * np.linalg.norm(np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]), axis=1)
+    return hinges, area[t0] + area[t1]

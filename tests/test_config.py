@@ -361,7 +361,7 @@ def test_grid_and_mesh_both_given(tmp_path):
                 "    mesh: {path: two_quads.obj}")
     err = error_of(write_config(tmp_path, text))
     assert (err.key_path, err.line) == ("garments.0.mesh", 7)
-    assert "exactly one of grid, mesh (got both)" in err.message
+    assert "exactly one of grid, mesh, pattern (got grid, mesh)" in err.message
 
 
 def test_several_errors_are_collected(tmp_path):

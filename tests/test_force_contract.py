@@ -37,6 +37,7 @@ from solvers.forces import (
     dense_jacobian,
 )
 from solvers.mesh import grid, grid_springs, interior_hinges, vertex_areas
+from solvers.tethers import SoftPins, Stitches
 
 EPS = 1e-6
 RTOL = 1e-6
@@ -191,7 +192,33 @@ def _self_contact_cases():
     return [Case("two layers", term, x, v, internal=True)]
 
 
+def _soft_pin_cases():
+    mesh, x, v, rng = _sheet(7)
+    idx = np.array([0, 3, 5, 9, 15])
+    k, c = rng.uniform(10.0, 200.0, len(idx)), rng.uniform(0.1, 2.0, len(idx))
+    target = mesh.rest[idx] + rng.uniform(-0.1, 0.1, (len(idx), 3))
+    # cubic motion: the central differences of its velocity are exact
+    motion = lambda t: np.array([0.3 * t**3, -0.2 * t**2, 0.5 * t])   # noqa: E731
+    return [Case("fixed", SoftPins(idx, target, k), x, v),
+            Case("fixed, damped", SoftPins(idx, target, k, c), x, v),
+            Case("moving, damped", SoftPins(idx, target, k, c, motion), x, v, t=0.7),
+            Case("moving", SoftPins(idx, target, k, 0.0, motion,
+                                    lambda t: np.array([0.9 * t**2, -0.4 * t, 0.5])), x, v,
+                 t=0.4)]
+
+
+def _stitch_cases():
+    mesh, x, v, rng = _sheet(8)
+    pairs = np.array([[0, 15], [1, 14], [2, 13], [3, 12], [4, 7]])
+    k = rng.uniform(50.0, 150.0, len(pairs))
+    gap = np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1)
+    cap = k * gap * np.array([0.5, 2.0, 0.7, 3.0, 0.2])     # capped and uncapped stitches
+    return [Case("uncapped", Stitches(pairs, k, None, mesh.n_vertices), x, v, internal=True),
+            Case("capped", Stitches(pairs, k, cap, mesh.n_vertices), x, v, internal=True)]
+
+
 CASES: dict[type, Callable[[], list[Case]]] = {
+    SoftPins: _soft_pin_cases, Stitches: _stitch_cases,
     SpringSet: _spring_cases, Gravity: _gravity_cases, AirDrag: _drag_cases, Wind: _wind_cases,
     Membrane: _membrane_cases, HingeBending: _hinge_cases, Contact: _contact_cases,
     SelfContact: _self_contact_cases,

@@ -327,14 +327,17 @@ def dump_config(cfg: ShotConfig) -> dict:
 def config_hash(cfg: ShotConfig) -> str:
     """Hex sha256 of a canonical JSON dump of the validated config.
 
-    Mesh paths are replaced by the sha256 of the mesh file's bytes, so the hash does not depend
-    on where the checkout lives but does change when a mesh changes.
+    Mesh and pattern paths are replaced by the sha256 of the file's bytes, so the hash does
+    not depend on where the checkout lives but does change when a mesh changes.
     """
     data = dump_config(cfg)
     for g_dump, g in zip(data["garments"], cfg.garments, strict=True):
         if g.mesh is not None:
             digest = hashlib.sha256(g.mesh.path.read_bytes()).hexdigest()
             g_dump["mesh"]["path"] = f"sha256:{digest}"
+        if g.pattern is not None:
+            digest = hashlib.sha256(g.pattern.path.read_bytes()).hexdigest()
+            g_dump["pattern"]["path"] = f"sha256:{digest}"
     text = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 

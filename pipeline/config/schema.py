@@ -234,6 +234,17 @@ class GridConfig(_Model):
         return grid(self.size, self.resolution, self.origin, self.plane)
 
 
+def _existing_file(path: Path, info: ValidationInfo, what: str) -> Path:
+    """``path`` resolved against the config's folder; it must be a readable file."""
+    base = Path((info.context or {}).get("base_dir", "."))
+    path = (base / path.expanduser()).resolve()
+    if not path.is_file():
+        raise ValueError(f"{what} file not found: {path}")
+    if not os.access(path, os.R_OK):
+        raise ValueError(f"{what} file is not readable: {path}")
+    return path
+
+
 class MeshConfig(_Model):
     """A garment whose rest shape is read from a mesh file."""
 
@@ -244,20 +255,19 @@ class MeshConfig(_Model):
     prim: str | None = Field(
         None, description="USD only: path of the UsdGeom.Mesh prim (default: the first mesh)."
     )
-    scale: PositiveFloat = Field(
-        1.0, description="Uniform scale from file units to m (dimensionless), e.g. 0.01 for cm."
+    scale: PositiveFloat | None = Field(
+        None, description="Size of the file unit in m, e.g. 0.01 for a file in cm; default the "
+        "USD stage's metersPerUnit, 1 for other files. Caches are written in these units."
+    )
+    up_axis: Literal["Y", "Z"] | None = Field(
+        None, description="The file's up axis; default the USD stage's upAxis, Z for other "
+        "files. A Y-up file is simulated rotated to Z up and its caches written Y up."
     )
 
     @field_validator("path")
     @classmethod
     def _exists(cls, path: Path, info: ValidationInfo) -> Path:
-        base = Path((info.context or {}).get("base_dir", "."))
-        path = (base / path.expanduser()).resolve()
-        if not path.is_file():
-            raise ValueError(f"mesh file not found: {path}")
-        if not os.access(path, os.R_OK):
-            raise ValueError(f"mesh file is not readable: {path}")
-        return path
+        return _existing_file(path, info, "mesh")
 
     @model_validator(mode="after")
     def _prim_needs_usd(self) -> MeshConfig:
@@ -296,11 +306,17 @@ class PinMotion(_Model):
 BOX_TOLERANCE = 1e-9
 
 
-class PinConfig(_Model):
-    """One group of pinned vertices: exactly one of corner, edge, indices or box.
+SELECTORS = ("corner", "edge", "indices", "box", "group")
+
+
+class VertexSelector(_Model):
+    """Vertices of a garment named by exactly one of corner, edge, indices, box or group.
 
     ``corner`` and ``edge`` are for grid garments only; their ``x``/``y`` name the grid's first
     and second axis whatever its plane (e.g. for ``plane: xz``, ``y_max`` is the top row in z).
+    ``group`` names a vertex group of the garment's mesh (USD GeomSubset, OBJ group, pattern
+    panel); it is resolved by the scene builder (``pipeline.scene.selectors``), which alone
+    knows the mesh's groups.
     """
 
     corner: tuple[Literal["x_min", "x_max"], Literal["y_min", "y_max"]] | None = Field(
@@ -311,20 +327,21 @@ class PinConfig(_Model):
         None, min_length=1, description="Vertex indices (count, >= 0, < vertex count)."
     )
     box: Box | None = Field(None, description="Vertices whose rest position is inside, in m.")
-    motion: PinMotion | None = Field(None, description="Optional prescribed motion; None = fixed.")
+    group: str | None = Field(None, description="A vertex group of the garment's mesh.")
 
     @model_validator(mode="after")
-    def _one_selector(self) -> PinConfig:
-        given = [k for k in ("corner", "edge", "indices", "box") if getattr(self, k) is not None]
+    def _one_selector(self) -> VertexSelector:
+        given = [k for k in SELECTORS if getattr(self, k) is not None]
         if len(given) != 1:
             got = f"got {', '.join(given)}" if given else "got none"
-            raise ValueError(f"a pin needs exactly one of corner, edge, indices, box ({got})")
+            raise ValueError(f"a selection needs exactly one of {', '.join(SELECTORS)} ({got})")
         return self
 
     @property
     def selector(self) -> str:
-        """Which selector is used: ``'corner'``, ``'edge'``, ``'indices'`` or ``'box'``."""
-        return next(k for k in ("corner", "edge", "indices", "box") if getattr(self, k) is not None)
+        """Which selector is used: ``'corner'``, ``'edge'``, ``'indices'``, ``'box'`` or
+        ``'group'``."""
+        return next(k for k in SELECTORS if getattr(self, k) is not None)
 
     def vertex_indices(self, mesh: TriMesh) -> np.ndarray:
         """The pinned vertex indices, sorted, int64, shape ``(k,)``.
@@ -337,6 +354,8 @@ class PinConfig(_Model):
             ``grid_shape``). ``indices`` are returned as given, even out of range (see
             ``pin_problems``).
         """
+        if self.group is not None:
+            raise ValueError("group selections are resolved by pipeline.scene.selectors")
         if self.indices is not None:
             return np.unique(np.asarray(self.indices, dtype=np.int64))
         if self.box is not None:
@@ -358,11 +377,41 @@ class PinConfig(_Model):
         return np.flatnonzero(mask).astype(np.int64)
 
 
+class PinConfig(VertexSelector):
+    """One group of pinned vertices: a selection (``VertexSelector``), optionally weighted.
+
+    Without ``weights`` every selected vertex is pinned exactly (removed from the solve).
+    With a weight map, as Blender's pin group: weight 1 pins exactly, weight 0 leaves the vertex
+    free, a weight w in between holds it softly to its target by a zero-length spring of
+    stiffness ``w * stiffness``.
+    """
+
+    motion: PinMotion | None = Field(None, description="Optional prescribed motion; None = fixed.")
+    weights: str | None = Field(None, description="Name of a weight map of the mesh: the pin "
+                                "weight per vertex (1 exact, 0 free, between: soft).")
+    stiffness: PositiveFloat | None = Field(None, description="Soft-pin stiffness in N/m at "
+                                            "weight 1 (a vertex of weight w gets w times it); "
+                                            "needed with weights.")
+    damping: NonNegativeFloat = Field(0.0, description="Soft-pin damping in N*s/m at weight 1, "
+                                      "relative to the target's velocity.")
+
+    @model_validator(mode="after")
+    def _weights_need_stiffness(self) -> PinConfig:
+        if self.weights is not None and self.stiffness is None:
+            raise _At(("stiffness",), "a weighted pin needs stiffness (N/m of a weight-1 soft "
+                      "pin)")
+        if self.weights is None and self.stiffness is not None:
+            raise _At(("stiffness",), "stiffness applies to weighted pins only (give weights: "
+                      "a weight map)")
+        return self
+
+
 def pin_problems(pins: Sequence[PinConfig], mesh: TriMesh) -> list[tuple[KeyPath, str]]:
     """The pin entries that do not fit ``mesh`` (the garment's rest mesh), as (key path below
     the garment's ``pins``, message): corner or edge pins on a mesh that is not a grid, vertex
     indices out of range, boxes that contain no vertex. Empty when every pin selects at least
-    one existing vertex."""
+    one existing vertex. ``group`` selections are checked by the scene builder
+    (``pipeline.scene.selectors``)."""
     n = mesh.n_vertices
     problems: list[tuple[KeyPath, str]] = []
     for k, pin in enumerate(pins):
@@ -482,6 +531,23 @@ class ContinuumConfig(_Model):
         }
 
 
+class MaterialMaps(_Model):
+    """Per-vertex factors from the mesh's weight maps (dimensionless): each names a map whose
+    value at a vertex multiplies that property there. A spring or hinge takes the mean over
+    its vertices, a membrane triangle the mean over its corners; ``mass`` scales the area
+    density (a total ``mass`` is kept: the density is renormalized)."""
+
+    stretch: str | None = Field(None, description="Map scaling stretch stiffness (structural "
+                                "springs; membrane warp and weft).")
+    shear: str | None = Field(None, description="Map scaling shear stiffness.")
+    bend: str | None = Field(None, description="Map scaling bending stiffness.")
+    mass: str | None = Field(None, description="Map scaling the area density.")
+
+    def named(self) -> dict[str, str]:
+        """The maps given, by property."""
+        return {k: v for k, v in self.model_dump().items() if v is not None}
+
+
 def _partial_moduli(schema: dict) -> None:
     """JSON Schema: next to a preset, ``moduli`` may give any subset of its keys."""
     partial = ModuliConfig.model_json_schema()
@@ -509,6 +575,8 @@ class MaterialConfig(_Model):
                                         json_schema_extra=_partial_moduli)
     continuum: ContinuumConfig | None = Field(None, description="Continuum-model parameters "
                                               "(model: continuum only).")
+    maps: MaterialMaps | None = Field(None, description="Weight maps of the mesh scaling the "
+                                      "stiffness and mass per vertex.")
 
     @classmethod
     def __get_pydantic_json_schema__(
@@ -559,23 +627,74 @@ class MaterialConfig(_Model):
         return self
 
 
+# --------------------------------------------------------------------------- sewing
+class SeamConfig(_Model):
+    """One seam: two vertex groups of the mesh sewn vertex to vertex (each group ordered along
+    its boundary, paired in the direction that brings them closest at rest), or every loose
+    edge of the mesh (an edge in no face, as Blender's sewing springs)."""
+
+    groups: tuple[str, str] | None = Field(None, description="Two vertex groups of equal "
+                                           "size to sew together.")
+    loose_edges: Annotated[bool, Strict()] = Field(False, description="Sew the mesh's loose "
+                                                   "edges (OBJ l lines).")
+
+    @model_validator(mode="after")
+    def _one_kind(self) -> SeamConfig:
+        if (self.groups is None) == (not self.loose_edges):
+            raise ValueError("a seam needs exactly one of groups: [a, b], loose_edges: true")
+        return self
+
+
+class SewingConfig(_Model):
+    """Seams that pull panel edges together: zero-length springs between stitched vertices,
+    their force capped at ``max_force``, with cloth bending across the seam (its rest angle
+    flat) so that a closed seam behaves as the cloth around it."""
+
+    stiffness: PositiveFloat = Field(1000.0, description="Stiffness of each stitch in N/m.")
+    max_force: PositiveFloat | None = Field(None, description="Largest pull of one stitch in "
+                                            "N (beyond stiffness * gap it stays constant); "
+                                            "None = no limit.")
+    seams: tuple[SeamConfig, ...] = Field((), description="The seams; a pattern's stitches "
+                                          "are added to them.")
+
+
+class PatternConfig(_Model):
+    """A garment given as a GarmentCode sewing pattern (JSON): each panel triangulated at
+    ``edge_length``, placed by its translation and rotation, its stitches sewn."""
+
+    path: Path = Field(description="GarmentCode specification JSON; relative paths resolve "
+                       "against the config file's directory.")
+    edge_length: PositiveFloat = Field(description="Target triangle edge length in m.")
+
+    @field_validator("path")
+    @classmethod
+    def _exists(cls, path: Path, info: ValidationInfo) -> Path:
+        return _existing_file(path, info, "pattern")
+
+
 # --------------------------------------------------------------------------- garments
 class GarmentConfig(_Model):
-    """One piece of cloth: its rest shape (grid or mesh), material and pins."""
+    """One piece of cloth: its rest shape (grid, mesh or pattern), material, pins and
+    sewing."""
 
     name: Identifier = Field(description="Unique garment name: letters, digits, _ . -, not "
                              "starting with a dot.")
     grid: GridConfig | None = Field(None, description="Generated rectangular grid.")
     mesh: MeshConfig | None = Field(None, description="Rest mesh read from a file.")
+    pattern: PatternConfig | None = Field(None, description="Sewing pattern read from a "
+                                          "GarmentCode JSON file.")
     material: MaterialConfig = Field(description="Preset name or material mapping.")
     pins: tuple[PinConfig, ...] = Field((), description="Pinned vertex groups.")
+    sewing: SewingConfig | None = Field(None, description="Seams and stitch parameters "
+                                        "(a pattern is sewn with the defaults without it).")
 
     @model_validator(mode="after")
     def _shape_and_pins(self) -> GarmentConfig:
-        if (self.grid is None) == (self.mesh is None):
-            got = "got both" if self.grid is not None else "got none"
-            where = ("mesh",) if self.grid is not None else ()
-            raise _At(where, f"give exactly one of grid, mesh ({got})")
+        shapes = [k for k in ("grid", "mesh", "pattern") if getattr(self, k) is not None]
+        if len(shapes) != 1:
+            got = f"got {', '.join(shapes)}" if shapes else "got none"
+            where = (shapes[-1],) if len(shapes) > 1 else ()
+            raise _At(where, f"give exactly one of grid, mesh, pattern ({got})")
         if self.grid is not None:
             problems = pin_problems(self.pins, self.grid.rest_mesh())
             if problems:

@@ -1,5 +1,8 @@
 """PC2 backend: ``<shot>.pc2`` point cache plus ``<shot>_rest.obj`` rest mesh, same vertex order.
 
+Both are written in the shot's file unit and axes (``ShotInfo.meters_per_unit``,
+``up_axis``: the garment file's), so the cache applies to the artist's mesh unchanged.
+
 POINTCACHE2 (Blender's Mesh Cache modifier, 3ds Max, Maya) is little-endian::
 
     char[12] "POINTCACHE2\\0" | int32 version = 1 | int32 num_points | float32 start_frame |
@@ -55,33 +58,40 @@ def obj_text(info: ShotInfo) -> str:
     """The rest mesh as Wavefront OBJ text: one object, one group per garment.
 
     One ``o`` for the whole shot because the Mesh Cache modifier drives a single mesh whose
-    vertex count must equal the cache's; ``g`` lines keep the garment names. Texture
-    coordinates are written for the garments that have them (``f v/vt``), plain ``f v``
-    otherwise; indices are 1-based and global.
+    vertex count must equal the cache's; ``g`` lines keep the garment names. Faces are the
+    artist's (quads, n-gons) where a garment came from a file; texture coordinates are written
+    for the garments that have them (``f v/vt``, the file's ``vt`` table with its seams), plain
+    ``f v`` otherwise; indices are 1-based and global. Coordinates are in the shot's file
+    unit (``info.meters_per_unit``).
     """
     topo = merge_topology(info.garments)
     lines = [
         f"# Muslin rest mesh for shot {info.shot}: {len(topo.rest_positions)} vertices",
         f"o {info.shot}",
     ]
-    lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in topo.rest_positions]
+    rest = topo.rest_positions / info.meters_per_unit
+    lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in rest]
     vt_offset = 0
-    vt_offsets: list[int | None] = []
+    corners: list[np.ndarray | None] = []   # per garment, each corner's 1-based vt
     for g in info.garments:
-        if g.uvs is None:
-            vt_offsets.append(None)
+        uv = g.corner_uvs()
+        if uv is None:
+            corners.append(None)
             continue
-        lines += [f"vt {u:.9g} {v:.9g}" for u, v in np.asarray(g.uvs, np.float64)]
-        vt_offsets.append(vt_offset)
-        vt_offset += len(g.uvs)
-    for g, v_off, vt_off in zip(info.garments, topo.offsets[:-1], vt_offsets):
+        table, rows = uv
+        lines += [f"vt {u:.9g} {v:.9g}" for u, v in np.asarray(table, np.float64)]
+        corners.append(np.asarray(rows, np.int64) + vt_offset + 1)
+        vt_offset += len(table)
+    for g, v_off, uv in zip(info.garments, topo.offsets[:-1], corners):
         lines.append(f"g {g.name}")
-        f = np.asarray(g.faces, np.int64)
-        if vt_off is None:
-            lines += [f"f {a} {b} {c}" for a, b, c in f + v_off + 1]
+        counts, flat = g.polygons()
+        fv = np.asarray(flat, np.int64) + v_off + 1
+        ends = np.cumsum(counts)
+        if uv is None:
+            tokens = fv.astype(str)
         else:
-            fv, ft = f + v_off + 1, f + vt_off + 1
-            lines += [f"f {a}/{ta} {b}/{tb} {c}/{tc}" for (a, b, c), (ta, tb, tc) in zip(fv, ft)]
+            tokens = np.char.add(np.char.add(fv.astype(str), "/"), uv.astype(str))
+        lines += ["f " + " ".join(face) for face in np.split(tokens, ends[:-1])]
     return "\n".join(lines) + "\n"
 
 
@@ -113,7 +123,10 @@ class Pc2Exporter(FileExporter):
 
     def _write(self, data: FrameData) -> None:
         assert self._fp is not None
+        assert self.info is not None
         for p in data.positions:
+            # in the file unit, so that the cache applies to the artist's mesh unchanged
+            p = np.asarray(p, np.float64) / self.info.meters_per_unit
             self._fp.write(np.ascontiguousarray(p, dtype="<f4").tobytes())
 
     def _finish(self) -> None:

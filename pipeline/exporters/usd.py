@@ -9,7 +9,10 @@ Layout::
             /<collider>     Xform with one xformOp:transform (time-sampled when it moves)
                 /geom       Sphere, Cube (scaled), Capsule, Plane or Mesh in the collider frame
 
-plus ``primvars:st`` (texCoord2f, vertex) when the garment has UVs and ``primvars:pinned``
+The faces are the artist's (quads and n-gons) where the garment came from a file, its vertex
+groups ``GeomSubset``s of family ``muslin:group`` and its weight maps float primvars, plus
+``primvars:st`` (texCoord2f: face-varying and indexed, seams kept, for a file's UVs; vertex
+for a grid's) when the garment has UVs and ``primvars:pinned``
 (int 0/1 per vertex) so that importers which ignore point subsets (Blender turns primvars into
 attributes) still see the pins. Positions arrive in metres and are written in stage units,
 ``p / meters_per_unit``, so that ``metersPerUnit`` metadata and values agree. Time code ``t``
@@ -97,11 +100,11 @@ class UsdExporter(FileExporter):
         for i, (g, ident) in enumerate(zip(info.garments, idents)):
             mesh = UsdGeom.Mesh.Define(stage, root.GetPath().AppendChild(ident))
             mesh.GetPrim().SetCustomDataByKey("muslin:garment", g.name)
-            faces = np.asarray(g.faces, np.int32)
+            counts, indices = g.polygons()
             n = len(g.rest_positions)
-            mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(faces), 3, np.int32)))
-            mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(faces.reshape(-1)))
-            # Cloth is a triangle soup to be shown as is, never Catmull-Clark smoothed.
+            mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(counts.astype(np.int32)))
+            mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(indices.astype(np.int32)))
+            # Cloth is shown as simulated, never Catmull-Clark smoothed.
             mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
             mesh.CreateDoubleSidedAttr(True)
             # Rest state as the default (untimed) value: what a reader sees without a time code.
@@ -113,11 +116,29 @@ class UsdExporter(FileExporter):
             mesh.CreateDisplayColorAttr([_COLORS[i % len(_COLORS)]])
 
             primvars = UsdGeom.PrimvarsAPI(mesh)
-            if g.uvs is not None:
+            if g.uv_values is not None and g.face_counts is not None:
+                # face-varying, indexed: the artist's UV table and each corner's row (seams)
+                st = primvars.CreatePrimvar(
+                    "st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying
+                )
+                st.Set(Vt.Vec2fArray.FromNumpy(np.asarray(g.uv_values, np.float32)))
+                st.SetIndices(Vt.IntArray.FromNumpy(np.asarray(g.uv_indices, np.int32)))
+            elif g.uvs is not None:
                 st = primvars.CreatePrimvar(
                     "st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.vertex
                 )
                 st.Set(Vt.Vec2fArray.FromNumpy(np.asarray(g.uvs, np.float32)))
+            for name, members in sorted(g.groups.items()):
+                ident = usd_identifier(name)
+                if ident == "pinned":
+                    ident = "group_pinned"
+                UsdGeom.Subset.CreateGeomSubset(
+                    mesh, ident, UsdGeom.Tokens.point,
+                    Vt.IntArray.FromNumpy(np.asarray(members, np.int32)), "muslin:group")
+            for name, values in sorted(g.maps.items()):
+                primvars.CreatePrimvar(
+                    usd_identifier(name), Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex
+                ).Set(Vt.FloatArray.FromNumpy(np.asarray(values, np.float32)))
             pinned = np.asarray(g.pinned, np.int32).reshape(-1)
             UsdGeom.Subset.CreateGeomSubset(
                 mesh, "pinned", UsdGeom.Tokens.point, Vt.IntArray.FromNumpy(pinned), "pinned"

@@ -1,16 +1,26 @@
-"""Loading garment rest meshes from OBJ (via meshio) or USD (via usd-core).
+"""Loading garment rest meshes from OBJ (read here), USD (via usd-core) or other polygon
+formats (via meshio).
 
-The result is a ``LoadedMesh`` of plain read-only numpy arrays. Loading also checks that the
-mesh is usable as cloth: at least one face, finite coordinates, face indices in range, no
-repeated vertex within a face, no edge shared by more than two faces, no zero-area triangle and
-no vertex that belongs to no face (it would get no mass). Anything else raises ``MeshError``.
+The result is a ``LoadedMesh`` of plain read-only numpy arrays that keeps what the artist made:
+the vertex order, the faces with their sizes in file order (quads and n-gons), the texture
+coordinates per face corner (so UV seams survive), named vertex groups (USD ``GeomSubset``s,
+OBJ ``g`` groups), weight maps (USD float primvars), loose edges (OBJ ``l`` lines, the sewing
+edges of Blender) and the file's units and up axis. The simulation gets a triangulation of the
+faces, in metres with z up.
+
+OBJ files are parsed here rather than by meshio: meshio stores ``vt`` per vertex (it refuses
+seams), and drops groups and ``l`` lines.
+
+Loading also checks that the mesh is usable as cloth: at least one face, finite coordinates,
+face indices in range, no repeated vertex within a face, no edge shared by more than two
+faces, no zero-area triangle and no vertex that belongs to no face (it would get no mass).
+Anything else raises ``MeshError``.
 """
 
 from __future__ import annotations
 
 import os
-import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -22,31 +32,98 @@ class MeshError(Exception):
     """A mesh file is missing, unreadable, or not a usable cloth mesh."""
 
 
+def y_up_to_z_up(p: np.ndarray) -> np.ndarray:
+    """Rotate Y-up coordinates (..., 3) into Z-up ones: +90° about x, ``(x, y, z) -> (x, -z,
+    y)`` (a proper rotation: windings and normals stay right)."""
+    p = np.asarray(p, np.float64)
+    return np.stack([p[..., 0], -p[..., 2], p[..., 1]], axis=-1)
+
+
+def z_up_to_y_up(p: np.ndarray) -> np.ndarray:
+    """The inverse of ``y_up_to_z_up``: ``(x, y, z) -> (x, z, -y)``."""
+    p = np.asarray(p, np.float64)
+    return np.stack([p[..., 0], p[..., 2], -p[..., 1]], axis=-1)
+
+
 @dataclass(frozen=True)
 class LoadedMesh:
-    """A garment rest mesh.
+    """A garment rest mesh as the artist made it, with the triangulation the solver uses.
 
     Attributes
     ----------
     vertices : ndarray, shape (n, 3), float64
-        Rest positions in m (world space for USD; ``scale`` applied).
+        Rest positions in m with z up: file coordinates times ``meters_per_unit`` (after the
+        USD local-to-world transform), a Y-up file rotated by ``y_up_to_z_up``.
+    face_counts : ndarray, shape (F,), int64
+        Vertex count of each face, in file order.
+    face_indices : ndarray, shape (C,), int64
+        The faces' vertex indices, face after face (C = sum of ``face_counts``).
     triangles : ndarray, shape (m, 3), int64
         All faces triangulated, in face order: a triangle as is, a quad ``(a, b, c, d)`` as
         ``(a, b, c), (a, c, d)``, an n-gon as the fan ``(v0, vi, vi+1)``.
+    triangle_corners : ndarray, shape (m, 3), int64
+        For each triangle corner, its face corner (index into ``face_indices``).
     quads : ndarray, shape (q, 4), int64
         The faces that were quads in the file (possibly ``(0, 4)``).
     uvs : ndarray, shape (n, 2), float64, or None
         Per-vertex texture coordinates, only when every face corner of a vertex carries the
-        same UV (otherwise UVs are seams-split and cannot be stored per vertex).
+        same UV (no seams).
+    uv_values : ndarray, shape (k, 2), float64, or None
+        The texture-coordinate table (OBJ ``vt``, the USD ``st`` values).
+    uv_indices : ndarray, shape (C,), int64, or None
+        Each face corner's row of ``uv_values``: face-varying UVs, seams included.
+    groups : dict of str to ndarray (k,) int64
+        Named vertex groups, sorted vertex indices.
+    maps : dict of str to ndarray (n,) float64
+        Named per-vertex weight maps.
+    loose_edges : ndarray, shape (e, 2), int64
+        Edges that belong to no face (OBJ ``l`` lines), in file order.
+    meters_per_unit : float
+        Size of the file unit in m (the scale applied to the file coordinates).
+    up_axis : str
+        ``"Z"`` or ``"Y"``: the file's up axis.
     """
 
     vertices: np.ndarray
+    face_counts: np.ndarray
+    face_indices: np.ndarray
     triangles: np.ndarray
+    triangle_corners: np.ndarray
     quads: np.ndarray
     uvs: np.ndarray | None = None
+    uv_values: np.ndarray | None = None
+    uv_indices: np.ndarray | None = None
+    groups: dict = field(default_factory=dict)
+    maps: dict = field(default_factory=dict)
+    loose_edges: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
+    meters_per_unit: float = 1.0
+    up_axis: str = "Z"
+
+    def corner_uvs(self) -> np.ndarray | None:
+        """UVs per triangle corner (m, 3, 2), seams kept, or None without UVs."""
+        if self.uv_values is None:
+            return None
+        return self.uv_values[self.uv_indices[self.triangle_corners]]
 
 
-def load_mesh(path: Path, prim: str | None = None, scale: float = 1.0) -> LoadedMesh:
+@dataclass
+class _Raw:
+    """What a reader found, in file units and axes."""
+
+    points: np.ndarray
+    counts: np.ndarray
+    indices: np.ndarray
+    uv_values: np.ndarray | None = None
+    uv_indices: np.ndarray | None = None
+    groups: dict = field(default_factory=dict)
+    maps: dict = field(default_factory=dict)
+    loose_edges: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
+    meters_per_unit: float | None = None
+    up_axis: str | None = None
+
+
+def load_mesh(path: Path, prim: str | None = None, scale: float | None = None,
+              up_axis: str | None = None) -> LoadedMesh:
     """Load and check a garment mesh.
 
     Parameters
@@ -57,9 +134,13 @@ def load_mesh(path: Path, prim: str | None = None, scale: float = 1.0) -> Loaded
     prim : str, optional
         USD only: path of the ``UsdGeom.Mesh`` prim; default the first mesh prim in traversal
         order.
-    scale : float
-        Uniform scale applied to the vertices (after the USD local-to-world transform), e.g.
-        0.01 for a file authored in cm.
+    scale : float, optional
+        Size of the file unit in m, e.g. 0.01 for a file authored in cm. Default: the USD
+        stage's authored ``metersPerUnit`` (a stage without one is taken as metres, as Muslin
+        writes them), 1 for other files.
+    up_axis : "Y" or "Z", optional
+        The file's up axis. Default: the USD stage's authored ``upAxis``, else Z (USD's own
+        fallback is Y; Muslin's stages always author it).
 
     Raises
     ------
@@ -74,29 +155,24 @@ def load_mesh(path: Path, prim: str | None = None, scale: float = 1.0) -> Loaded
     is_usd = path.suffix.lower() in USD_SUFFIXES
     if prim is not None and not is_usd:
         raise MeshError(f"'prim' only applies to USD files, not {path.name}")
-    if is_usd:
-        vertices, faces, corner_uvs = _read_usd(path, prim)
-    else:
-        vertices, faces, corner_uvs = _read_meshio(path)
-    return _build(path, vertices * float(scale), faces, corner_uvs)
+    raw = _read_usd(path, prim) if is_usd else _read_meshio(path)
+    mpu = float(scale) if scale is not None else (raw.meters_per_unit or 1.0)
+    up = up_axis or raw.up_axis or "Z"
+    points = raw.points * mpu
+    if up == "Y":
+        points = y_up_to_z_up(points)
+    return _build(path, points, raw, mpu, up)
 
 
 # --------------------------------------------------------------------------- readers
-def _read_meshio(path: Path) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray] | None]:
-    """Vertices, polygon blocks ``(k, s)`` and (OBJ only) per-corner UV blocks."""
+def _read_meshio(path: Path) -> _Raw:
+    """A non-USD file: OBJ by ``_read_obj``, any other polygon format by meshio."""
+    if path.suffix.lower() == ".obj":
+        return _read_obj(path)
     import meshio
 
-    obj = _scan_obj(path) if path.suffix.lower() == ".obj" else None
     try:
-        if obj is not None and obj.n_vt not in (0, obj.n_v):
-            # meshio stores ``vt`` as point data and refuses a table whose length differs from
-            # the vertex count (UV seams), so it reads a copy without ``vt`` lines.
-            with tempfile.TemporaryDirectory() as tmp:
-                copy = Path(tmp) / path.name
-                copy.write_text("".join(obj.lines_without_vt), encoding="utf-8")
-                mesh = meshio.read(copy)
-        else:
-            mesh = meshio.read(path)
+        mesh = meshio.read(path)
     except Exception as exc:  # meshio raises many types; all mean "cannot read this file"
         raise MeshError(f"cannot read mesh {path}: {exc}") from exc
     points = np.asarray(mesh.points)
@@ -104,75 +180,87 @@ def _read_meshio(path: Path) -> tuple[np.ndarray, list[np.ndarray], list[np.ndar
         raise MeshError(f"{path}: no vertices found")
     if points.ndim != 2 or points.shape[1] < 3 or points.dtype == object:
         raise MeshError(f"{path}: vertices must have 3 coordinates")
-    faces = [
-        np.asarray(block.data, dtype=np.int64)
-        for block in mesh.cells
-        if block.type in ("triangle", "quad") or block.type.startswith("polygon")
-    ]
-    corner_uvs = obj.corner_uvs(faces) if obj is not None else None
-    return points[:, :3].astype(np.float64), faces, corner_uvs
+    blocks = [np.asarray(b.data, dtype=np.int64) for b in mesh.cells
+              if b.type in ("triangle", "quad") or b.type.startswith("polygon")]
+    blocks = [b for b in blocks if len(b)]
+    counts = np.concatenate([np.full(len(b), b.shape[1]) for b in blocks] or [[]])
+    indices = np.concatenate([b.ravel() for b in blocks] or [[]])
+    return _Raw(points[:, :3].astype(np.float64), counts.astype(np.int64),
+                indices.astype(np.int64))
 
 
-@dataclass(frozen=True)
-class _ObjScan:
-    """What meshio drops from an OBJ: the ``vt`` table and each face corner's ``vt`` index."""
-
-    n_v: int
-    n_vt: int
-    vt: np.ndarray  # (n_vt, 2)
-    face_vt: list[list[int]] | None  # per face, 0-based; None if some corner has no vt
-    lines_without_vt: list[str]
-
-    def corner_uvs(self, faces: list[np.ndarray]) -> list[np.ndarray] | None:
-        """UVs per face corner in meshio's face order (file order), or None."""
-        if self.face_vt is None or self.n_vt == 0:
-            return None
-        if len(self.face_vt) != sum(len(f) for f in faces):
-            return None
-        out, start = [], 0
-        for block in faces:
-            idx = np.array(self.face_vt[start:start + len(block)], dtype=np.int64)
-            start += len(block)
-            if idx.shape != block.shape or idx.min() < 0 or idx.max() >= self.n_vt:
-                return None
-            out.append(self.vt[idx])
-        return out
+def _obj_index(token: str, count: int) -> int:
+    """A 0-based index from an OBJ index token (1-based, or negative: relative to the end)."""
+    k = int(token)
+    return k - 1 if k > 0 else count + k
 
 
-def _scan_obj(path: Path) -> _ObjScan:
-    n_v = 0
+def _read_obj(path: Path) -> _Raw:
+    """Vertices, faces (file order), per-corner ``vt`` indices, groups and ``l`` edges."""
+    v: list[list[float]] = []
     vt: list[list[float]] = []
-    face_vt: list[list[int]] | None = []
-    kept: list[str] = []
+    counts: list[int] = []
+    indices: list[int] = []
+    corner_vt: list[int] = []
+    all_have_vt = True
+    face_groups: dict[str, list[int]] = {}
+    current: list[str] = []
+    loose: list[tuple[int, int]] = []
     try:
         with open(path, encoding="utf-8", errors="replace") as fh:
             for line in fh:
                 parts = line.split()
-                tag = parts[0] if parts else ""
-                if tag == "vt":
-                    vt.append([float(x) for x in parts[1:3]])
+                if not parts:
                     continue
-                kept.append(line)
+                tag = parts[0]
                 if tag == "v":
-                    n_v += 1
-                elif tag == "f" and face_vt is not None:
+                    v.append([float(c) for c in parts[1:4]])
+                    if len(v[-1]) != 3:
+                        raise MeshError(f"{path}: vertices must have 3 coordinates")
+                elif tag == "vt":
+                    vt.append([float(c) for c in parts[1:3]])
+                    if len(vt[-1]) != 2:
+                        raise MeshError(f"{path}: texture coordinates need at least u and v")
+                elif tag == "f":
                     corners = [c.split("/") for c in parts[1:]]
-                    if any(len(c) < 2 or not c[1] for c in corners):
-                        face_vt = None
+                    counts.append(len(corners))
+                    indices += [_obj_index(c[0], len(v)) for c in corners]
+                    if all(len(c) > 1 and c[1] for c in corners):
+                        corner_vt += [_obj_index(c[1], len(vt)) for c in corners]
                     else:
-                        face_vt.append([int(c[1]) - 1 for c in corners])
+                        all_have_vt = False
+                    for name in current:
+                        face_groups.setdefault(name, []).append(len(counts) - 1)
+                elif tag == "g":
+                    current = [name for name in parts[1:] if name != "default"]
+                elif tag == "l":
+                    chain = [_obj_index(c.split("/")[0], len(v)) for c in parts[1:]]
+                    loose += list(zip(chain[:-1], chain[1:]))
     except (OSError, ValueError) as exc:
         raise MeshError(f"cannot read mesh {path}: {exc}") from exc
-    if vt and any(len(t) != 2 for t in vt):
-        raise MeshError(f"{path}: texture coordinates need at least u and v")
-    table = np.array(vt, dtype=np.float64).reshape(-1, 2)
-    return _ObjScan(n_v, len(vt), table, face_vt, kept)
+    if not v:
+        raise MeshError(f"{path}: no vertices found")
+    counts_a = np.array(counts, np.int64)
+    indices_a = np.array(indices, np.int64)
+    uv_values = uv_indices = None
+    if vt and all_have_vt and counts:
+        uv_values = np.array(vt, np.float64)
+        uv_indices = np.array(corner_vt, np.int64)
+        if uv_indices.min() < 0 or uv_indices.max() >= len(vt):
+            raise MeshError(f"{path}: texture coordinate index out of range 1..{len(vt)}")
+    starts = np.concatenate([[0], np.cumsum(counts_a)])
+    groups = {}
+    for name, faces in face_groups.items():
+        members = [indices_a[starts[f]:starts[f + 1]] for f in faces]
+        groups[name] = np.unique(np.concatenate(members))
+    return _Raw(np.array(v, np.float64), counts_a, indices_a, uv_values, uv_indices, groups,
+                {}, np.array(loose, np.int64).reshape(-1, 2))
 
 
-def _read_usd(
-    path: Path, prim_path: str | None
-) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray] | None]:
-    """Points (world space), faces and per-corner UVs of a ``UsdGeom.Mesh`` at default time."""
+def _read_usd(path: Path, prim_path: str | None) -> _Raw:
+    """A ``UsdGeom.Mesh`` at default time: points (world space, stage units), faces, ``st``,
+    point and face ``GeomSubset``s as vertex groups, float primvars as maps, and the stage's
+    authored ``metersPerUnit`` and ``upAxis``."""
     from pxr import Usd, UsdGeom
 
     try:
@@ -207,66 +295,78 @@ def _read_usd(
     m = np.asarray(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(time), dtype=np.float64)
     homo = np.hstack([points, np.ones((len(points), 1))]) @ m
     points = homo[:, :3] / homo[:, 3:4]
+    raw = _Raw(points, counts, indices)
+    raw.uv_values, raw.uv_indices = _usd_uvs(mesh, time, len(points), indices)
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    for subset in UsdGeom.Subset.GetAllGeomSubsets(mesh):
+        elements = np.asarray(subset.GetIndicesAttr().Get(time) or [], np.int64)
+        kind = subset.GetElementTypeAttr().Get()
+        if kind == UsdGeom.Tokens.face:
+            if elements.size and (elements.min() < 0 or elements.max() >= len(counts)):
+                raise MeshError(f"{path}: GeomSubset {subset.GetPrim().GetName()} names a "
+                                "face out of range")
+            elements = np.concatenate([indices[starts[f]:starts[f + 1]] for f in elements]
+                                      or [np.zeros(0, np.int64)])
+        raw.groups[subset.GetPrim().GetName()] = np.unique(elements)
+    for primvar in UsdGeom.PrimvarsAPI(prim).GetPrimvars():
+        type_name = str(primvar.GetTypeName())
+        interp = primvar.GetInterpolation()
+        if (type_name in ("float[]", "double[]")
+                and interp in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying)):
+            values = primvar.ComputeFlattened(time)
+            if values is not None and len(values) == len(points):
+                raw.maps[primvar.GetPrimvarName()] = np.asarray(values, np.float64)
+    if UsdGeom.StageHasAuthoredMetersPerUnit(stage):
+        raw.meters_per_unit = float(UsdGeom.GetStageMetersPerUnit(stage))
+    if stage.HasAuthoredMetadata(UsdGeom.Tokens.upAxis):
+        raw.up_axis = "Y" if UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.y else "Z"
+    return raw
 
-    corner_uv = _usd_corner_uvs(mesh, time, len(points), indices)
-    faces: list[np.ndarray] = []
-    corner_uvs: list[np.ndarray] | None = [] if corner_uv is not None else None
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    for size in np.unique(counts):
-        sel = starts[counts == size][:, None] + np.arange(size)
-        faces.append(indices[sel])
-        if corner_uvs is not None:
-            corner_uvs.append(corner_uv[sel])
-    return points, faces, corner_uvs
 
-
-def _usd_corner_uvs(mesh, time, n_points: int, indices: np.ndarray) -> np.ndarray | None:
-    """UVs per face corner from the ``st`` primvar (vertex/varying/faceVarying), else None."""
+def _usd_uvs(mesh, time, n_points: int, indices: np.ndarray):
+    """(values (k, 2), per-corner index (C,)) from the ``st`` primvar, or (None, None)."""
     from pxr import UsdGeom
 
     primvar = UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar("st")
     if not primvar or not primvar.HasValue():
-        return None
-    values = primvar.ComputeFlattened(time)
+        return None, None
+    values = primvar.Get(time)
     if values is None:
-        return None
+        return None, None
     values = np.asarray(values, dtype=np.float64).reshape(len(values), -1)[:, :2]
+    own = primvar.GetIndices(time) if primvar.IsIndexed() else None
+    elements = np.asarray(own, np.int64) if own is not None else np.arange(len(values))
     interp = primvar.GetInterpolation()
-    if interp in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying) and len(values) == n_points:
-        return values[indices]
-    if interp == UsdGeom.Tokens.faceVarying and len(values) == len(indices):
-        return values
-    return None
+    if interp in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying) and len(elements) == n_points:
+        return values, elements[indices]
+    if interp == UsdGeom.Tokens.faceVarying and len(elements) == len(indices):
+        return values, elements
+    return None, None
 
 
 # --------------------------------------------------------------------------- checks
-def _build(
-    path: Path,
-    vertices: np.ndarray,
-    faces: list[np.ndarray],
-    corner_uvs: list[np.ndarray] | None,
-) -> LoadedMesh:
+def _build(path: Path, vertices: np.ndarray, raw: _Raw, mpu: float, up: str) -> LoadedMesh:
     n = len(vertices)
-    faces = [f for f in faces if len(f)]
-    if n == 0 or not faces:
+    counts, flat = raw.counts, raw.indices
+    if n == 0 or not len(counts):
         raise MeshError(f"{path}: no faces found")
+    if np.any(counts < 3):
+        raise MeshError(f"{path}: a face has fewer than 3 vertices")
     if not np.all(np.isfinite(vertices)):
         raise MeshError(f"{path}: vertex coordinates contain NaN or inf")
-    for f in faces:
-        if f.min() < 0 or f.max() >= n:
-            raise MeshError(
-                f"{path}: face vertex index out of range 0..{n - 1} "
-                "(relative/negative OBJ indices are not supported)"
-            )
-        s = np.sort(f, axis=1)
-        if np.any(s[:, 1:] == s[:, :-1]):
-            raise MeshError(f"{path}: a face repeats a vertex (degenerate face)")
-
-    # Manifoldness on the polygon edges (quad diagonals are interior, not counted).
-    edges = np.concatenate(
-        [np.stack([f, np.roll(f, -1, axis=1)], axis=-1).reshape(-1, 2) for f in faces]
-    )
-    edges.sort(axis=1)
+    if flat.min() < 0 or flat.max() >= n:
+        raise MeshError(f"{path}: face vertex index out of range 0..{n - 1}")
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    face_of = np.repeat(np.arange(len(counts)), counts)
+    # each corner's successor in its face, for the polygon edges
+    nxt = np.arange(len(flat)) + 1
+    last = starts + counts - 1
+    nxt[last] = starts
+    pair = np.stack([flat, flat[nxt]], axis=1)
+    if np.any(pair[:, 0] == pair[:, 1]) or _repeats_in_face(flat, face_of):
+        raise MeshError(f"{path}: a face repeats a vertex (degenerate face)")
+    # Manifoldness on the polygon edges (the diagonals of the triangulation are interior).
+    edges = np.sort(pair, axis=1)
     _, edge_count = np.unique(edges, axis=0, return_counts=True)
     if np.any(edge_count > 2):
         raise MeshError(
@@ -274,12 +374,20 @@ def _build(
             "than two faces"
         )
     used = np.zeros(n, dtype=bool)
-    for f in faces:
-        used[f.ravel()] = True
+    used[flat] = True
     if not used.all():
         raise MeshError(f"{path}: {int(n - used.sum())} vertex/vertices belong to no face")
+    loose = raw.loose_edges
+    if loose.size and (loose.min() < 0 or loose.max() >= n):
+        raise MeshError(f"{path}: loose edge vertex index out of range 0..{n - 1}")
 
-    tris = np.concatenate([_fan(f) for f in faces])
+    # fan of each face: corners (s, s + i, s + i + 1), i = 1 .. count - 2
+    k = counts - 2
+    tri_face = np.repeat(np.arange(len(counts)), k)
+    i = np.arange(k.sum()) - np.repeat(np.cumsum(k) - k, k) + 1
+    s = starts[tri_face]
+    corners = np.stack([s, s + i, s + i + 1], axis=1)
+    tris = flat[corners]
     e1 = vertices[tris[:, 1]] - vertices[tris[:, 0]]
     e2 = vertices[tris[:, 2]] - vertices[tris[:, 0]]
     area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
@@ -287,25 +395,34 @@ def _build(
     if np.any(area <= 1e-12 * extent**2):
         raise MeshError(f"{path}: {int(np.sum(area <= 1e-12 * extent**2))} zero-area triangle(s)")
 
-    quads = np.concatenate([f for f in faces if f.shape[1] == 4] or [np.empty((0, 4), np.int64)])
-    uvs = _vertex_uvs(n, faces, corner_uvs) if corner_uvs is not None else None
-    for a in (vertices, tris, quads) + ((uvs,) if uvs is not None else ()):
+    quad_sel = starts[counts == 4][:, None] + np.arange(4)
+    quads = flat[quad_sel].reshape(-1, 4)
+    uvs = None
+    if raw.uv_values is not None:
+        uvs = _vertex_uvs(n, flat, raw.uv_values[raw.uv_indices])
+    for group, members in raw.groups.items():
+        if members.size and (members.min() < 0 or members.max() >= n):
+            raise MeshError(f"{path}: vertex group {group} names a vertex out of range")
+    arrays = [vertices, counts, flat, tris, corners, quads, loose, *raw.groups.values(),
+              *raw.maps.values()]
+    arrays += [a for a in (uvs, raw.uv_values, raw.uv_indices) if a is not None]
+    for a in arrays:
         a.flags.writeable = False
-    return LoadedMesh(vertices=vertices, triangles=tris, quads=quads, uvs=uvs)
+    return LoadedMesh(vertices=vertices, face_counts=counts, face_indices=flat, triangles=tris,
+                      triangle_corners=corners, quads=quads, uvs=uvs,
+                      uv_values=raw.uv_values, uv_indices=raw.uv_indices,
+                      groups=dict(raw.groups), maps=dict(raw.maps), loose_edges=loose,
+                      meters_per_unit=mpu, up_axis=up)
 
 
-def _fan(faces: np.ndarray) -> np.ndarray:
-    """Fan-triangulate polygons ``(k, s)`` into ``(k * (s - 2), 3)`` triangles, face by face."""
-    s = faces.shape[1]
-    i = np.arange(1, s - 1)
-    tri = np.stack([np.zeros_like(i), i, i + 1], axis=1)  # (s-2, 3) corner indices
-    return faces[:, tri].reshape(-1, 3).astype(np.int64)
+def _repeats_in_face(flat: np.ndarray, face_of: np.ndarray) -> bool:
+    """Whether some face names one vertex twice."""
+    key = np.stack([face_of, flat], axis=1)
+    return len(np.unique(key, axis=0)) != len(key)
 
 
-def _vertex_uvs(n: int, faces: list[np.ndarray], corner_uvs: list[np.ndarray]) -> np.ndarray | None:
+def _vertex_uvs(n: int, idx: np.ndarray, uv: np.ndarray) -> np.ndarray | None:
     """Per-vertex UVs if every corner of each vertex has the same UV, else None (seams)."""
-    idx = np.concatenate([f.ravel() for f in faces])
-    uv = np.concatenate([c.reshape(-1, 2) for c in corner_uvs])
     out = np.full((n, 2), np.nan)
     out[idx] = uv
     if not np.allclose(out[idx], uv, rtol=0.0, atol=1e-9):
@@ -313,4 +430,4 @@ def _vertex_uvs(n: int, faces: list[np.ndarray], corner_uvs: list[np.ndarray]) -
     return out
 
 
-__all__ = ["LoadedMesh", "MeshError", "load_mesh"]
+__all__ = ["LoadedMesh", "MeshError", "load_mesh", "y_up_to_z_up", "z_up_to_y_up"]

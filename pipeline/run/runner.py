@@ -269,7 +269,7 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
         work=integ.counters(),
         threads=threads.describe(), kernels=kernels.kernel_status(),
         written=written, per_frame=per_frame)
-    warnings = list(solver_warnings)
+    warnings = list(scene.warnings) + list(solver_warnings)
     unconverged = report["work"]["n_unconverged"]
     if unconverged:
         warnings.append(f"{unconverged} of {report['work']['n_steps']} steps did not "

@@ -18,16 +18,24 @@ import numpy as np
 
 from pipeline.config import ConfigError, ContinuumConfig, GarmentConfig, ShotConfig
 from pipeline.config.curves import make_translation, make_wind
-from pipeline.config.errors import KeyPath
-from pipeline.config.schema import pin_problems
-from pipeline.scene.info import GarmentTopology, ShotInfo
+from pipeline.io.meshes import LoadedMesh, z_up_to_y_up
+from pipeline.scene.garments import (
+    GarmentSource,
+    garment_problems,
+    garment_source,
+    seam_pairs,
+    size_warning,
+)
+from pipeline.scene.info import ColliderInfo, GarmentTopology, ShotInfo
 from pipeline.scene.mesh_files import MeshFiles
+from pipeline.scene.selectors import select_vertices, weight_map
 from solvers.fem import HingeBending
 from solvers.forces import AirDrag, ForceTerm, Gravity, SpringSet, Wind
 from solvers.integrators import Integrator, make_integrator
-from solvers.mesh import TriMesh, interior_hinges, mesh_springs, vertex_areas
+from solvers.mesh import TriMesh, interior_hinges, mesh_springs, seam_hinges, vertex_areas
 from solvers.model import ClothModel, PinGroup, Pins
 from solvers.monitor import StabilityMonitor
+from solvers.tethers import SoftPins, Stitches
 
 SPRING_SETS = ("structural", "shear", "bend")
 # the set whose stretch the monitor measures and the strain limiter bounds: shear and bend
@@ -42,7 +50,8 @@ class GarmentPart:
     name: str
     offset: int
     mesh: TriMesh
-    pinned: np.ndarray   # local vertex indices
+    pinned: np.ndarray   # local vertex indices (hard pins)
+    source: LoadedMesh | None = None   # the artist's mesh (faces, UVs, groups), if any
 
 
 @dataclass(frozen=True)
@@ -55,6 +64,9 @@ class Scene:
     wind: object | None
     colliders: tuple = ()   # ColliderInfo per rigid collider, for the exporters
     source: str = "<config>"   # the config file, for error messages
+    warnings: tuple[str, ...] = ()   # what the report should say about the scene
+    up_axis: str = "Z"   # the axes and units the caches are written in (the garments' files)
+    meters_per_unit: float = 1.0
 
     @property
     def term_names(self) -> list[str]:
@@ -69,18 +81,27 @@ class Scene:
         return (frame - self.config.frames.start) / self.config.fps
 
     def shot_info(self) -> ShotInfo:
+        """What the exporters are told: topology (the artist's faces, UVs and groups where
+        the garment came from a file), rest shapes and colliders in the cache axes
+        (``up_axis``; positions in m, ``meters_per_unit`` the file unit they write)."""
         cfg = self.config
         return ShotInfo(
             shot=cfg.shot, fps=float(cfg.fps), frame_start=cfg.frames.start,
             frame_end=cfg.frames.end,
-            garments=tuple(GarmentTopology(g.name, g.mesh.triangles.astype(np.int32),
-                                           g.mesh.rest, g.mesh.uvs, g.pinned)
-                           for g in self.garments),
-            colliders=self.colliders)
+            garments=tuple(_topology(g, self._to_cache) for g in self.garments),
+            up_axis=self.up_axis, meters_per_unit=self.meters_per_unit,
+            colliders=tuple(_collider_in(c, self._to_cache) for c in self.colliders)
+            if self.up_axis == "Y" else self.colliders)
+
+    def _to_cache(self, p: np.ndarray) -> np.ndarray:
+        """Simulation coordinates (z up) in the cache axes, m."""
+        return z_up_to_y_up(p) if self.up_axis == "Y" else p
 
     def split(self, x: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Per-garment views (n_g, 3) of merged positions."""
-        return tuple(x[g.offset:g.offset + g.mesh.n_vertices] for g in self.garments)
+        """Per-garment positions (n_g, 3) in m of merged positions, in the cache axes
+        (``up_axis``; views where that is the simulation's z up)."""
+        return tuple(self._to_cache(x[g.offset:g.offset + g.mesh.n_vertices])
+                     for g in self.garments)
 
     def make_integrator(self) -> Integrator:
         cfg = self.config
@@ -96,43 +117,146 @@ class Scene:
                               f"{cfg.integrator.name} cannot run this shot: {exc}") from exc
 
 
-def _garment_mesh(g: GarmentConfig, key: KeyPath, meshes: MeshFiles) -> TriMesh:
-    if g.grid is not None:
-        return g.grid.rest_mesh()
-    m = meshes.load(g.mesh, key + ("mesh",))
-    return TriMesh(m.vertices, m.triangles, m.quads, m.uvs)
+def _topology(g: GarmentPart, to_cache) -> GarmentTopology:
+    src = g.source
+    rest = to_cache(g.mesh.rest)
+    tris = g.mesh.triangles.astype(np.int32)
+    if src is None:
+        return GarmentTopology(g.name, tris, rest, g.mesh.uvs, g.pinned)
+    return GarmentTopology(g.name, tris, rest, g.mesh.uvs, g.pinned,
+                           face_counts=src.face_counts, face_indices=src.face_indices,
+                           uv_values=src.uv_values, uv_indices=src.uv_indices,
+                           groups=dict(src.groups), maps=dict(src.maps))
 
 
-def _garment_meshes(cfg: ShotConfig, meshes: MeshFiles, source: str) -> list[TriMesh]:
-    """Each garment's rest mesh, its pins checked against it; every problem of every garment
-    in one ``ConfigError``."""
+def _collider_in(c: ColliderInfo, to_cache) -> ColliderInfo:
+    """A collider's display shape and motion in the cache axes: the frame change C (a
+    rotation) maps world = R local + p to C world = (C R Cᵀ)(C local) + C p."""
+    C = to_cache(np.eye(3)).T          # columns: images of the unit vectors
+    params = {k: (C @ np.asarray(v) if k in ("center", "a", "b", "point", "normal") else
+                  C @ np.asarray(v) @ C.T if k == "rotation" else v)
+              for k, v in c.params.items()}
+    transform = None
+    if c.transform is not None:
+        def transform(t, f=c.transform):
+            R, p = f(t)
+            return C @ np.asarray(R) @ C.T, C @ np.asarray(p)
+    return ColliderInfo(c.name, c.kind, to_cache(c.vertices), c.faces, params, transform)
+
+
+def _garment_sources(cfg: ShotConfig, meshes: MeshFiles, source: str) -> list[GarmentSource]:
+    """Each garment's rest mesh with its groups and maps, its pins, maps and seams checked
+    against them; every problem of every garment in one ``ConfigError``."""
     out, errors = [], []
     for gi, g in enumerate(cfg.garments):
         key = ("garments", gi)
         try:
-            mesh = _garment_mesh(g, key, meshes)
+            src = garment_source(g, key, meshes)
         except ConfigError as exc:
             errors.append(exc)
             continue
-        errors += [cfg.error(key + ("pins",) + where, message, source)
-                   for where, message in pin_problems(g.pins, mesh)]
-        out.append(mesh)
+        errors += [cfg.error(key + where, message, source)
+                   for where, message in garment_problems(g, src)]
+        out.append(src)
     if errors:
         raise ConfigError.collect(errors)
     return out
 
 
-def _vertex_masses(g: GarmentConfig, mesh: TriMesh) -> np.ndarray:
-    mat = g.material
+def _vertex_masses(g: GarmentConfig, src: GarmentSource) -> np.ndarray:
+    mat, mesh = g.material, src.mesh
     if mat.vertex_mass is not None:
         return np.full(mesh.n_vertices, float(mat.vertex_mass))
     area = vertex_areas(mesh)
+    if mat.maps is not None and mat.maps.mass is not None:
+        area = area * weight_map(mat.maps.mass, src.selectable)
     density = mat.density if mat.density is not None else mat.mass / float(area.sum())
     return density * area
 
 
-def _spring_constants(g: GarmentConfig, mesh: TriMesh, edges: dict[str, np.ndarray],
+def _map_factor(g: GarmentConfig, src: GarmentSource, prop: str, elements: np.ndarray
+                ) -> np.ndarray | None:
+    """The mean over each element's vertices (k, s) of the map scaling ``prop``, or None."""
+    maps = g.material.maps
+    name = None if maps is None else getattr(maps, prop)
+    if name is None:
+        return None
+    return weight_map(name, src.selectable)[elements].mean(axis=1)
+
+
+def _pins(g: GarmentConfig, src: GarmentSource, offset: int, cfg: ShotConfig):
+    """(hard PinGroups, soft-pin terms, hard local indices) of one garment. A vertex named
+    by two pin entries follows the first that pins it exactly, else the first soft one."""
+    hard_groups, soft_terms, hard_all, soft_seen = [], [], [], []
+    for pin in g.pins:
+        idx = select_vertices(pin, src.selectable)   # not empty, in range: checked
+        soft, k = np.zeros(0, np.int64), np.zeros(0)
+        if pin.weights is not None:
+            w = weight_map(pin.weights, src.selectable)[idx]
+            soft_mask = (w > 0) & (w < 1)
+            soft, k = idx[soft_mask], w[soft_mask] * pin.stiffness
+            idx = idx[w >= 1]
+        taken = np.concatenate(hard_all) if hard_all else np.zeros(0, np.int64)
+        idx = np.setdiff1d(idx, taken)
+        keep = ~np.isin(soft, np.concatenate([taken, idx] + soft_seen))
+        soft, k = soft[keep], k[keep]
+        tr = (make_translation(pin.motion, cfg.frames.start, cfg.fps)
+              if pin.motion is not None else None)
+        if len(idx):
+            hard_all.append(idx)
+            hard_groups.append(PinGroup(idx + offset, tr, None if tr is None else tr.velocity))
+        if len(soft):
+            soft_seen.append(soft)
+            soft_terms.append(SoftPins(soft + offset, src.mesh.rest[soft], k,
+                                       pin.damping * k / pin.stiffness, tr,
+                                       None if tr is None else tr.velocity))
+    hard = np.sort(np.concatenate(hard_all)) if hard_all else np.zeros(0, np.int64)
+    return hard_groups, soft_terms, hard
+
+
+def _bend_rigidity(g: GarmentConfig) -> float | None:
+    """The material's bending rigidity in N·m (moduli or continuum), None for explicit
+    springs."""
+    mat = g.material
+    if mat.model == "continuum":
+        return (mat.continuum or ContinuumConfig()).parameters(mat.moduli)["bend"]
+    return None if mat.moduli is None else mat.moduli.bend
+
+
+def _sewing(g: GarmentConfig, src: GarmentSource, offset: int, n_total: int
+            ) -> list[ForceTerm]:
+    """The stitches of a garment's seams and the hinges that bend the cloth across them."""
+    pairs = seam_pairs(g, src)
+    if not len(pairs):
+        return []
+    sew = g.sewing
+    stiffness = 1000.0 if sew is None else sew.stiffness
+    cap = None if sew is None else sew.max_force
+    terms: list[ForceTerm] = [Stitches(pairs + offset, stiffness, cap, n_total)]
+    bend = _bend_rigidity(g)
+    hinges, wing_area = seam_hinges(src.mesh.triangles, pairs, src.mesh.rest)
+    if bend and len(hinges):
+        terms.append(HingeBending(hinges, src.mesh.rest, bend, rest_angle=0.0,
+                                  rest_area=wing_area, offset=offset))
+    return terms
+
+
+def _spring_constants(g: GarmentConfig, src: GarmentSource, edges: dict[str, np.ndarray],
                       mass: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """``_unmapped_spring_constants`` with ``material.maps`` applied: each spring's
+    stiffness times the mean of its map over its two vertices (structural by ``stretch``,
+    shear by ``shear``, bend by ``bend``); damping keeps its ratio to the stiffness."""
+    out = _unmapped_spring_constants(g, src.mesh, edges, mass)
+    for name, prop in (("structural", "stretch"), ("shear", "shear"), ("bend", "bend")):
+        factor = _map_factor(g, src, prop, edges[name]) if name in out else None
+        if factor is not None:
+            k, kd = out[name]
+            out[name] = (k * factor, kd * factor)
+    return out
+
+
+def _unmapped_spring_constants(g: GarmentConfig, mesh: TriMesh, edges: dict[str, np.ndarray],
+                               mass: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """(stiffness N/m, damping N·s/m) per spring of each set that is switched on.
 
     Explicit ``springs`` give the constants directly. ``moduli`` (per unit width) convert as
@@ -180,16 +304,49 @@ def _spring_constants(g: GarmentConfig, mesh: TriMesh, edges: dict[str, np.ndarr
     return out
 
 
-def _moduli_bending(g: GarmentConfig, mesh: TriMesh, offset: int) -> list[ForceTerm]:
+def _moduli_bending(g: GarmentConfig, src: GarmentSource, offset: int) -> list[ForceTerm]:
     """Bending of a spring garment whose material gives ``moduli``: discrete-shell hinges on
     its interior edges with the bending rigidity ``moduli.bend`` (N·m), so a flat sheet bent to
-    curvature κ stores ``½ bend κ²`` per unit area (``solvers.fem.HingeBending``)."""
+    curvature κ stores ``½ bend κ²`` per unit area (``solvers.fem.HingeBending``), scaled per
+    hinge by the ``bend`` map's mean over the hinge edge."""
+    mesh = src.mesh
     if g.material.moduli is None:
         return []
     hinges = interior_hinges(mesh.triangles)
     if not len(hinges):
         return []
-    return [HingeBending(hinges, mesh.rest, g.material.moduli.bend, offset=offset)]
+    factor = _map_factor(g, src, "bend", hinges[:, :2])
+    bend = g.material.moduli.bend * (1.0 if factor is None else factor)
+    return [HingeBending(hinges, mesh.rest, bend, offset=offset)]
+
+
+def _continuum(g: GarmentConfig, src: GarmentSource, offset: int) -> list[ForceTerm]:
+    """The membrane and hinges of a continuum garment, ``material.maps`` scaling the
+    membrane per triangle (stretch: warp and weft; shear) and the hinges per hinge edge."""
+    from solvers.fem import continuum_terms
+
+    params = (g.material.continuum or ContinuumConfig()).parameters(g.material.moduli)
+    tris = src.mesh.triangles
+    scales = {"stretch_scale": _map_factor(g, src, "stretch", tris),
+              "shear_scale": _map_factor(g, src, "shear", tris),
+              "bend_scale": _map_factor(g, src, "bend", interior_hinges(tris)[:, :2])}
+    return continuum_terms(src.mesh, **params, offset=offset, **scales)
+
+
+def _cache_frame(cfg: ShotConfig, sources: list[GarmentSource]) -> tuple[str, float, list[str]]:
+    """(up axis, m per unit, warnings) of the caches: those of the garments' mesh files when
+    they agree (a cache then applies to the artist's mesh unchanged); metres, z up for grids
+    and patterns, or when files disagree (with a warning)."""
+    frames = {(s.loaded.up_axis, s.loaded.meters_per_unit) for s in sources
+              if s.loaded is not None and s.kind == "mesh"}
+    if len(frames) == 1:
+        up, mpu = frames.pop()
+        return up, mpu, []
+    if len(frames) > 1:
+        listed = ", ".join(f"{u} up at {m:g} m/unit" for u, m in sorted(frames))
+        return "Z", 1.0, [f"the garments' mesh files differ in units or axes ({listed}): "
+                          "caches are written in metres, z up"]
+    return "Z", 1.0, []
 
 
 def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
@@ -209,37 +366,32 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
         problems together), or a collider the solver cannot use.
     """
     meshes = MeshFiles(cfg, source)
-    garment_meshes = _garment_meshes(cfg, meshes, source)
+    sources = _garment_sources(cfg, meshes, source)
+    n_total = sum(s.mesh.n_vertices for s in sources)
+    up_axis, mpu, warnings = _cache_frame(cfg, sources)
     parts, rests, tris, quads, uvs, masses, pins = [], [], [], [], [], [], []
     springs: dict[str, list] = {name: [] for name in SPRING_SETS}
     continuum: list[ForceTerm] = []
+    tethers: list[ForceTerm] = []
     offset = 0
-    for g, mesh in zip(cfg.garments, garment_meshes, strict=True):
-        mass = _vertex_masses(g, mesh)
-        pinned = []
-        for pin in g.pins:
-            idx = pin.vertex_indices(mesh)   # not empty, in range: checked by pin_problems
-            # a vertex named by two pin entries (an edge and its corner) follows the first
-            idx = np.setdiff1d(idx, np.concatenate(pinned) if pinned else [])
-            pinned.append(idx)
-            if pin.motion is not None:
-                tr = make_translation(pin.motion, cfg.frames.start, cfg.fps)
-                pins.append(PinGroup(idx + offset, tr, tr.velocity))
-            else:
-                pins.append(PinGroup(idx + offset))
+    for g, src in zip(cfg.garments, sources, strict=True):
+        mesh = src.mesh
+        warning = size_warning(g, src)
+        if warning:
+            warnings.append(warning)
+        mass = _vertex_masses(g, src)
+        hard, soft, pinned = _pins(g, src, offset, cfg)
+        pins += hard
+        tethers += soft
         if g.material.model == "continuum":
-            from solvers.fem import continuum_terms
-
-            params = (g.material.continuum or ContinuumConfig()).parameters(g.material.moduli)
-            continuum.extend(continuum_terms(mesh, **params, offset=offset))
+            continuum.extend(_continuum(g, src, offset))
         else:
             edges = mesh_springs(mesh)
-            for name, (k, kd) in _spring_constants(g, mesh, edges, mass).items():
+            for name, (k, kd) in _spring_constants(g, src, edges, mass).items():
                 springs[name].append((edges[name] + offset, k, kd))
-            continuum.extend(_moduli_bending(g, mesh, offset))
-        parts.append(GarmentPart(g.name, offset,
-                                 mesh, np.sort(np.concatenate(pinned)) if pinned
-                                 else np.zeros(0, np.int64)))
+            continuum.extend(_moduli_bending(g, src, offset))
+        tethers += _sewing(g, src, offset, n_total)
+        parts.append(GarmentPart(g.name, offset, mesh, pinned, src.loaded))
         rests.append(mesh.rest)
         tris.append(mesh.triangles + offset)
         quads.append(mesh.quads + offset)
@@ -261,6 +413,7 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
             terms.append(SpringSet(name, e, l0, k, kd, n,
                                    limit_strain=name == STRAIN_LIMITED_SET))
     terms.extend(continuum)
+    terms.extend(tethers)
     if np.any(np.asarray(cfg.gravity) != 0):
         terms.append(Gravity(mass, cfg.gravity))
     wind = make_wind(cfg)
@@ -279,7 +432,8 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
                                                             source, meshes)
         terms.extend(extra)
     model = ClothModel(merged, mass, tuple(terms), pin_set, projections)
-    return Scene(cfg, model, tuple(parts), wind, collider_infos, str(source))
+    return Scene(cfg, model, tuple(parts), wind, collider_infos, str(source),
+                 tuple(warnings), up_axis, mpu)
 
 
 __all__ = ["Scene", "GarmentPart", "build_scene"]

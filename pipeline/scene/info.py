@@ -25,6 +25,16 @@ class GarmentTopology:
         Per-vertex texture coordinates [dimensionless], or None if the garment has none.
     pinned : ndarray, shape (k,), int
         Local indices of the pinned vertices; may be empty.
+    face_counts, face_indices : ndarray, shapes (F,) and (C,), int, or None
+        The artist's faces (quads, n-gons) in file order, which ``faces`` triangulates; None
+        where the triangles are the faces.
+    uv_values, uv_indices : ndarray, shapes (k, 2) float and (C,) int, or None
+        Face-varying texture coordinates: each face corner's row of ``uv_values`` (UV seams
+        kept); None without them.
+    groups : dict of str to ndarray (k,) int
+        Named vertex groups (local indices).
+    maps : dict of str to ndarray (n,) float
+        Named per-vertex weight maps.
     """
 
     name: str
@@ -32,6 +42,27 @@ class GarmentTopology:
     rest_positions: np.ndarray
     uvs: np.ndarray | None
     pinned: np.ndarray
+    face_counts: np.ndarray | None = None
+    face_indices: np.ndarray | None = None
+    uv_values: np.ndarray | None = None
+    uv_indices: np.ndarray | None = None
+    groups: dict = field(default_factory=dict)
+    maps: dict = field(default_factory=dict)
+
+    def polygons(self) -> tuple[np.ndarray, np.ndarray]:
+        """(face_counts (F,), face_indices (C,)): the artist's faces, else the triangles."""
+        if self.face_counts is not None:
+            return np.asarray(self.face_counts), np.asarray(self.face_indices)
+        f = np.asarray(self.faces)
+        return np.full(len(f), 3), f.reshape(-1)
+
+    def corner_uvs(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(uv table (k, 2), row per corner of ``polygons()`` (C,)) or None without UVs."""
+        if self.uv_values is not None and self.face_counts is not None:
+            return np.asarray(self.uv_values), np.asarray(self.uv_indices)
+        if self.uvs is None:
+            return None
+        return np.asarray(self.uvs), self.polygons()[1]
 
 
 @dataclass(frozen=True)
@@ -93,9 +124,11 @@ class ShotInfo:
     garments : tuple of GarmentTopology
         The garments, in the order their positions appear in :class:`FrameData`.
     up_axis : str
-        ``"Z"`` or ``"Y"``.
+        ``"Z"`` or ``"Y"``: the axes of the positions (rest and per frame); the caches of a
+        Y-up garment file are Y up so that they apply to it unchanged.
     meters_per_unit : float
-        Scene unit [m]; positions are always given in metres, this is metadata for viewers.
+        The unit files are written in [m] (the garment file's unit, so that a cache applies
+        to the artist's mesh unchanged); positions are always given in metres.
     colliders : tuple of ColliderInfo
         Rigid colliders to display (may be empty); frame f is at ``t = (f - frame_start) /
         fps`` of their ``transform``.

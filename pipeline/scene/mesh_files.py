@@ -7,9 +7,7 @@ does not load becomes the config's ``ConfigError`` at the entry's ``path`` key (
 
 from __future__ import annotations
 
-from pathlib import Path
-
-from pipeline.config import MeshConfig, ShotConfig
+from pipeline.config import MeshConfig, PatternConfig, ShotConfig
 from pipeline.config.errors import KeyPath
 from pipeline.io.meshes import LoadedMesh, MeshError, load_mesh
 
@@ -29,24 +27,46 @@ class MeshFiles:
     def __init__(self, cfg: ShotConfig, source: str = "<config>") -> None:
         self._cfg = cfg
         self._source = source
-        self._read: dict[tuple[Path, str | None, float], LoadedMesh | MeshError] = {}
+        self._read: dict[tuple, LoadedMesh | MeshError] = {}
+        self._patterns: dict[tuple, tuple | MeshError] = {}
 
     def load(self, mesh: MeshConfig, key: KeyPath) -> LoadedMesh:
         """The mesh of config entry ``mesh`` (at key path ``key``, e.g. ``("garments", 1,
-        "mesh")``), vertices in m (its ``scale`` applied).
+        "mesh")``), vertices in m with z up (its units and axes applied).
 
         Raises
         ------
         ConfigError
             At ``key + ("path",)`` if the file does not load as a cloth mesh.
         """
-        file = (mesh.path, mesh.prim, mesh.scale)
+        file = (mesh.path, mesh.prim, mesh.scale, mesh.up_axis)
         if file not in self._read:
             try:
                 self._read[file] = load_mesh(*file)
             except MeshError as exc:   # kept: an entry naming the same file gets it too
                 self._read[file] = exc
         found = self._read[file]
+        if isinstance(found, MeshError):
+            raise self._cfg.error(key + ("path",), str(found), self._source)
+        return found
+
+    def load_pattern(self, pattern: PatternConfig, key: KeyPath):
+        """(LoadedMesh, stitches) of a sewing-pattern entry (``pipeline.io.patterns``).
+
+        Raises
+        ------
+        ConfigError
+            At ``key + ("path",)`` if the file is not a pattern that can be meshed.
+        """
+        from pipeline.io.patterns import load_pattern
+
+        file = (pattern.path, pattern.edge_length)
+        if file not in self._patterns:
+            try:
+                self._patterns[file] = load_pattern(*file)
+            except MeshError as exc:
+                self._patterns[file] = exc
+        found = self._patterns[file]
         if isinstance(found, MeshError):
             raise self._cfg.error(key + ("path",), str(found), self._source)
         return found
