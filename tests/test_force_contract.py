@@ -112,11 +112,16 @@ def _wind_cases():
 
 
 def _membrane_cases():
-    mesh, x, v, _ = _sheet(4, shape=(4, 3))
-    return [Case(f"beta={beta}", Membrane(mesh.triangles, mesh.rest, warp=1000.0, weft=400.0,
-                                          shear=30.0, poisson=0.3, damping=beta, uvs=mesh.uvs),
+    mesh, x, v, rng = _sheet(4, shape=(4, 3))
+    m = len(mesh.triangles)
+    # per-triangle stiffness factors (weight maps) and per-corner UVs (a UV seam)
+    scaled = dict(stretch_scale=rng.uniform(0.3, 3.0, m), shear_scale=rng.uniform(0.3, 3.0, m),
+                  uvs=mesh.uvs[mesh.triangles] @ np.array([[0.0, 1.0], [-1.0, 0.0]]))
+    return [Case(f"beta={beta}{' scaled' if extra else ''}",
+                 Membrane(mesh.triangles, mesh.rest, warp=1000.0, weft=400.0, shear=30.0,
+                          poisson=0.3, damping=beta, **({"uvs": mesh.uvs} | extra)),
                  x, v, rest=mesh.rest, internal=True)
-            for beta in (0.05, 0.0)]
+            for beta in (0.05, 0.0) for extra in ({}, scaled)]
 
 
 def _hinge_cases():
