@@ -117,17 +117,22 @@ class Stitches(ForceTerm):
     wide-open seam pulls with at most F (Blender's maximum sewing force) and a nearly closed
     one as a stiff spring.
 
+    A damper ``f_i = -c (v_i - v_j)`` (dissipation ``½ c |v_i - v_j|²``, not capped) limits the
+    speed at which an open seam closes to about ``F / c``, so light edge vertices pulled by F
+    do not slam together.
+
     Parameters
     ----------
     pairs : (k, 2) vertex pairs to sew.
     stiffness : (k,) or scalar N/m, > 0.
     max_force : (k,) or scalar N, > 0, or None (no cap).
     n : vertex count.
+    damping : (k,) or scalar N·s/m, >= 0.
     """
 
     name = "sewing"
 
-    def __init__(self, pairs, stiffness, max_force, n):
+    def __init__(self, pairs, stiffness, max_force, n, damping=0.0):
         self.pairs = np.ascontiguousarray(pairs, np.int64).reshape(-1, 2)
         k = len(self.pairs)
         self.ks = np.broadcast_to(np.asarray(stiffness, np.float64), (k,)).copy()
@@ -140,7 +145,11 @@ class Stitches(ForceTerm):
         self.n = int(n)
         self._i, self._j = self.pairs[:, 0], self.pairs[:, 1]
         self._C = _scatter_matrix(self.n, self._i, self._j)
+        self.kd = np.broadcast_to(np.asarray(damping, np.float64), (k,)).copy()
+        if np.any(self.kd < 0):
+            raise ValueError("sewing: damping must be non-negative")
         self.pattern_x = _pair_pattern(self.pairs)
+        self.pattern_v = self.pattern_x if np.any(self.kd > 0) else None
 
     def _geometry(self, x):
         d = x[self._i] - x[self._j]
@@ -155,7 +164,22 @@ class Stitches(ForceTerm):
         d, r, capped = self._geometry(x)
         s = self.ks.copy()
         s[capped] = self.fmax[capped] / r[capped]
-        return self._C @ (-s[:, None] * d)
+        f = -s[:, None] * d
+        if self.pattern_v is not None:
+            f -= self.kd[:, None] * (v[self._i] - v[self._j])
+        return self._C @ f
+
+    def dissipation(self, x, v):
+        if self.pattern_v is None:
+            return 0.0
+        w = v[self._i] - v[self._j]
+        return 0.5 * float(np.sum(self.kd * np.einsum("ij,ij->i", w, w)))
+
+    def jacobian_v(self, x, v, t=0.0):
+        """``∂f_i/∂v_i = -c I`` per stitch (k, 3, 3)."""
+        if self.pattern_v is None:
+            return None
+        return np.broadcast_to(-self.kd[:, None, None] * _EYE, (len(self.kd), 3, 3)).copy()
 
     def energy(self, x, t=0.0):
         _, r, capped = self._geometry(x)
@@ -165,12 +189,22 @@ class Stitches(ForceTerm):
         return float(np.sum(e))
 
     def jacobian_x(self, x, v, t=0.0, exact=False):
-        """``∂f_i/∂x_i`` per stitch (k, 3, 3): ``-k I`` within the cap, ``-(F/r)(I - d̂ d̂ᵀ)``
-        beyond; both negative semi-definite, so the exact derivative is the assembled one."""
+        """``∂f_i/∂x_i`` per stitch (k, 3, 3): ``-k I`` within the cap.
+
+        Beyond it the exact derivative is ``-(F/r)(I - d̂ d̂ᵀ)``: no stiffness along the
+        stitch, so a linearized implicit step would carry the pair past closure by up to
+        ``F h² / m`` and a closing seam would rattle about closure at that amplitude. The
+        assembled matrix (``exact=False``) takes the secant ``-(F/r) I`` instead, the force
+        ``-(F/r) d`` read as a spring of stiffness F/r: a step then closes the gap at most
+        fully, as backward Euler does for a zero-length spring. Both are negative
+        semi-definite."""
         d, r, capped = self._geometry(x)
         J = np.broadcast_to(-self.ks[:, None, None] * _EYE, (len(r), 3, 3)).copy()
         if np.any(capped):
-            dh = d[capped] / r[capped, None]
-            J[capped] = -(self.fmax[capped] / r[capped])[:, None, None] * (
-                _EYE - dh[:, :, None] * dh[:, None, :])
+            secant = (self.fmax[capped] / r[capped])[:, None, None]
+            if exact:
+                dh = d[capped] / r[capped, None]
+                J[capped] = -secant * (_EYE - dh[:, :, None] * dh[:, None, :])
+            else:
+                J[capped] = -secant * _EYE
         return J

@@ -219,7 +219,10 @@ def _stitch_cases():
     gap = np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1)
     cap = k * gap * np.array([0.5, 2.0, 0.7, 3.0, 0.2])     # capped and uncapped stitches
     return [Case("uncapped", Stitches(pairs, k, None, mesh.n_vertices), x, v, internal=True),
-            Case("capped", Stitches(pairs, k, cap, mesh.n_vertices), x, v, internal=True)]
+            Case("capped", Stitches(pairs, k, cap, mesh.n_vertices), x, v, internal=True),
+            Case("capped, damped", Stitches(pairs, k, cap, mesh.n_vertices,
+                                            rng.uniform(0.1, 1.0, len(pairs))), x, v,
+                 internal=True)]
 
 
 CASES: dict[type, Callable[[], list[Case]]] = {

@@ -654,6 +654,9 @@ class SewingConfig(_Model):
     max_force: PositiveFloat | None = Field(None, description="Largest pull of one stitch in "
                                             "N (beyond stiffness * gap it stays constant); "
                                             "None = no limit.")
+    damping: NonNegativeFloat = Field(0.0, description="Damper on each stitch's relative "
+                                      "velocity in N*s/m: an open seam closes at about "
+                                      "max_force / damping m/s.")
     seams: tuple[SeamConfig, ...] = Field((), description="The seams; a pattern's stitches "
                                           "are added to them.")
 

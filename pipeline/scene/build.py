@@ -230,9 +230,12 @@ def _sewing(g: GarmentConfig, src: GarmentSource, offset: int, n_total: int
     if not len(pairs):
         return []
     sew = g.sewing
-    stiffness = 1000.0 if sew is None else sew.stiffness
-    cap = None if sew is None else sew.max_force
-    terms: list[ForceTerm] = [Stitches(pairs + offset, stiffness, cap, n_total)]
+    if sew is None:   # a pattern sewn with the defaults
+        from pipeline.config import SewingConfig
+
+        sew = SewingConfig()
+    terms: list[ForceTerm] = [Stitches(pairs + offset, sew.stiffness, sew.max_force, n_total,
+                                       sew.damping)]
     bend = _bend_rigidity(g)
     hinges, wing_area = seam_hinges(src.mesh.triangles, pairs, src.mesh.rest)
     if bend and len(hinges):
