@@ -279,22 +279,24 @@ def seam_hinges(triangles: np.ndarray, pairs: np.ndarray, rest: np.ndarray
 
     Returns
     -------
-    hinges : (h, 4) rows ``(e0, e1, o0, o1)`` as ``interior_hinges``, the edge on the first
-        vertices of the pairs, the wings each triangle's own vertex.
+    hinges : (h, 4) rows ``(e0, e1, o0, o1)`` as ``interior_hinges``, the edge on the lowest
+        vertex of each welded set, the wings each triangle's own vertex.
     wing_area : (h,) m², the sum of the two wings' rest areas (their triangles do not meet
         at rest while the seam is open).
     """
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
     t = np.asarray(triangles, np.int64)
     n = len(rest)
-    rep = np.arange(n)
     pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
-    for _ in range(len(pairs) + 1):      # chains of stitches weld onto one vertex
-        new = rep.copy()
-        new[pairs[:, 1]] = rep[pairs[:, 0]]
-        new = new[new]
-        if np.array_equal(new, rep):
-            break
-        rep = new
+    # chains and cycles of stitches (panel corners) weld onto one vertex: the first (lowest
+    # index) of their connected component
+    graph = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    first = np.full(label.max() + 1, n)
+    np.minimum.at(first, label, np.arange(n))
+    rep = first[label]
     welded = rep[t]
     local = np.array([[0, 1, 2], [1, 2, 0], [2, 0, 1]])
     e = welded[:, local[:, :2]].reshape(-1, 2)
@@ -307,9 +309,20 @@ def seam_hinges(triangles: np.ndarray, pairs: np.ndarray, rest: np.ndarray
     two = start[counts == 2]
     t0, t1 = tri[two], tri[two + 1]
     shared = (t[t0][:, :, None] == t[t1][:, None, :]).sum(axis=(1, 2))
-    new = shared < 2                   # the two triangles meet only once welded
+    # the two triangles meet only once welded, and traverse their common edge in opposite
+    # directions (consistently wound across the seam: a flat rest angle means flat)
+    new = (shared < 2) & ~_same_direction(welded[t0], welded[t1], key[two])
     two, t0, t1 = two[new], t0[new], t1[new]
     hinges = np.stack([key[two, 0], key[two, 1], opp[two], opp[two + 1]], axis=1)
     x = rest[t]
     area = 0.5 * np.linalg.norm(np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]), axis=1)
     return hinges, area[t0] + area[t1]
+
+
+def _same_direction(a: np.ndarray, b: np.ndarray, edge: np.ndarray) -> np.ndarray:
+    """Whether triangles a and b (h, 3) both traverse edge (h, 2) from edge[:, 0] to
+    edge[:, 1] (or both the other way)."""
+    def forward(t):
+        pos0 = np.argmax(t == edge[:, :1], axis=1)
+        return t[np.arange(len(t)), (pos0 + 1) % 3] == edge[:, 1]
+    return forward(a) == forward(b)

@@ -144,3 +144,37 @@ def test_stitches_hold_a_load_with_gap_f_over_k_and_cap_it():
     x[1, 2] = -0.5
     np.testing.assert_allclose(s.forces(x, np.zeros_like(x))[1], [0.0, 0.0, 5.0])
     assert s.energy(x) == pytest.approx(5.0 * 0.5 - 5.0**2 / 2000.0)
+
+
+def test_garmentcode_shirt_sews_closed_around_the_body_and_hangs_on_it(tmp_path):
+    """configs/shirt.yaml: the 18 stitches of GarmentCode's shirt pattern, 8-45 cm open at
+    rest, each closed to < 1 mm; the shirt hangs on the shoulders (its top at the body's
+    shoulder height, settled), outside the body."""
+    from pipeline.io.patterns import load_pattern
+
+    shot = load_shot(CONFIGS / "shirt.yaml")
+    (stitches,) = _terms(shot.scene, "sewing")
+    _, seams = load_pattern(CONFIGS / "patterns" / "shirt_mean_specification.json", 0.04)
+    assert len(seams) == 18
+    report = run_shot(shot, tmp_path)
+    assert report["status"] == "ok"
+    x = np.load(tmp_path / "shirt" / "shirt.npz")["positions"]
+    assert stitches.gaps(x[0]).max() > 0.4
+    opened = 0
+    for name, pairs in seams:                            # every stitch of every seam
+        gap = np.linalg.norm(x[:, pairs[:, 0]] - x[:, pairs[:, 1]], axis=2)
+        assert gap[-1].max() < 1e-3, name
+        opened += gap[0].max() > 0.05                    # the centre seams start closed
+    assert opened == 16
+    (contact,) = _terms(shot.scene, "contact")
+    body = contact.colliders[0]
+    assert body.signed_distance(x[-1], 1.0).min() > 0.0   # outside the body everywhere
+    # hanging on the shoulders: it fell from its placement (top 1.41 m) onto them, the top
+    # of the body's shoulders (|x| 12-18 cm from its axis) just below the shirt's neckline,
+    # and stays there
+    v = body.vertices
+    shoulders = v[(np.abs(v[:, 0]) > 0.12) & (np.abs(v[:, 0]) < 0.18), 2].max()
+    top = x[:, :, 2].max(axis=1)
+    assert top[0] - top[-1] > 0.03
+    assert 0.0 < top[-1] - shoulders < 0.04
+    assert abs(top[-1] - top[-6]) < 2e-3
