@@ -152,7 +152,12 @@ def test_usd_source_units_and_y_up_are_read_and_written_back(tmp_path):
     out = Usd.Stage.Open(str(tmp_path / "out" / "yup" / "yup.usdc"))
     assert UsdGeom.GetStageUpAxis(out) == UsdGeom.Tokens.y
     assert UsdGeom.GetStageMetersPerUnit(out) == 0.01
-    p = np.asarray(UsdGeom.Mesh(out.GetPrimAtPath("/yup/cloth")).GetPointsAttr().Get(4))
+    cloth = UsdGeom.Mesh(out.GetPrimAtPath("/yup/cloth"))
+    subsets = {s.GetPrim().GetName(): list(s.GetIndicesAttr().Get())
+               for s in UsdGeom.Subset.GetAllGeomSubsets(cloth)}
+    assert subsets == {"pinned": [6, 7, 8], "top": [6, 7, 8]}     # the group comes back
+    assert list(cloth.GetFaceVertexCountsAttr().Get()) == [4] * 4
+    p = np.asarray(cloth.GetPointsAttr().Get(4))
     np.testing.assert_allclose(p[[6, 7, 8]], pts[[6, 7, 8]], atol=1e-4)   # pinned, exactly
     # gravity pulls down the file's y axis, in the sheet's plane: the free rows sag, and
     # nothing leaves the plane z = 0
