@@ -81,6 +81,10 @@ def test_weighted_pin_group_holds_soft_vertices_softly_and_weight_one_exactly(tm
     model = shot.scene.model
     hard = np.flatnonzero(~model.free)
     assert hard.tolist() == [top[0], top[3]]
+    # the built garment keeps what later selections resolve on (its groups and maps)
+    selectable = shot.scene.garments[0].selectable
+    assert selectable.groups["top"].tolist() == top.tolist()
+    np.testing.assert_array_equal(selectable.maps["pin_weight"], w.astype(np.float32))
     (soft,) = [t for t in model.terms if isinstance(t, SoftPins)]
     assert soft.idx.tolist() == [top[1], top[2]]
     np.testing.assert_allclose(soft.ks, [12.5, 25.0])          # w * 50 N/m

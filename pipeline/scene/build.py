@@ -28,7 +28,7 @@ from pipeline.scene.garments import (
 )
 from pipeline.scene.info import ColliderInfo, GarmentTopology, ShotInfo
 from pipeline.scene.mesh_files import MeshFiles
-from pipeline.scene.selectors import select_vertices, weight_map
+from pipeline.scene.selectors import GarmentSelectable, select_vertices, weight_map
 from solvers.fem import HingeBending
 from solvers.forces import AirDrag, ForceTerm, Gravity, SpringSet, Wind
 from solvers.integrators import Integrator, make_integrator
@@ -52,6 +52,8 @@ class GarmentPart:
     mesh: TriMesh
     pinned: np.ndarray   # local vertex indices (hard pins)
     source: LoadedMesh | None = None   # the artist's mesh (faces, UVs, groups), if any
+    # what later selections of this garment's vertices resolve on (pipeline.scene.selectors)
+    selectable: GarmentSelectable | None = None
 
 
 @dataclass(frozen=True)
@@ -394,7 +396,7 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
                 springs[name].append((edges[name] + offset, k, kd))
             continuum.extend(_moduli_bending(g, src, offset))
         tethers += _sewing(g, src, offset, n_total)
-        parts.append(GarmentPart(g.name, offset, mesh, pinned, src.loaded))
+        parts.append(GarmentPart(g.name, offset, mesh, pinned, src.loaded, src.selectable))
         rests.append(mesh.rest)
         tris.append(mesh.triangles + offset)
         quads.append(mesh.quads + offset)
