@@ -191,3 +191,20 @@ def test_names_the_mesh_lacks_are_config_errors(tmp_path, entry, material_extra,
     assert r.exit_code == 2, r.output
     assert f"{path}:{info.value.line}: {key}: {listed}" in r.output
     assert not out.exists()
+
+
+def test_bend_map_scales_each_hinge_by_its_edge_mean(tmp_path):
+    stretch = np.linspace(0.5, 2.0, N * N)
+    _usd_sheet(tmp_path / "sheet.usda", np.zeros(N * N), stretch)
+    path = _sheet_config(tmp_path, "group: top", "      maps: {bend: stiff}\n")
+    path.write_text(path.read_text().replace(
+        "springs: {structural: {stiffness: 100.0}, shear: {stiffness: 10.0}}",
+        "moduli: {stretch: 100.0, shear: 10.0, bend: 1.0e-4}"))
+    scene = build_scene(load_config(path), str(path))
+    (hinges,) = [t for t in scene.model.terms if t.name == "hinge_bending"]
+    path.write_text(path.read_text().replace("      maps: {bend: stiff}\n", ""))
+    (plain,) = [t for t in build_scene(load_config(path), str(path)).model.terms
+                if t.name == "hinge_bending"]
+    np.testing.assert_array_equal(hinges.hinges, plain.hinges)
+    np.testing.assert_allclose(hinges.k, plain.k * stretch[hinges.hinges[:, :2]].mean(axis=1),
+                               rtol=1e-6)
