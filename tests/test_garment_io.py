@@ -173,6 +173,12 @@ def test_centimetre_mesh_read_as_metres_warns(tmp_path):
     assert len(shot.scene.warnings) == 1
     assert "panel is 50 m across" in shot.scene.warnings[0]
     assert "mesh.scale: 0.01" in shot.scene.warnings[0]
+    # and the other way: at a scale of 1e-4 m per unit the 50 cm panel is 5 mm across
+    path = _write(tmp_path, mesh_extra=", scale: 0.0001",
+                  pin="box: {min: [-1, -1, 0.0119], max: [1, 1, 0.0121]}")
+    (warning,) = load_shot(path).scene.warnings
+    assert warning.startswith("garment panel is 0.005 m across") and "scale" in warning
+    assert load_shot(_write(tmp_path)).scene.warnings == ()      # 50 cm: no warning
 
 
 def test_continuum_weave_follows_uvs_across_seams(tmp_path):
