@@ -36,6 +36,13 @@ def test_sewn_tube_closes_and_hangs_on_the_bar_without_tearing(tmp_path):
     # and stays so: no stitch reopens while the tube settles on the bar, and none pulls at
     # its cap (gap < F / k = 0.1 mm): the seam holds as a stiff spring, not by sliding
     assert gaps[closed:].max() < 1e-4
+    # the rest OBJ gives the artist's sewing edges back
+    from pipeline.io.meshes import load_mesh
+
+    source = load_mesh(CONFIGS / "meshes" / "sewn_tube_panels.obj")
+    written = load_mesh(tmp_path / "sewn_tube" / "sewn_tube_rest.obj")
+    np.testing.assert_array_equal(written.loose_edges, source.loose_edges)
+    np.testing.assert_array_equal(written.face_indices, source.face_indices)
     # hanging on the bar: nothing inside it, the top resting on it, the tube around it
     bar_r, thickness = 0.08, 0.005
     axis_dist = np.hypot(x[-1, :, 1], x[-1, :, 2] - 1.0)

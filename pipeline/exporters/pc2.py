@@ -61,8 +61,8 @@ def obj_text(info: ShotInfo) -> str:
     vertex count must equal the cache's; ``g`` lines keep the garment names. Faces are the
     artist's (quads, n-gons) where a garment came from a file; texture coordinates are written
     for the garments that have them (``f v/vt``, the file's ``vt`` table with its seams), plain
-    ``f v`` otherwise; indices are 1-based and global. Coordinates are in the shot's file
-    unit (``info.meters_per_unit``).
+    ``f v`` otherwise; loose edges (sewing edges) as ``l``; indices are 1-based and global.
+    Coordinates are in the shot's file unit (``info.meters_per_unit``).
     """
     topo = merge_topology(info.garments)
     lines = [
@@ -92,6 +92,8 @@ def obj_text(info: ShotInfo) -> str:
         else:
             tokens = np.char.add(np.char.add(fv.astype(str), "/"), uv.astype(str))
         lines += ["f " + " ".join(face) for face in np.split(tokens, ends[:-1])]
+        if g.loose_edges is not None:
+            lines += [f"l {a} {b}" for a, b in np.asarray(g.loose_edges, np.int64) + v_off + 1]
     return "\n".join(lines) + "\n"
 
 

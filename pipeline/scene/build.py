@@ -128,7 +128,8 @@ def _topology(g: GarmentPart, to_cache) -> GarmentTopology:
     return GarmentTopology(g.name, tris, rest, g.mesh.uvs, g.pinned,
                            face_counts=src.face_counts, face_indices=src.face_indices,
                            uv_values=src.uv_values, uv_indices=src.uv_indices,
-                           groups=dict(src.groups), maps=dict(src.maps))
+                           groups=dict(src.groups), maps=dict(src.maps),
+                           loose_edges=src.loose_edges)
 
 
 def _collider_in(c: ColliderInfo, to_cache) -> ColliderInfo:

@@ -35,6 +35,8 @@ class GarmentTopology:
         Named vertex groups (local indices).
     maps : dict of str to ndarray (n,) float
         Named per-vertex weight maps.
+    loose_edges : ndarray, shape (e, 2), int, or None
+        Edges in no face (sewing edges), local indices.
     """
 
     name: str
@@ -48,6 +50,7 @@ class GarmentTopology:
     uv_indices: np.ndarray | None = None
     groups: dict = field(default_factory=dict)
     maps: dict = field(default_factory=dict)
+    loose_edges: np.ndarray | None = None
 
     def polygons(self) -> tuple[np.ndarray, np.ndarray]:
         """(face_counts (F,), face_indices (C,)): the artist's faces, else the triangles."""
