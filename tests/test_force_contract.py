@@ -37,6 +37,7 @@ from solvers.forces import (
     dense_jacobian,
 )
 from solvers.mesh import grid, grid_springs, interior_hinges, vertex_areas
+from solvers.tethers import SoftPins, Stitches
 
 EPS = 1e-6
 RTOL = 1e-6
@@ -111,11 +112,16 @@ def _wind_cases():
 
 
 def _membrane_cases():
-    mesh, x, v, _ = _sheet(4, shape=(4, 3))
-    return [Case(f"beta={beta}", Membrane(mesh.triangles, mesh.rest, warp=1000.0, weft=400.0,
-                                          shear=30.0, poisson=0.3, damping=beta, uvs=mesh.uvs),
+    mesh, x, v, rng = _sheet(4, shape=(4, 3))
+    m = len(mesh.triangles)
+    # per-triangle stiffness factors (weight maps) and per-corner UVs (a UV seam)
+    scaled = dict(stretch_scale=rng.uniform(0.3, 3.0, m), shear_scale=rng.uniform(0.3, 3.0, m),
+                  uvs=mesh.uvs[mesh.triangles] @ np.array([[0.0, 1.0], [-1.0, 0.0]]))
+    return [Case(f"beta={beta}{' scaled' if extra else ''}",
+                 Membrane(mesh.triangles, mesh.rest, warp=1000.0, weft=400.0, shear=30.0,
+                          poisson=0.3, damping=beta, **({"uvs": mesh.uvs} | extra)),
                  x, v, rest=mesh.rest, internal=True)
-            for beta in (0.05, 0.0)]
+            for beta in (0.05, 0.0) for extra in ({}, scaled)]
 
 
 def _hinge_cases():
@@ -191,7 +197,36 @@ def _self_contact_cases():
     return [Case("two layers", term, x, v, internal=True)]
 
 
+def _soft_pin_cases():
+    mesh, x, v, rng = _sheet(7)
+    idx = np.array([0, 3, 5, 9, 15])
+    k, c = rng.uniform(10.0, 200.0, len(idx)), rng.uniform(0.1, 2.0, len(idx))
+    target = mesh.rest[idx] + rng.uniform(-0.1, 0.1, (len(idx), 3))
+    # cubic motion: the central differences of its velocity are exact
+    motion = lambda t: np.array([0.3 * t**3, -0.2 * t**2, 0.5 * t])   # noqa: E731
+    return [Case("fixed", SoftPins(idx, target, k), x, v),
+            Case("fixed, damped", SoftPins(idx, target, k, c), x, v),
+            Case("moving, damped", SoftPins(idx, target, k, c, motion), x, v, t=0.7),
+            Case("moving", SoftPins(idx, target, k, 0.0, motion,
+                                    lambda t: np.array([0.9 * t**2, -0.4 * t, 0.5])), x, v,
+                 t=0.4)]
+
+
+def _stitch_cases():
+    mesh, x, v, rng = _sheet(8)
+    pairs = np.array([[0, 15], [1, 14], [2, 13], [3, 12], [4, 7]])
+    k = rng.uniform(50.0, 150.0, len(pairs))
+    gap = np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1)
+    cap = k * gap * np.array([0.5, 2.0, 0.7, 3.0, 0.2])     # capped and uncapped stitches
+    return [Case("uncapped", Stitches(pairs, k, None, mesh.n_vertices), x, v, internal=True),
+            Case("capped", Stitches(pairs, k, cap, mesh.n_vertices), x, v, internal=True),
+            Case("capped, damped", Stitches(pairs, k, cap, mesh.n_vertices,
+                                            rng.uniform(0.1, 1.0, len(pairs))), x, v,
+                 internal=True)]
+
+
 CASES: dict[type, Callable[[], list[Case]]] = {
+    SoftPins: _soft_pin_cases, Stitches: _stitch_cases,
     SpringSet: _spring_cases, Gravity: _gravity_cases, AirDrag: _drag_cases, Wind: _wind_cases,
     Membrane: _membrane_cases, HingeBending: _hinge_cases, Contact: _contact_cases,
     SelfContact: _self_contact_cases,

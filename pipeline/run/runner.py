@@ -288,7 +288,7 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
         work=integ.counters(),
         threads=threads.describe(), kernels=kernels.kernel_status(),
         written=written, per_frame=per_frame)
-    warnings = list(solver_warnings)
+    warnings = list(scene.warnings) + list(solver_warnings)
     if controller is not None:
         errors = [f["error_estimate"] for f in per_frame[1:] if f["error_estimate"] is not None]
         report["error_control"].update(
