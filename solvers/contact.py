@@ -16,18 +16,20 @@ and friction for cloth animation") and Baraff–Witkin 1998:
   removed. This is what stops tunnelling when a vertex (or the collider) moves more than the
   layer thickness in one step.
 
-Self-contact (``SelfContact``) is a vertex–vertex repulsion between vertices that are not
-neighbours at rest, found with ``cKDTree.query_pairs`` each step: an explicit penalty force
-(no Jacobian: the pairs change every step and could not live in a static pattern) and a
-post-step inelastic impulse on approaching pairs. It holds layers apart when the thickness is
-at least about the edge length (vertex–triangle and edge–edge tests are not done).
+Self-contact (``SelfContact``) is point–triangle and edge–edge contact within the cloth
+(Bridson et al. 2002 again), on the spatial hash of ``solvers.proximity``: an explicit penalty
+inside the thickness (no Jacobian: the pairs change every step and could not live in a static
+pattern), then after the step a velocity filter with friction on the pairs that were within
+the thickness, continuous checks of every vertex–triangle and edge–edge path, and rigid impact
+zones where those do not settle, so that no edge passes through a triangle during the step.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
+from . import proximity as prox
 from .forces import BlockPattern, ForceTerm
 from .model import State
 
@@ -307,90 +309,217 @@ class ContactProjection:
 
 # --------------------------------------------------------------------------- self-contact
 class SelfContact(ForceTerm):
-    """Vertex–vertex repulsion within the cloth.
+    """Cloth against itself: point–triangle and edge–edge contact with a thickness.
 
-    Pairs closer than ``thickness`` (found with ``cKDTree.query_pairs`` on the current
-    positions each evaluation) and farther apart than ``exclude`` at rest (neighbours at rest
-    are the cloth's own business, not contact) repel with ``f_i = k (d − r) r̂``, energy
-    ``½ k (d − r)²``. The force is explicit (no Jacobian: the pair set changes every step and
-    cannot be in a static pattern), so ``k h² / m`` should stay below about 1. ``project``
-    adds a post-step inelastic impulse: pairs within the thickness that still approach lose
-    their approach velocity (mass-weighted, momentum-conserving), so fast layers cannot cross
-    in one step.
+    Pairs are a vertex and a triangle, or two edges, that are not within ``rings`` edges of
+    each other on the rest mesh (their own neighbourhood is the cloth's business, however
+    close it comes; a distance would also exclude layers that start close). Inside the
+    thickness ``d`` a pair with closest points offset by ``r = Σ α_k x_k`` (α: 1 and minus the
+    barycentric weights of the triangle, or the two edges' interpolation weights), both
+    closest points interior to their primitives (``solvers.proximity._proximity``: each
+    contact counted once), repels with energy ``½ k (d − |r|)²`` and forces
+    ``f_k = k (d − |r|) α_k r/|r|``: explicit (no Jacobian), so ``k h² / m`` should stay
+    below about 1.
+
+    ``project`` then works on the step's displacements ``Δx = x' − x`` (Bridson, Fedkiw,
+    Anderson 2002):
+
+    1. the pairs within ``d`` at the start lose their approach and are eased back towards the
+       thickness (a tenth of the overlap per step), with Coulomb friction ``μ`` on their
+       relative tangential displacement;
+    2. continuous checks: every vertex–triangle and edge–edge pair that shares no vertex
+       (ring neighbours included: this is what keeps a tight fold from passing through itself)
+       and comes within ``delta = d / 20`` of touching along the straight path gets an
+       inelastic impulse that ends it ``d / 10`` apart, Gauss–Seidel, up to ``max_passes``
+       passes;
+    3. pairs still colliding merge their vertices into impact zones that move rigidly (their
+       mass-weighted translation and rotation; a zone holding a pinned vertex follows the
+       pins' mean displacement), repeatedly until the step is free of collisions; a zone that
+       does not settle in ``max_zone_rounds`` stays where it was at the start of the step.
+
+    Velocities change by ``(Δx_new − Δx)/h``. Masses weight every correction (pinned vertices
+    have none to give), so momentum is conserved. Work counters: ``n_impulses`` (continuous
+    impulses), ``n_zone_rounds``, ``n_frozen`` (zones left at the start of their step).
 
     Parameters
     ----------
     rest : (n, 3) rest positions, m.
+    triangles : (m, 3) the cloth's triangles.
     mass : (n,) kg.
-    thickness : m.
-    stiffness : N/m.
-    exclude : m, rest distance under which pairs are ignored (default 2 · thickness, and
-        at least 1.01 × the longest edge of ``edges`` when given).
-    edges : (k, 2) optional mesh edges (for the default exclusion radius).
-    free : (n,) bool, False for pinned vertices (they take no impulse).
+    thickness : d in m.
+    stiffness : k in N/m.
+    friction : μ, dimensionless.
+    rings : rest-mesh rings excluded from the penalty and the velocity filter.
+    free : (n,) bool, False for pinned vertices.
     """
 
     name = "self_contact"
 
-    def __init__(self, rest, mass, thickness, stiffness, exclude=None, edges=None, free=None):
+    def __init__(self, rest, triangles, mass, thickness, stiffness, friction=0.0, rings=2,
+                 free=None, max_passes: int = 8, max_zone_rounds: int = 40):
         self.rest = np.asarray(rest, np.float64)
-        self.r = float(thickness)
+        self.tris = np.ascontiguousarray(triangles, np.int64)
+        self.d = float(thickness)
         self.k = float(stiffness)
-        if self.r <= 0 or self.k <= 0:
-            raise ValueError("self-contact thickness and stiffness must be positive")
-        if exclude is None:
-            exclude = 2.0 * self.r
-            if edges is not None and len(edges):
-                e = np.asarray(edges)
-                longest = np.max(np.linalg.norm(self.rest[e[:, 0]] - self.rest[e[:, 1]], axis=1))
-                exclude = max(exclude, 1.01 * longest)
-        self.exclude = float(exclude)
+        self.mu = float(friction)
+        if self.d <= 0 or self.k <= 0 or self.mu < 0:
+            raise ValueError("self-contact thickness and stiffness must be positive, friction "
+                             "non-negative")
         n = len(self.rest)
-        self.inv_mass = np.where(np.ones(n, bool) if free is None else free,
-                                 1.0 / np.asarray(mass, np.float64), 0.0)
+        self.edges = prox.mesh_edges(self.tris)
+        length = np.linalg.norm(self.rest[self.edges[:, 0]] - self.rest[self.edges[:, 1]], axis=1)
+        cell = max(float(np.mean(length)) if len(length) else 0.0, 2.0 * self.d)
+        self.finder = prox.ContactPairs(self.tris, n, prox.ring_neighbourhood(self.tris, n,
+                                                                              int(rings)), cell)
+        self.edges = self.finder.edges
+        self.mass = np.asarray(mass, np.float64)
+        self.w = np.where(np.ones(n, bool) if free is None else np.asarray(free, bool),
+                          1.0 / self.mass, 0.0)
+        self.delta = 0.05 * self.d
+        self.sep = 0.1 * self.d
+        # candidate pairs are found with this much room, so they serve a few corrections and
+        # the next step's proximity without a new search
+        self.margin = 0.5 * self.d
+        self._reuse = None
+        self.max_passes = int(max_passes)
+        self.max_zone_rounds = int(max_zone_rounds)
+        self.n_impulses = self.n_zone_rounds = self.n_frozen = 0
         self._cache_x = None
         self._cache = None
 
+    # ---- proximity
     def pairs(self, x):
-        """(p, 2) vertex pairs in contact at positions x, their offsets and distances."""
+        """The pairs within the thickness at positions x (n, 3), outside the rest-mesh rings:
+        vertex ids (k, 4), weights α (k, 4), unit normals r/|r| (k, 3), distances |r| (k,) m."""
         if self._cache_x is not None and np.array_equal(self._cache_x, x):
             return self._cache
-        pr = cKDTree(x).query_pairs(self.r, output_type="ndarray")
-        if len(pr):
-            far = np.linalg.norm(self.rest[pr[:, 0]] - self.rest[pr[:, 1]], axis=1) > self.exclude
-            pr = pr[far]
-        d = x[pr[:, 0]] - x[pr[:, 1]]
-        dist = np.linalg.norm(d, axis=1)
-        self._cache_x, self._cache = x.copy(), (pr, d, dist)
+        x = np.ascontiguousarray(x, np.float64)
+        ref = self._reuse
+        if ref is not None and np.max(np.abs(x - ref[0]), initial=0.0) <= self.margin:
+            cand = ref[1]        # the last step's swept pairs still hold every close pair
+        else:
+            cand = self.finder.find(x, self.d)
+        m = len(cand.vf) + len(cand.ee)
+        ids, alpha = np.zeros((m, 4), np.int64), np.zeros((m, 4))
+        normal, dist = np.zeros((m, 3)), np.zeros(m)
+        none = np.zeros((0, 2), np.int64)
+        k_vf = prox._proximity(x, cand.vf, none, self.tris, self.edges, self.d, ids, alpha,
+                               normal, dist)
+        k = k_vf + prox._proximity(x, none, cand.ee, self.tris, self.edges, self.d, ids[k_vf:],
+                                   alpha[k_vf:], normal[k_vf:], dist[k_vf:])
+        far = ~self.finder.near(ids[:k], k_vf)
+        self._cache_x = x.copy()
+        self._cache = (ids[:k][far], alpha[:k][far], normal[:k][far], dist[:k][far])
         return self._cache
 
     def forces(self, x, v, t=0.0):
-        pr, d, dist = self.pairs(x)
+        ids, alpha, normal, dist = self.pairs(x)
         f = np.zeros_like(x)
-        if not len(pr):
-            return f
-        u = d / np.maximum(dist, 1e-12)[:, None]
-        fp = (self.k * (self.r - dist))[:, None] * u
-        np.add.at(f, pr[:, 0], fp)
-        np.add.at(f, pr[:, 1], -fp)
+        if len(ids):
+            mag = self.k * (self.d - dist)
+            np.add.at(f, ids.ravel(), ((mag[:, None] * alpha)[:, :, None]
+                                       * normal[:, None, :]).reshape(-1, 3))
         return f
 
     def energy(self, x, t=0.0):
-        _, _, dist = self.pairs(x)
-        return 0.5 * self.k * float(np.sum((self.r - dist) ** 2))
+        dist = self.pairs(x)[3]
+        return 0.5 * self.k * float(np.sum((self.d - dist) ** 2))
+
+    # ---- the post-step correction
+    def _check(self, x0, dx, cand, apply):
+        hits = np.zeros(len(cand.vf) + len(cand.ee), np.bool_)
+        count = prox._ccd_pass(x0, dx, self.w, cand.vf, cand.ee, self.tris, self.edges,
+                               self.delta, self.sep, apply, hits)
+        return count, hits
+
+    def _hit_vertices(self, cand, hits):
+        """The four vertices (k, 4) of each colliding pair."""
+        nvf = len(cand.vf)
+        vf, ee = cand.vf[hits[:nvf]], cand.ee[hits[nvf:]]
+        return np.concatenate([np.column_stack([vf[:, 0], self.tris[vf[:, 1]]]),
+                               np.column_stack([self.edges[ee[:, 0]], self.edges[ee[:, 1]]])])
+
+    def _rigid(self, x0, dx, members):
+        """Displacements of a zone moved as one rigid body (or with its pins)."""
+        w = self.w[members]
+        if np.any(w == 0):
+            return np.broadcast_to(dx[members][w == 0].mean(axis=0), (len(members), 3))
+        m = self.mass[members]
+        M = m.sum()
+        c0 = (m[:, None] * x0[members]).sum(axis=0) / M
+        r = x0[members] - c0
+        move = (m[:, None] * dx[members]).sum(axis=0) / M
+        L = np.sum(m[:, None] * np.cross(r, dx[members]), axis=0)
+        inertia = np.sum(m[:, None, None] * (np.einsum("ij,ij->i", r, r)[:, None, None] * _EYE
+                                             - r[:, :, None] * r[:, None, :]), axis=0)
+        omega = np.linalg.lstsq(inertia, L, rcond=1e-12)[0]
+        R = Rotation.from_rotvec(omega).as_matrix()
+        return c0 + move + r @ R.T - x0[members]
+
+    def _impact_zones(self, x0, dx, cand, hits):
+        n = len(x0)
+        parent = np.arange(n)
+
+        def root(i):
+            while parent[i] != i:
+                parent[i] = parent[parent[i]]
+                i = parent[i]
+            return i
+
+        start = dx.copy()
+        for _ in range(self.max_zone_rounds):
+            for quad in self._hit_vertices(cand, hits):
+                r0 = root(quad[0])
+                for j in quad[1:]:
+                    rj = root(j)
+                    if rj != r0:
+                        parent[max(rj, r0)] = min(rj, r0)
+                        r0 = min(rj, r0)
+            roots = np.array([root(i) for i in range(n)])
+            zoned = np.flatnonzero(np.bincount(roots, minlength=n)[roots] > 1)
+            for z in np.unique(roots[zoned]):
+                members = zoned[roots[zoned] == z]
+                dx[members] = self._rigid(x0, start, members)
+            self.n_zone_rounds += 1
+            cand = self._swept(x0, dx)
+            count, hits = self._check(x0, dx, cand, False)
+            if count == 0:
+                return dx
+        # a last resort: the zones stay where they were at the start of the step (pinned
+        # vertices keep their prescribed motion)
+        zoned = zoned[self.w[zoned] > 0]
+        dx[zoned] = 0.0
+        self.n_frozen += len(np.unique(roots[zoned]))
+        return dx
+
+    def _swept(self, x0, dx):
+        """Candidate pairs for the step from x0 by dx, valid while no displacement changes by
+        more than ``margin``; kept for the next step's proximity (``pairs``)."""
+        cand = self.finder.find(x0, self.d + 2 * self.margin, x0 + dx)
+        self._reuse = (x0 + dx, cand)
+        return cand
 
     def project(self, old: State, new: State, h: float) -> State:
-        pr, d, dist = self.pairs(new.x)
-        if not len(pr):
-            return new
-        v = new.v.copy()
-        i, j = pr[:, 0], pr[:, 1]
-        u = d / np.maximum(dist, 1e-12)[:, None]
-        wi, wj = self.inv_mass[i], self.inv_mass[j]
-        w = wi + wj
-        ok = w > 0
-        approach = np.einsum("ij,ij->i", v[i] - v[j], u)
-        jn = np.where(ok & (approach < 0), approach / np.where(ok, w, 1.0), 0.0)
-        np.add.at(v, i, -(wi * jn)[:, None] * u)
-        np.add.at(v, j, (wj * jn)[:, None] * u)
-        return State(new.x, v, new.t)
+        x0 = np.ascontiguousarray(old.x, np.float64)
+        dx0 = new.x - x0
+        dx = dx0.copy()
+        ids, alpha, normal, dist = self.pairs(x0)
+        prox._proximity_filter(dx, self.w, ids, alpha, normal, dist, len(ids), self.d, 0.1,
+                               self.mu, h * h * self.k)
+        cand = self._swept(x0, dx)
+        built = dx.copy()
+        for it in range(self.max_passes + 1):
+            if np.max(np.abs(dx - built), initial=0.0) > self.margin:
+                cand = self._swept(x0, dx)
+                built = dx.copy()
+            count, hits = self._check(x0, dx, cand, it < self.max_passes)
+            if count == 0:
+                break
+            if it < self.max_passes:
+                self.n_impulses += count
+        else:
+            dx = self._impact_zones(x0, dx, cand, hits)
+        if np.max(np.abs(dx - built), initial=0.0) > self.margin:
+            self._reuse = None
+        change = dx - dx0
+        return State(new.x + change, new.v + change / h, new.t)

@@ -216,3 +216,68 @@ def lumped_masses(mesh: TriMesh, density: float) -> np.ndarray:
     if np.any(m <= 0):
         raise ValueError("some vertices belong to no triangle of positive area and get no mass")
     return m
+
+
+def tee_shirt(spacing: float = 0.026, width: float = 0.5, height: float = 0.7,
+              sleeve: float = 0.22, sleeve_height: float = 0.2, neck: float = 0.2,
+              depth: float = 0.2, top: float = 1.6) -> tuple[TriMesh, np.ndarray]:
+    """A procedural T-shirt: a front and a back T-shaped panel of square cells (side
+    ``spacing`` m) sewn along the shoulders, the sleeves' undersides and the sides, open at
+    the neck, the hem and the cuffs, and puffed apart between the seams to about ``depth`` m.
+
+    The shirt faces +y, centred on x = 0, its shoulders at height ``top`` (z, m). Returns the
+    mesh (quads and their triangles; outward normals) and the indices of the shoulder-seam
+    vertices over the torso (where a hanger holds it). Lengths are rounded to whole cells.
+    """
+    def cells_of(length):
+        return spacing * max(int(round(length / spacing)), 1)
+
+    half, sleeve, neck = cells_of(0.5 * width), cells_of(sleeve), 2 * cells_of(0.5 * neck)
+    height, sleeve_height = cells_of(height), cells_of(sleeve_height)
+    reach = half + sleeve
+    nu = int(round(2 * reach / spacing))
+    nw = int(round(height / spacing))
+    u = -reach + spacing * np.arange(nu + 1)
+    w = spacing * np.arange(nw + 1)
+    uc, wc = 0.5 * (u[:-1] + u[1:]), 0.5 * (w[:-1] + w[1:])
+    UC, WC = np.meshgrid(uc, wc, indexing="ij")
+    cells = (np.abs(UC) < half) | (WC > height - sleeve_height)
+    used = np.zeros((nu + 1, nw + 1), bool)
+    for di in (0, 1):
+        for dj in (0, 1):
+            used[di:nu + di, dj:nw + dj] |= cells
+    U, W = np.meshgrid(u, w, indexing="ij")
+    tol = 1e-9
+    on_side = (np.abs(np.abs(U) - half) < tol) & (W <= height - sleeve_height + tol)
+    under = (np.abs(W - (height - sleeve_height)) < tol) & (np.abs(U) >= half - tol)
+    shoulder = (np.abs(W - height) < tol) & (np.abs(U) >= 0.5 * neck - tol)
+    seam = used & (on_side | under | shoulder)
+    # a bulge that grows with the distance from the seams
+    su, sw = U[seam], W[seam]
+    dist = np.sqrt(np.min((U[..., None] - su) ** 2 + (W[..., None] - sw) ** 2, axis=-1))
+    bulge = 0.5 * depth * np.sqrt(np.clip(dist / (0.6 * half), 0.0, 1.0))
+    front = -np.ones((nu + 1, nw + 1), np.int64)
+    back = -np.ones((nu + 1, nw + 1), np.int64)
+    pts = []
+    for i in range(nu + 1):
+        for j in range(nw + 1):
+            if not used[i, j]:
+                continue
+            front[i, j] = len(pts)
+            pts.append((U[i, j], bulge[i, j], top - height + W[i, j]))
+            if seam[i, j]:
+                back[i, j] = front[i, j]
+            else:
+                back[i, j] = len(pts)
+                pts.append((U[i, j], -bulge[i, j], top - height + W[i, j]))
+    quads = []
+    for i in range(nu):
+        for j in range(nw):
+            if cells[i, j]:
+                f = front[[i, i, i + 1, i + 1], [j, j + 1, j + 1, j]]
+                b = back[[i, i + 1, i + 1, i], [j, j, j + 1, j + 1]]
+                quads += [f, b]
+    quads = np.array(quads, np.int64)
+    tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    hanger = np.unique(front[shoulder & used & (np.abs(U) <= half + tol)])
+    return TriMesh(np.array(pts), tris, quads), hanger

@@ -242,7 +242,7 @@ def test_folded_sheet_keeps_its_layers_apart(self_contact):
     terms.append(Gravity(mass, G))
     base = ClothModel(mesh, mass, tuple(terms), Pins(mesh.rest))
     r = 0.025
-    sc = SelfContact(mesh.rest, mass, r, 0.5 * mass.min() / h**2, edges=edges["structural"]) \
+    sc = SelfContact(mesh.rest, mesh.triangles, mass, r, 0.5 * mass.min() / h**2) \
         if self_contact else None
     model = with_contact(base, [Plane([0, 0, 0], [0, 0, 1])], h, thickness=0.005, friction=0.3,
                          self_contact=sc)

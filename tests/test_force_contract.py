@@ -178,16 +178,22 @@ def _contact_cases():
 
 
 def _self_contact_cases():
-    """Two 3×3 layers 5 m apart at rest, brought to 2-4 cm of each other: every vertex in
-    contact with the one above or below it (and no other) within the 6 cm thickness."""
+    """Two 3×3 layers 5 m apart at rest, brought to 2-4 cm of each other: every vertex of
+    each layer is in contact (vertex–triangle) with the other within the 6 cm thickness, and
+    edges above edges are in edge–edge contact."""
     rng = np.random.default_rng(6)
-    layer = grid((1.0, 1.0), (3, 3)).rest
+    sheet = grid((1.0, 1.0), (3, 3))
+    layer, tris = sheet.rest, sheet.triangles
     rest = np.concatenate([layer, layer + [0.0, 0.0, 5.0]])
+    triangles = np.concatenate([tris, tris + len(layer)])
     x = np.concatenate([layer, layer + [0.0, 0.0, 0.03]]) + rng.uniform(-0.005, 0.005,
                                                                         rest.shape)
     v = rng.uniform(-1.0, 1.0, x.shape)
-    term = SelfContact(rest, np.ones(len(rest)), 0.06, 500.0)
-    assert len(term.pairs(x)[0]) == len(layer)
+    term = SelfContact(rest, triangles, np.ones(len(rest)), 0.06, 500.0)
+    ids = term.pairs(x)[0]
+    assert np.array_equal(np.unique(ids), np.arange(len(rest)))
+    upper = ids >= len(layer)
+    assert np.all(upper.any(axis=1) & ~upper.all(axis=1))     # every pair joins the layers
     return [Case("two layers", term, x, v, internal=True)]
 
 

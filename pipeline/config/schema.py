@@ -708,12 +708,19 @@ _COLLIDER_TYPES = {"plane": PlaneColliderConfig, "sphere": SphereColliderConfig,
 
 
 class SelfCollisionConfig(_Model):
-    """Cloth-cloth repulsion between vertices that are not neighbours at rest."""
+    """Cloth-cloth contact: point-triangle and edge-edge, with continuous checks (see
+    solvers.contact.SelfContact)."""
 
-    thickness: PositiveFloat = Field(description="Distance in m kept between layers; should be "
-                                     "at least about the edge length.")
-    stiffness: PositiveFloat | None = Field(None, description="Repulsion in N/m; default "
-                                            "0.5 * min vertex mass / dt^2 (explicit force).")
+    thickness: PositiveFloat = Field(description="Distance in m kept between layers of cloth "
+                                     "(about the cloth's thickness; smaller than its edges).")
+    stiffness: PositiveFloat | None = Field(None, description="Repulsion in N/m inside the "
+                                            "thickness; default 0.5 * min vertex mass / dt^2 "
+                                            "(explicit force).")
+    friction: NonNegativeFloat = Field(0.3, description="Coulomb friction between layers "
+                                       "(dimensionless).")
+    rings: int = Field(2, ge=1, le=6, description="Rest-mesh neighbours within this many "
+                       "edges do not repel each other (continuous checks still keep them from "
+                       "passing through).")
 
 
 class ContactConfig(_Model):

@@ -37,7 +37,7 @@ from solvers.colliders import Box, Capsule, Collider, Plane, Sphere, TriangleMes
 from solvers.contact import Contact, ContactProjection, SelfContact
 from solvers.forces import SpringSet
 from solvers.integrators import INTEGRATORS
-from solvers.mesh import TriMesh, mesh_springs
+from solvers.mesh import TriMesh
 
 PLANE_DISPLAY_SIZE = 4.0   # m, side of the square that stands for an infinite plane
 
@@ -194,8 +194,8 @@ def contact_setup(cfg: ShotConfig, mesh: TriMesh, mass: np.ndarray, free: np.nda
     sc = ct.self_collision
     if sc is not None:
         k_s = sc.stiffness if sc.stiffness is not None else 0.5 * float(mass.min()) / h**2
-        edges = mesh_springs(mesh)["structural"]
-        self_term = SelfContact(mesh.rest, mass, sc.thickness, k_s, edges=edges, free=free)
+        self_term = SelfContact(mesh.rest, mesh.triangles, mass, sc.thickness, k_s,
+                                friction=sc.friction, rings=sc.rings, free=free)
         terms.append(self_term)
         projections.append(self_term)
     return terms, tuple(projections), tuple(infos)
