@@ -288,6 +288,11 @@ class TriangleMeshCollider(Collider):
         self.k = min(int(k), len(self.triangles))
 
     def _local(self, y, hessian):
+        return self._closest(y, hessian)[:3]
+
+    def _closest(self, y, hessian):
+        """φ, normal, Hessian (or None), and the closest triangle (k,) with the barycentric
+        weights (k, 3) of the closest point."""
         _, cand = self._tree.query(y, k=self.k)
         cand = np.asarray(cand).reshape(len(y), self.k)
         flat = cand.ravel()
@@ -325,4 +330,76 @@ class TriangleMeshCollider(Collider):
                 p1 = self.vertices[tri[np.arange(len(tri)), ij[:, 1]]]
                 edge[on_edge] = _normalize(p1 - p0, np.zeros(3))[0]
             H = s[:, None, None] * _feature_hessian(n_u, dist, edge, n_nz == 1)
-        return s * dist, n, H
+        return s * dist, n, H, cand[rows, best], w[pick]
+
+
+class DeformingMeshCollider(Collider):
+    """A triangle mesh whose vertices move on their own (an animated character): fixed
+    triangles, vertex positions ``points(t)`` (k, 3) m and velocities ``velocities(t)``
+    (k, 3) m/s, in the world frame.
+
+    A query at time t is a query of the rigid ``TriangleMeshCollider`` of the mesh as it is
+    at t (built once per time asked, the last few kept: a step asks at its start and end),
+    with the surface velocity interpolated from the vertex velocities at the closest point's
+    barycentric coordinates. ``deforming`` tells ``solvers.contact.ContactProjection`` to
+    check vertex paths against the moving triangles instead of in a rigid frame.
+    """
+
+    kind = "mesh"
+    deforming = True
+
+    def __init__(self, triangles, points, velocities, name="", k: int = 12, keep: int = 4):
+        super().__init__(name, None)
+        self.moving = True
+        self.triangles = np.asarray(triangles, np.int64).reshape(-1, 3)
+        self.points = points
+        self.velocities = velocities
+        self.k = int(k)
+        self._keep = int(keep)
+        self._shapes: dict[float, TriangleMeshCollider] = {}
+
+    @property
+    def vertices(self) -> np.ndarray:
+        """The vertices (k, 3) at t = 0."""
+        return np.asarray(self.points(0.0), np.float64)
+
+    def at(self, t: float) -> TriangleMeshCollider:
+        """The mesh as it is at time t, as a rigid collider."""
+        t = float(t)
+        shape = self._shapes.get(t)
+        if shape is None:
+            shape = TriangleMeshCollider(np.asarray(self.points(t), np.float64), self.triangles,
+                                         self.name, None, self.k)
+            if len(self._shapes) >= self._keep:
+                self._shapes.pop(next(iter(self._shapes)))
+            self._shapes[t] = shape
+        return shape
+
+    def to_local(self, x, t):
+        return x
+
+    def to_world(self, y, t):
+        return y
+
+    def signed_distance(self, x, t):
+        return self.at(t)._local(x, False)[0]
+
+    def closest(self, x, t):
+        """(φ (k,), normal (k, 3), closest triangle (k,), barycentric weights (k, 3)) at t."""
+        phi, n, _, tri, w = self.at(t)._closest(x, False)
+        return phi, n, tri, w
+
+    def surface_velocity(self, x, t):
+        _, _, tri, w = self.closest(x, t)
+        return self._velocity(tri, w, t)
+
+    def _velocity(self, tri, w, t):
+        vel = np.asarray(self.velocities(t), np.float64)
+        return np.einsum("kj,kjd->kd", w, vel[self.triangles[tri]])
+
+    def query(self, x, t, hessian=False):
+        phi, n, H, tri, w = self.at(t)._closest(x, hessian)
+        return Query(phi, n, self._velocity(tri, w, t), H)
+
+    def _local(self, y, hessian):
+        raise TypeError("a deforming mesh has no rigid local frame: query it at a time")

@@ -30,6 +30,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from . import proximity as prox
+from .colliders import closest_points_on_triangles
 from .forces import BlockPattern, ForceTerm
 from .model import State
 
@@ -250,6 +251,9 @@ class ContactProjection:
         x, v = new.x.copy(), new.v.copy()
         ids = np.flatnonzero(self.free)
         for c, col in enumerate(self.colliders):
+            if getattr(col, "deforming", False):
+                self._project_deforming(c, col, old, x, v, new.t, ids)
+                continue
             y0 = col.to_local(old.x[ids], old.t)
             y1 = col.to_local(x[ids], new.t)
             phi0 = col._local(y0, False)[0]
@@ -305,6 +309,57 @@ class ContactProjection:
             v[vid] -= np.minimum(vn, 0.0)[:, None] * q.normal
             self.n_projected += len(vid)
         return State(x, v, new.t)
+
+    def _project_deforming(self, c, col, old: State, x, v, t1: float, ids) -> None:
+        """The continuous check against a deforming mesh (``x``, ``v`` changed in place).
+
+        A vertex whose straight path touches a moving triangle (point–triangle continuous
+        check, ``solvers.proximity.point_triangle_hits``), having started outside the body,
+        is carried by the surface: put at the same barycentric point of that triangle at the
+        end of the step, ``b`` out along its normal (the layer ``d`` for a vertex that
+        started outside the layer, else where it started within it). Any other vertex that
+        ends inside the barrier (as for rigid colliders) is pushed out along the normal of the
+        closest point; one that started inside the body goes to the surface. Inward relative
+        velocity is then removed."""
+        d = self.thickness[c]
+        y0, y1 = old.x[ids], x[ids]
+        phi0 = col.signed_distance(y0, old.t)
+        barrier = np.where(phi0 >= (1 - 1e-6) * d, d, 0.0)
+        out = y1.copy()
+        moved = np.zeros(len(ids), bool)
+        P0 = np.asarray(col.points(old.t), np.float64)
+        P1 = np.asarray(col.points(t1), np.float64)
+        vi, tri, s = prox.point_triangle_hits(y0, y1, P0, P1, col.triangles, 1e-7 + 1e-3 * d)
+        outside = phi0[vi] > 0
+        vi, tri, s = vi[outside], tri[outside], s[outside]
+        if len(vi):
+            corners = col.triangles[tri]
+            q = y0[vi] + s[:, None] * (y1[vi] - y0[vi])
+            at_s = [P0[corners[:, k]] + s[:, None] * (P1[corners[:, k]] - P0[corners[:, k]])
+                    for k in range(3)]
+            _, w = closest_points_on_triangles(q, *at_s)
+            a, b, cc = (P1[corners[:, k]] for k in range(3))
+            nrm = np.cross(b - a, cc - a)
+            nrm /= np.linalg.norm(nrm, axis=1)[:, None]
+            lift = np.where(barrier[vi] > 0, d, np.clip(phi0[vi], 0.0, d))
+            out[vi] = w[:, :1] * a + w[:, 1:2] * b + w[:, 2:] * cc + lift[:, None] * nrm
+            moved[vi] = True
+        phi1, n1, _, _ = col.closest(out, t1)
+        trigger = np.where(barrier > 0, 0.5 * barrier, 0.0)
+        deep = ~moved & (phi1 < trigger)
+        if deep.any():
+            target = np.where(phi0 < -1e-9, 0.0, barrier)
+            out[deep] += ((target - phi1)[deep])[:, None] * n1[deep]
+            moved |= deep
+        if not moved.any():
+            return
+        vid = ids[moved]
+        x[vid] = out[moved]
+        q = col.query(x[vid], t1)
+        rel = v[vid] - q.velocity
+        vn = np.einsum("ij,ij->i", rel, q.normal)
+        v[vid] -= np.minimum(vn, 0.0)[:, None] * q.normal
+        self.n_projected += len(vid)
 
 
 # --------------------------------------------------------------------------- self-contact

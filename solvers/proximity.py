@@ -809,3 +809,59 @@ def crossing_pairs_bruteforce(x: np.ndarray, triangles: np.ndarray) -> np.ndarra
     o = np.stack([orient(p, q, a, b), orient(p, q, b, c), orient(p, q, c, a)])
     hit = (sp_ * sq < 0) & ((o > 0).all(axis=0) | (o < 0).all(axis=0))
     return np.stack([e[hit], t[hit]], axis=1)
+
+
+# --------------------------------------------------------------------------- moving surfaces
+def _point_triangle_times(x0, dx, cand, tris, edges, delta, out):
+    """Collision time (or -1) of each (point, triangle) candidate along the step."""
+    for k in range(cand.shape[0]):
+        i0 = edges[cand[k, 0], 0]
+        t = cand[k, 1]
+        i1, i2, i3 = tris[t, 0], tris[t, 1], tris[t, 2]
+        p0 = (x0[i0, 0], x0[i0, 1], x0[i0, 2])
+        p1 = (x0[i1, 0], x0[i1, 1], x0[i1, 2])
+        p2 = (x0[i2, 0], x0[i2, 1], x0[i2, 2])
+        p3 = (x0[i3, 0], x0[i3, 1], x0[i3, 2])
+        d0 = (dx[i0, 0], dx[i0, 1], dx[i0, 2])
+        d1 = (dx[i1, 0], dx[i1, 1], dx[i1, 2])
+        d2 = (dx[i2, 0], dx[i2, 1], dx[i2, 2])
+        d3 = (dx[i3, 0], dx[i3, 1], dx[i3, 2])
+        out[k] = _collision_time(0, p0, p1, p2, p3, d0, d1, d2, d3, delta)
+
+
+_point_triangle_times = _jit(_point_triangle_times)
+
+
+def point_triangle_hits(x0: np.ndarray, x1: np.ndarray, p0: np.ndarray, p1: np.ndarray,
+                        triangles: np.ndarray, delta: float):
+    """Where points moving from x0 to x1 (n, 3) first touch (within ``delta`` m) triangles
+    whose vertices move from p0 to p1 (k, 3) over the same step, both along straight paths:
+    (points (h,), triangles (h,), fraction of the step s (h,)), each point at most once (its
+    earliest hit)."""
+    n = len(x0)
+    xa = np.ascontiguousarray(np.concatenate([x0, p0]), np.float64)
+    xb = np.ascontiguousarray(np.concatenate([x1, p1]), np.float64)
+    tris = np.ascontiguousarray(triangles, np.int64) + n
+    points = np.repeat(np.arange(n, dtype=np.int64)[:, None], 2, axis=1)
+    elo, ehi = _boxes(xa, points, delta, xb)
+    tlo, thi = _boxes(xa, tris, delta, xb)
+    size = np.linalg.norm(p0[triangles[:, 1]] - p0[triangles[:, 0]], axis=1)
+    cell = max(float(np.mean(size)), float(np.mean(np.abs(xb[:n] - xa[:n]))), 1e-4)
+    tc0, starts, entries, mask = _table(tlo, thi, cell)
+    ec0, ec1 = _cell_of(elo, cell), _cell_of(ehi, cell)
+    cand = np.empty((max(4 * n, 16), 2), np.int64)
+    while True:
+        k = _edge_triangle_pairs(elo, ehi, ec0, ec1, tlo, thi, tc0, starts, entries, mask,
+                                 tris, points, cand)
+        if k <= len(cand):
+            break
+        cand = np.empty((k, 2), np.int64)
+    cand = cand[:k]
+    s = np.empty(len(cand))
+    _point_triangle_times(xa, xb - xa, cand, tris, points, float(delta), s)
+    hit = s >= 0
+    cand, s = cand[hit], s[hit]
+    order = np.lexsort((cand[:, 1], s, cand[:, 0]))
+    cand, s = cand[order], s[order]
+    first = np.r_[True, cand[1:, 0] != cand[:-1, 0]] if len(cand) else np.zeros(0, bool)
+    return cand[first, 0], cand[first, 1], s[first]

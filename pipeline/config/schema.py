@@ -689,10 +689,26 @@ class CapsuleColliderConfig(_ColliderBase):
 
 
 class MeshColliderConfig(_ColliderBase, MeshConfig):
-    """A rigid triangle mesh read from a file (path/prim/scale as for mesh garments);
-    counter-clockwise faces point out."""
+    """A triangle mesh read from a file (path/prim/scale as for mesh garments);
+    counter-clockwise faces point out. A USD mesh whose points are time-sampled, or a mesh
+    with a PC2 ``cache``, deforms with its animation (time code = frame)."""
 
     type: Literal["mesh"]
+    cache: Path | None = Field(None, description="PC2 point cache animating the mesh's "
+                               "vertices (same vertex order; frame = the cache's start frame "
+                               "plus its sample rate per sample); relative paths resolve "
+                               "against the config file's directory.")
+
+    @field_validator("cache")
+    @classmethod
+    def _cache_exists(cls, path: Path | None, info: ValidationInfo) -> Path | None:
+        if path is None:
+            return None
+        base = Path((info.context or {}).get("base_dir", "."))
+        path = (base / path.expanduser()).resolve()
+        if not path.is_file():
+            raise ValueError(f"point cache not found: {path}")
+        return path
 
 
 ColliderConfig = Annotated[

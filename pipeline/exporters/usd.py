@@ -8,6 +8,7 @@ Layout::
         /colliders          Scope, when the shot has colliders
             /<collider>     Xform with one xformOp:transform (time-sampled when it moves)
                 /geom       Sphere, Cube (scaled), Capsule, Plane or Mesh in the collider frame
+                            (a deforming mesh: time-sampled points, in the world)
 
 plus ``primvars:st`` (texCoord2f, vertex) when the garment has UVs and ``primvars:pinned``
 (int 0/1 per vertex) so that importers which ignore point subsets (Blender turns primvars into
@@ -70,6 +71,7 @@ class UsdExporter(FileExporter):
         self._stage: Usd.Stage | None = None
         self._meshes: list[UsdGeom.Mesh] = []
         self._collider_ops: list = []
+        self._collider_points: list = []
         self._scale = 1.0
 
     def _outputs(self, info: ShotInfo) -> list[Path]:
@@ -129,6 +131,7 @@ class UsdExporter(FileExporter):
             ).Set(Vt.IntArray.FromNumpy(flags))
             self._meshes.append(mesh)
         self._collider_ops = []
+        self._collider_points = []
         if info.colliders:
             self._define_colliders(stage, root.GetPath().AppendChild("colliders"), info)
 
@@ -187,6 +190,8 @@ class UsdExporter(FileExporter):
                 g.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(faces.reshape(-1)))
                 g.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(pts))
                 g.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+                if c.points is not None:   # a deforming mesh: time-sampled points
+                    self._collider_points.append((c, g))
             if not np.array_equal(local, np.eye(4)):
                 from pxr import Gf
 
@@ -209,6 +214,9 @@ class UsdExporter(FileExporter):
             mesh.GetExtentAttr().Set(Vt.Vec3fArray.FromNumpy(extent), t)
         for c, op in self._collider_ops:
             op.Set(self._matrix(*c.pose(self.info.time_of(data.frame))), t)
+        for c, g in self._collider_points:
+            pts = (c.world_vertices(self.info.time_of(data.frame)) * self._scale)
+            g.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(pts.astype(np.float32)), t)
 
     def _finish(self) -> None:
         assert self._stage is not None
@@ -220,6 +228,7 @@ class UsdExporter(FileExporter):
         # on the same temporary name (same process, same shot) does not find a stale layer.
         self._meshes = []
         self._collider_ops = []
+        self._collider_points = []
         self._stage = None
 
 

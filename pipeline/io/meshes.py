@@ -172,7 +172,8 @@ def _scan_obj(path: Path) -> _ObjScan:
 def _read_usd(
     path: Path, prim_path: str | None
 ) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray] | None]:
-    """Points (world space), faces and per-corner UVs of a ``UsdGeom.Mesh`` at default time."""
+    """Points (world space), faces and per-corner UVs of a ``UsdGeom.Mesh`` at default time
+    (at its first time sample where its points have only time samples)."""
     from pxr import Usd, UsdGeom
 
     try:
@@ -193,6 +194,9 @@ def _read_usd(
             raise MeshError(f"{path}: the stage contains no UsdGeom.Mesh prim")
     mesh = UsdGeom.Mesh(prim)
     time = Usd.TimeCode.Default()
+    samples = mesh.GetPointsAttr().GetTimeSamples()
+    if mesh.GetPointsAttr().Get(time) is None and samples:
+        time = Usd.TimeCode(samples[0])   # animated points without a default: the first sample
     points = mesh.GetPointsAttr().Get(time)
     counts = mesh.GetFaceVertexCountsAttr().Get(time)
     indices = mesh.GetFaceVertexIndicesAttr().Get(time)

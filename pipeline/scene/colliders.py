@@ -17,6 +17,10 @@ get ``m_i / h²`` only;
 static-friction damper ``η_i = friction_damping · m_i / h`` (so a sticking vertex creeps at
 ``|f_t| h / (friction_damping m_i)``), at most ``m_i / h`` for explicit integrators.
 
+A mesh collider with a PC2 ``cache``, or a USD mesh whose points are time-sampled, deforms
+with its animation (``solvers.colliders.DeformingMeshCollider``); its ``ColliderInfo`` carries
+the per-time points for the exporters.
+
 Motions: ``translate`` and ``rotate`` (Euler XYZ degrees, extrinsic) are curves by frame; the
 rotation is about the collider's pivot (sphere/box centre, capsule midpoint, plane point, mesh
 bounding-box centre): ``x = R(t) (y − c) + c + T(t)``.
@@ -31,9 +35,19 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.config import ShotConfig
 from pipeline.config.curves import make_translation
+from pipeline.io.animation import is_usd, read_point_cache, read_usd_point_samples
+from pipeline.io.meshes import MeshError
 from pipeline.scene.info import ColliderInfo
 from pipeline.scene.mesh_files import MeshFiles
-from solvers.colliders import Box, Capsule, Collider, Plane, Sphere, TriangleMeshCollider
+from solvers.colliders import (
+    Box,
+    Capsule,
+    Collider,
+    DeformingMeshCollider,
+    Plane,
+    Sphere,
+    TriangleMeshCollider,
+)
 from solvers.contact import Contact, ContactProjection, SelfContact
 from solvers.forces import SpringSet
 from solvers.integrators import INTEGRATORS
@@ -116,7 +130,7 @@ def _display(col: Collider):
         corners = np.array([[-s, -s, 0], [s, -s, 0], [s, s, 0], [-s, s, 0]])
         return corners @ E.T + col.point, np.array([[0, 1, 2], [0, 2, 3]], np.int32), {
             "point": col.point, "normal": col.normal}
-    assert isinstance(col, TriangleMeshCollider)
+    assert isinstance(col, TriangleMeshCollider | DeformingMeshCollider)
     return col.vertices, col.triangles.astype(np.int32), {}
 
 
@@ -147,11 +161,46 @@ def _collider(cfg: ShotConfig, k: int, meshes: MeshFiles, source: str) -> Collid
         geom = dict(a=a, b=b, radius=c.radius)
     else:
         m = meshes.load(c, key)
+        deforming = _deforming(cfg, k, m, source)
+        if deforming is not None:
+            return deforming
         pivot = 0.5 * (m.vertices.min(axis=0) + m.vertices.max(axis=0))
         cls = TriangleMeshCollider
         geom = dict(vertices=m.vertices, triangles=m.triangles)
     return cls(**geom, name=c.name,
                transform=_motion(c.motion, pivot, cfg.frames.start, cfg.fps))
+
+
+def _deforming(cfg: ShotConfig, k: int, mesh, source: str) -> DeformingMeshCollider | None:
+    """The animated mesh collider of ``cfg.colliders[k]`` (a PC2 ``cache``, or a USD mesh
+    whose points are time-sampled), or None for a rigid one. Positions are interpolated
+    linearly between samples at frame ``start + t fps``, so substeps see the motion inside a
+    frame; velocities are the slopes of that interpolation."""
+    c = cfg.colliders[k]
+    key = ("colliders", k)
+    try:
+        if c.cache is not None:
+            samples = read_point_cache(c.cache, c.scale)
+            where = key + ("cache",)
+        elif is_usd(c.path):
+            samples = read_usd_point_samples(c.path, c.prim, c.scale)
+            where = key + ("path",)
+        else:
+            return None
+    except MeshError as exc:
+        raise cfg.error(key + (("cache",) if c.cache is not None else ("path",)), str(exc),
+                        source) from None
+    if samples is None:
+        return None
+    if samples.points.shape[1] != len(mesh.vertices):
+        raise cfg.error(where, f"the animation has {samples.points.shape[1]} points, the mesh "
+                        f"{len(mesh.vertices)} vertices", source)
+    if c.motion is not None:
+        raise cfg.error(key + ("motion",), "a deforming mesh collider (time-sampled points or "
+                        "a cache) moves with its animation; it takes no rigid motion", source)
+    start, fps = float(cfg.frames.start), float(cfg.fps)
+    return DeformingMeshCollider(mesh.triangles, lambda t: samples.at(start + t * fps),
+                                 lambda t: samples.rate(start + t * fps) * fps, name=c.name)
 
 
 def _spring_stiffness(terms, n: int) -> np.ndarray:
@@ -190,7 +239,7 @@ def contact_setup(cfg: ShotConfig, mesh: TriMesh, mass: np.ndarray, free: np.nda
         for col in colliders:
             v, f, params = _display(col)
             infos.append(ColliderInfo(col.name, col.kind, np.asarray(v, np.float64), f, params,
-                                      col.transform))
+                                      col.transform, getattr(col, "points", None)))
     sc = ct.self_collision
     if sc is not None:
         k_s = sc.stiffness if sc.stiffness is not None else 0.5 * float(mass.min()) / h**2

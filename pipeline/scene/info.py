@@ -55,6 +55,9 @@ class ColliderInfo:
     transform : callable or None
         ``t [s since frame_start] -> (R (3, 3), p (3,) [m])``, world = R @ local + p; None
         for a static collider.
+    points : callable or None
+        A deforming mesh: ``t [s since frame_start] -> (k, 3) [m]``, its vertices (the
+        display vertices) in the world at t; None for a rigid collider.
     """
 
     name: str
@@ -63,6 +66,7 @@ class ColliderInfo:
     faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int32))
     params: dict = field(default_factory=dict)
     transform: Callable[[float], tuple[np.ndarray, np.ndarray]] | None = None
+    points: Callable[[float], np.ndarray] | None = None
 
     def pose(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(R, p) at time t [s]; the identity for a static collider."""
@@ -73,6 +77,8 @@ class ColliderInfo:
 
     def world_vertices(self, t: float) -> np.ndarray:
         """The display vertices (k, 3) placed at time t [s]."""
+        if self.points is not None:
+            return np.asarray(self.points(t), np.float64)
         R, p = self.pose(t)
         return np.asarray(self.vertices, np.float64) @ R.T + p
 

@@ -1,0 +1,144 @@
+"""Animated point positions: the time samples of a USD mesh's points, or a PC2 point cache.
+
+Both give ``PointSamples``: sample times in frames (USD time codes, or the PC2 cache's start
+frame plus its sample rate) and the points at each, in metres (``scale`` applied, USD points in
+world space through the prim's transform at each sample).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.io.formats import USD_SUFFIXES
+from pipeline.io.meshes import MeshError
+
+_PC2_HEADER = np.dtype([("magic", "S12"), ("version", "<i4"), ("num_points", "<i4"),
+                        ("start_frame", "<f4"), ("sample_rate", "<f4"), ("num_samples", "<i4")])
+
+
+@dataclass(frozen=True)
+class PointSamples:
+    """Positions of k points at s sample times.
+
+    Attributes
+    ----------
+    frames : ndarray, shape (s,), float64
+        Sample times in frames, strictly increasing.
+    points : ndarray, shape (s, k, 3), float64
+        Positions in m.
+    """
+
+    frames: np.ndarray
+    points: np.ndarray
+
+    def at(self, frame: float) -> np.ndarray:
+        """Positions (k, 3) at a (fractional) frame: linear between samples, the first or
+        last sample outside them."""
+        f = self.frames
+        if len(f) == 1 or frame <= f[0]:
+            return self.points[0]
+        if frame >= f[-1]:
+            return self.points[-1]
+        j = int(np.searchsorted(f, frame, side="right")) - 1
+        a = (frame - f[j]) / (f[j + 1] - f[j])
+        return (1.0 - a) * self.points[j] + a * self.points[j + 1]
+
+    def rate(self, frame: float) -> np.ndarray:
+        """d(positions)/d(frame) (k, 3) in m per frame: the slope of the segment holding the
+        frame (0 outside the samples; at a sample, the segment that starts there)."""
+        f = self.frames
+        if len(f) == 1 or frame < f[0] or frame >= f[-1]:
+            return np.zeros_like(self.points[0])
+        j = int(np.searchsorted(f, frame, side="right")) - 1
+        return (self.points[j + 1] - self.points[j]) / (f[j + 1] - f[j])
+
+
+def read_point_cache(path: Path, scale: float = 1.0) -> PointSamples:
+    """A PC2 point cache (little-endian POINTCACHE2 version 1)."""
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as exc:
+        raise MeshError(f"cannot read point cache {path}: {exc}") from exc
+    if len(raw) < _PC2_HEADER.itemsize:
+        raise MeshError(f"{path}: not a PC2 point cache (too short)")
+    header = np.frombuffer(raw, _PC2_HEADER, count=1)[0]
+    if header["magic"] != b"POINTCACHE2" or header["version"] != 1:
+        raise MeshError(f"{path}: not a POINTCACHE2 version 1 file")
+    shape = (int(header["num_samples"]), int(header["num_points"]), 3)
+    if shape[0] < 1 or not float(header["sample_rate"]) > 0:
+        raise MeshError(f"{path}: a point cache needs samples and a positive sample rate")
+    if len(raw) < _PC2_HEADER.itemsize + 12 * shape[0] * shape[1]:
+        raise MeshError(f"{path}: the file holds fewer samples than its header says")
+    pts = np.frombuffer(raw, "<f4", offset=_PC2_HEADER.itemsize, count=int(np.prod(shape)))
+    frames = float(header["start_frame"]) + float(header["sample_rate"]) * np.arange(shape[0])
+    return PointSamples(frames, pts.reshape(shape).astype(np.float64) * scale)
+
+
+def read_usd_point_samples(path: Path, prim_path: str | None = None,
+                           scale: float = 1.0) -> PointSamples | None:
+    """The time samples of a ``UsdGeom.Mesh``'s points (the prim at ``prim_path``, default the
+    first mesh), in world space, or None where its points are not time-sampled."""
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.Open(str(path))
+    if stage is None:
+        raise MeshError(f"cannot open USD stage {path}")
+    prim = stage.GetPrimAtPath(prim_path) if prim_path is not None else \
+        next((p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)), None)
+    if prim is None or not prim.IsValid() or not prim.IsA(UsdGeom.Mesh):
+        raise MeshError(f"{path}: no mesh prim {prim_path or ''}".rstrip())
+    attr = UsdGeom.Mesh(prim).GetPointsAttr()
+    times = attr.GetTimeSamples()
+    if not times:
+        return None
+    xf = UsdGeom.Xformable(prim)
+    out = []
+    for t in times:
+        code = Usd.TimeCode(t)
+        p = np.asarray(attr.Get(code), np.float64).reshape(-1, 3)
+        m = np.asarray(xf.ComputeLocalToWorldTransform(code), np.float64)
+        homo = np.hstack([p, np.ones((len(p), 1))]) @ m
+        out.append(homo[:, :3] / homo[:, 3:4])
+    if len({len(p) for p in out}) != 1:
+        raise MeshError(f"{path}: mesh {prim.GetPath()} changes its point count over time")
+    return PointSamples(np.asarray(times, np.float64), np.stack(out) * scale)
+
+
+def is_usd(path: Path) -> bool:
+    return Path(path).suffix.lower() in USD_SUFFIXES
+
+
+__all__ = ["PointSamples", "read_point_cache", "read_usd_point_samples", "is_usd"]
+
+
+def write_usd_point_samples(path: Path, triangles: np.ndarray, samples: PointSamples,
+                            fps: float, prim: str = "/Body") -> None:
+    """A USD stage (``.usda`` or ``.usdc`` by suffix) holding one ``UsdGeom.Mesh`` at ``prim``
+    whose points are time-sampled at ``samples.frames`` (time code = frame), Z up, metres."""
+    from pxr import Usd, UsdGeom, Vt
+
+    from pipeline.io.atomic import atomic_path
+
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        stage = Usd.Stage.CreateNew(str(tmp))   # the temporary name keeps the suffix
+        stage.SetStartTimeCode(float(samples.frames[0]))
+        stage.SetEndTimeCode(float(samples.frames[-1]))
+        stage.SetTimeCodesPerSecond(fps)
+        stage.SetFramesPerSecond(fps)
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+        UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+        mesh = UsdGeom.Mesh.Define(stage, prim)
+        stage.SetDefaultPrim(mesh.GetPrim())
+        tris = np.asarray(triangles, np.int32)
+        mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(tris), 3, np.int32)))
+        mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(tris.reshape(-1)))
+        mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+        attr = mesh.CreatePointsAttr()
+        for f, p in zip(samples.frames, samples.points):
+            attr.Set(Vt.Vec3fArray.FromNumpy(np.asarray(p, np.float32)), Usd.TimeCode(float(f)))
+        stage.GetRootLayer().Save()
+        del stage, mesh, attr   # unload the layer before the rename

@@ -1,0 +1,227 @@
+"""Deforming mesh colliders: animated points from USD time samples or a PC2 cache, their
+surface velocity, continuous checks against moving triangles, and garments carried by them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import ConvexHull
+
+from pipeline.config import ConfigError, load_config
+from pipeline.io.animation import (
+    PointSamples,
+    read_point_cache,
+    read_usd_point_samples,
+    write_usd_point_samples,
+)
+from pipeline.scene import build_scene
+from solvers.colliders import DeformingMeshCollider
+from solvers.contact import ContactProjection
+from solvers.model import State
+
+
+def ball(n: int = 400, radius: float = 0.25):
+    """A closed triangulated sphere (outward faces): unit directions (n, 3) and triangles."""
+    i = np.arange(n) + 0.5
+    phi, th = np.arccos(1 - 2 * i / n), np.pi * (1 + 5**0.5) * i
+    u = np.stack([np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)], 1)
+    tris = ConvexHull(u).simplices.copy()
+    normal = np.cross(u[tris[:, 1]] - u[tris[:, 0]], u[tris[:, 2]] - u[tris[:, 0]])
+    flip = np.einsum("ij,ij->i", normal, u[tris].mean(axis=1)) < 0
+    tris[flip] = tris[flip][:, [0, 2, 1]]
+    return radius * u, tris
+
+
+def smooth(a):
+    a = np.clip(a, 0.0, 1.0)
+    return a * a * (3 - 2 * a)
+
+
+def write_pc2(path, samples: PointSamples):
+    header = np.zeros((), [("magic", "S12"), ("version", "<i4"), ("num_points", "<i4"),
+                           ("start_frame", "<f4"), ("sample_rate", "<f4"),
+                           ("num_samples", "<i4")])
+    header["magic"], header["version"] = b"POINTCACHE2", 1
+    header["num_points"], header["num_samples"] = samples.points.shape[1], len(samples.frames)
+    header["start_frame"] = samples.frames[0]
+    header["sample_rate"] = samples.frames[1] - samples.frames[0]
+    path.write_bytes(header.tobytes() + samples.points.astype("<f4").tobytes())
+
+
+def write_obj(path, v, tris):
+    path.write_text("".join(f"v {float(a)!r} {float(b)!r} {float(c)!r}\n" for a, b, c in v)
+                    + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in tris))
+
+
+# --------------------------------------------------------------------------- samples
+def test_point_samples_interpolate_linearly_and_hold_outside():
+    frames = np.array([1.0, 3.0, 4.0])
+    pts = np.array([[[0.0, 0, 0]], [[2.0, 0, 0]], [[2.0, 1.0, 0]]])
+    s = PointSamples(frames, pts)
+    np.testing.assert_array_equal(s.at(2.0), [[1.0, 0, 0]])
+    np.testing.assert_array_equal(s.at(3.5), [[2.0, 0.5, 0]])
+    np.testing.assert_array_equal(s.at(0.0), pts[0])
+    np.testing.assert_array_equal(s.at(9.0), pts[-1])
+    np.testing.assert_array_equal(s.rate(2.0), [[1.0, 0, 0]])      # m per frame
+    np.testing.assert_array_equal(s.rate(3.0), [[0.0, 1.0, 0]])
+    np.testing.assert_array_equal(s.rate(5.0), [[0.0, 0, 0]])
+
+
+def test_usd_time_samples_and_pc2_read_back_exactly(tmp_path):
+    v, tris = ball(60)
+    frames = np.arange(1.0, 6.0)
+    pts = np.stack([v + [0.1 * f, 0, 0] for f in frames]).astype(np.float32).astype(float)
+    samples = PointSamples(frames, pts)
+    write_usd_point_samples(tmp_path / "b.usdc", tris, samples, 24.0)
+    back = read_usd_point_samples(tmp_path / "b.usdc", scale=2.0)
+    np.testing.assert_array_equal(back.frames, frames)
+    np.testing.assert_array_equal(back.points, 2.0 * pts)
+    write_pc2(tmp_path / "b.pc2", samples)
+    cache = read_point_cache(tmp_path / "b.pc2")
+    np.testing.assert_array_equal(cache.frames, frames)
+    np.testing.assert_array_equal(cache.points, pts)
+
+
+# --------------------------------------------------------------------------- solver side
+def _translating(v, tris, velocity):
+    vel = np.asarray(velocity, float)
+    return DeformingMeshCollider(tris, lambda t: v + vel * t,
+                                 lambda t: np.broadcast_to(vel, v.shape))
+
+
+def test_surface_velocity_and_distance_of_a_translating_ball():
+    v, tris = ball(400, 0.25)
+    col = _translating(v, tris, [0.5, 0.0, -0.2])
+    x = np.array([[0.0, 0.0, 0.4], [0.5, 0.3, -0.1]])
+    t = 0.6
+    q = col.query(x, t)
+    np.testing.assert_allclose(q.velocity, [[0.5, 0.0, -0.2]] * 2, rtol=1e-12)
+    ref = col.at(0.0).signed_distance(x - np.array([0.5, 0.0, -0.2]) * t, 0.0)
+    np.testing.assert_allclose(q.phi, ref, atol=1e-12)
+    assert np.all(np.abs(q.phi - (np.linalg.norm(x - [0.3, 0.0, -0.12], axis=1) - 0.25))
+                  < 0.01)       # the polyhedron is within 1 cm of the round ball
+
+
+def test_a_body_sweeping_through_a_vertex_in_one_step_carries_it_out():
+    """The ball moves 0.3 m in one step (more than its radius) through a resting vertex; the
+    continuous check against the moving triangles puts it on the surface it met, the layer
+    outside, moving no faster into the ball than its surface."""
+    v, tris = ball(400, 0.1)
+    col = _translating(v, tris, [3.0, 0.0, 0.0])
+    h, d = 0.1, 0.01
+    proj = ContactProjection([col], np.ones(1, bool), d)
+    x0 = np.array([[0.15, 0.0, 0.0]])       # 5 cm in front of the ball
+    old = State(x0, np.zeros((1, 3)), 0.0)
+    new = proj.project(old, State(x0.copy(), np.zeros((1, 3)), h), h)
+    phi = col.signed_distance(new.x, h)
+    assert phi[0] == pytest.approx(d, abs=2e-3)
+    assert new.x[0, 0] > 0.3 + 0.1          # ahead of the ball's centre at 0.3 m
+    q = col.query(new.x, h)
+    assert (new.v - q.velocity)[0] @ q.normal[0] >= -1e-12
+
+
+# --------------------------------------------------------------------------- shots
+SHOT = """shot: {name}
+fps: 24
+frames: {{start: 1, end: 40}}
+substeps: 4
+integrator: {{name: backward_euler}}
+garments:
+  - name: sheet
+    grid: {{size: [0.6, 0.6], resolution: [17, 17], origin: [-0.3, -0.3, 0.78], plane: xy}}
+    material: {{preset: cotton}}
+colliders:
+  - {{name: body, type: mesh, {body}, thickness: 0.01, friction: 0.8}}
+outputs: [npz, usd]
+"""
+
+
+def _body_samples():
+    """The ball at z = 0.5 m moving 0.3 m along x over frames 1-24 (smoothstep), then still."""
+    v, tris = ball(400, 0.25)
+    frames = np.arange(1.0, 41.0)
+    shift = 0.3 * smooth((frames - 1) / 23)
+    pts = np.stack([v + [s, 0.0, 0.5] for s in shift]).astype(np.float32).astype(float)
+    return tris, PointSamples(frames, pts)
+
+
+def _bake(path):
+    cfg = load_config(path)
+    scene = build_scene(cfg, str(path))
+    col = next(c for t in scene.model.terms if t.name == "contact" for c in t.colliders)
+    integ = scene.make_integrator()
+    s = scene.model.initial_state()
+    x0, worst, frames = s.x.copy(), np.inf, [s.x.copy()]
+    for _ in range(cfg.frames.end - cfg.frames.start):
+        for _ in range(cfg.substeps):
+            s = integ.step(s, scene.dt)
+            worst = min(worst, float(col.signed_distance(s.x, s.t).min()))
+        frames.append(s.x.copy())
+    return x0, np.array(frames), worst, scene
+
+
+@pytest.fixture(scope="module")
+def carried(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("carried")
+    tris, samples = _body_samples()
+    write_usd_point_samples(folder / "body.usda", tris, samples, 24.0)
+    write_obj(folder / "body.obj", samples.points[0], tris)
+    write_pc2(folder / "body.pc2", samples)
+    (folder / "usd.yaml").write_text(SHOT.format(name="usd", body="path: body.usda"))
+    (folder / "pc2.yaml").write_text(SHOT.format(name="pc2",
+                                                 body="path: body.obj, cache: body.pc2"))
+    return folder, samples, _bake(folder / "usd.yaml")
+
+
+def test_a_translating_body_carries_the_garment_and_is_never_entered(carried):
+    """The sheet falls on the ball and is carried with it: the ball moves 0.3 m, the sheet's
+    mean x follows to within 1 cm, and no vertex ever gets inside the ball by more than the
+    contact thickness (1 cm) at any substep."""
+    _, _, (x0, frames, worst, _) = carried
+    moved = frames[-1].mean(axis=0) - x0.mean(axis=0)
+    assert moved[0] == pytest.approx(0.3, abs=0.01)
+    assert abs(moved[1]) < 0.005
+    assert worst > -0.01
+
+
+def test_a_pc2_cache_animates_the_obj_like_the_usd_samples(carried):
+    """The same animation as a PC2 cache on an OBJ bakes to the same positions bit for bit
+    (both store float32 points)."""
+    folder, _, (_, frames, _, _) = carried
+    _, frames_pc2, _, _ = _bake(folder / "pc2.yaml")
+    np.testing.assert_array_equal(frames_pc2, frames)
+
+
+def test_the_moving_body_is_written_to_the_usd_stage(carried, tmp_path):
+    from pxr import Usd, UsdGeom
+
+    from pipeline.api import run_shot
+
+    folder, samples, _ = carried
+    cfg = (folder / "usd.yaml").read_text().replace("end: 40", "end: 6")
+    path = folder / "short.yaml"
+    path.write_text(cfg)
+    run_shot(path, tmp_path)
+    stage = Usd.Stage.Open(str(tmp_path / "usd" / "usd.usdc"))
+    geom = next(p for p in stage.Traverse()
+                if p.GetCustomDataByKey("muslin:collider_kind") == "mesh")
+    attr = UsdGeom.Mesh(geom).GetPointsAttr()
+    assert list(attr.GetTimeSamples()) == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+    for f in (1, 4, 6):
+        np.testing.assert_array_equal(np.asarray(attr.Get(f)), samples.points[f - 1])
+
+
+def test_animation_config_errors_name_their_key(tmp_path):
+    tris, samples = _body_samples()
+    write_obj(tmp_path / "body.obj", samples.points[0], tris)
+    short = PointSamples(samples.frames, samples.points[:, :-3])
+    write_pc2(tmp_path / "bad.pc2", short)
+    (tmp_path / "a.yaml").write_text(SHOT.format(name="a", body="path: body.obj, cache: bad.pc2"))
+    with pytest.raises(ConfigError, match=r"colliders\.0\.cache.*397 points.*400 vertices"):
+        build_scene(load_config(tmp_path / "a.yaml"), str(tmp_path / "a.yaml"))
+    write_pc2(tmp_path / "ok.pc2", samples)
+    text = SHOT.format(name="b", body="path: body.obj, cache: ok.pc2, "
+                       "motion: {translate: [0, 0, 1]}")
+    (tmp_path / "b.yaml").write_text(text)
+    with pytest.raises(ConfigError, match=r"colliders\.0\.motion.*no rigid motion"):
+        build_scene(load_config(tmp_path / "b.yaml"), str(tmp_path / "b.yaml"))
