@@ -24,6 +24,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import solvers
+from solvers.attachments import AttachmentSpring
 from solvers.colliders import Box, Capsule, Plane, Sphere, TriangleMeshCollider
 from solvers.contact import Contact, SelfContact
 from solvers.fem import HingeBending, Membrane
@@ -197,10 +198,28 @@ def _self_contact_cases():
     return [Case("two layers", term, x, v, internal=True)]
 
 
+def _attachment_cases():
+    """Six vertices of a jittered sheet on zero-length springs to anchors moving along a
+    curve (so the explicit rate ``force_rate`` is exercised)."""
+    mesh, x, v, rng = _sheet(7)
+    idx = np.array([0, 3, 5, 9, 12, 15])
+    base = rng.uniform(-0.5, 0.5, (len(idx), 3))
+
+    def anchors(t):
+        return base + np.array([np.sin(t), 0.3 * t * t, 0.1])
+
+    def velocities(t):
+        return np.broadcast_to(np.array([np.cos(t), 0.6 * t, 0.0]), base.shape)
+
+    term = AttachmentSpring(idx, rng.uniform(50.0, 150.0, len(idx)), anchors, velocities,
+                            mesh.n_vertices)
+    return [Case("moving anchors", term, x, v, t=0.4)]
+
+
 CASES: dict[type, Callable[[], list[Case]]] = {
     SpringSet: _spring_cases, Gravity: _gravity_cases, AirDrag: _drag_cases, Wind: _wind_cases,
     Membrane: _membrane_cases, HingeBending: _hinge_cases, Contact: _contact_cases,
-    SelfContact: _self_contact_cases,
+    SelfContact: _self_contact_cases, AttachmentSpring: _attachment_cases,
 }
 
 

@@ -358,6 +358,26 @@ class PinConfig(_Model):
         return np.flatnonzero(mask).astype(np.int64)
 
 
+class AttachmentConfig(PinConfig):
+    """Garment vertices attached to a collider's surface: the vertices a pin selector picks
+    (exactly one of corner, edge, indices, box, with the pins' meaning), each bound at the
+    first frame to its nearest point of the collider (on a mesh: triangle, barycentric
+    coordinates and an offset in the triangle's frame; on a rigid shape: its local frame) and
+    carried by the collider's motion or animation."""
+
+    collider: Identifier = Field(description="Name of the collider to attach to.")
+    stiffness: PositiveFloat | None = Field(None, description="None: hard (the vertices follow "
+                                            "the surface exactly, eliminated like pins); else "
+                                            "a zero-length spring to the bound point, N/m per "
+                                            "vertex.")
+
+    @model_validator(mode="after")
+    def _no_motion(self) -> AttachmentConfig:
+        if self.motion is not None:
+            raise _At(("motion",), "an attachment moves with its collider; it takes no motion")
+        return self
+
+
 def pin_problems(pins: Sequence[PinConfig], mesh: TriMesh) -> list[tuple[KeyPath, str]]:
     """The pin entries that do not fit ``mesh`` (the garment's rest mesh), as (key path below
     the garment's ``pins``, message): corner or edge pins on a mesh that is not a grid, vertex
@@ -569,6 +589,8 @@ class GarmentConfig(_Model):
     mesh: MeshConfig | None = Field(None, description="Rest mesh read from a file.")
     material: MaterialConfig = Field(description="Preset name or material mapping.")
     pins: tuple[PinConfig, ...] = Field((), description="Pinned vertex groups.")
+    attachments: tuple[AttachmentConfig, ...] = Field(
+        (), description="Vertex groups attached to a collider's surface (see AttachmentConfig).")
 
     @model_validator(mode="after")
     def _shape_and_pins(self) -> GarmentConfig:
@@ -577,10 +599,11 @@ class GarmentConfig(_Model):
             where = ("mesh",) if self.grid is not None else ()
             raise _At(where, f"give exactly one of grid, mesh ({got})")
         if self.grid is not None:
-            problems = pin_problems(self.pins, self.grid.rest_mesh())
-            if problems:
-                where, message = problems[0]
-                raise _At(("pins",) + where, message)
+            for key, groups in (("pins", self.pins), ("attachments", self.attachments)):
+                problems = pin_problems(groups, self.grid.rest_mesh())
+                if problems:
+                    where, message = problems[0]
+                    raise _At((key,) + where, message)
         # Mesh pins are checked by the scene builder, against the mesh it reads.
         return self
 
@@ -831,6 +854,16 @@ class ShotConfig(_Model):
                           f"{seen[c.name]})")
             seen[c.name] = k
         return colliders
+
+    @model_validator(mode="after")
+    def _attached_to_colliders(self) -> ShotConfig:
+        names = {c.name: c for c in self.colliders}
+        for gi, g in enumerate(self.garments):
+            for k, a in enumerate(g.attachments):
+                if a.collider not in names:
+                    raise _At(("garments", gi, "attachments", k, "collider"),
+                              _unknown("collider", a.collider, names))
+        return self
 
     @model_validator(mode="after")
     def _remember_source(self, info: ValidationInfo) -> ShotConfig:

@@ -19,7 +19,7 @@ import numpy as np
 from pipeline.config import ConfigError, ContinuumConfig, GarmentConfig, ShotConfig
 from pipeline.config.curves import make_translation, make_wind
 from pipeline.config.errors import KeyPath
-from pipeline.config.schema import pin_problems
+from pipeline.config.schema import PinConfig, pin_problems
 from pipeline.scene.info import GarmentTopology, ShotInfo
 from pipeline.scene.mesh_files import MeshFiles
 from solvers.fem import HingeBending
@@ -114,12 +114,42 @@ def _garment_meshes(cfg: ShotConfig, meshes: MeshFiles, source: str) -> list[Tri
         except ConfigError as exc:
             errors.append(exc)
             continue
-        errors += [cfg.error(key + ("pins",) + where, message, source)
-                   for where, message in pin_problems(g.pins, mesh)]
+        for name in ("pins", "attachments"):
+            errors += [cfg.error(key + (name,) + where, message, source)
+                       for where, message in pin_problems(getattr(g, name), mesh)]
         out.append(mesh)
     if errors:
         raise ConfigError.collect(errors)
     return out
+
+
+def _selected(selector: PinConfig, mesh: TriMesh) -> np.ndarray:
+    """The garment vertices (local indices, sorted) a pin or attachment selector picks: the one
+    resolution both use."""
+    return selector.vertex_indices(mesh)
+
+
+def _attachments(cfg: ShotConfig, requests, rest: np.ndarray, n: int, meshes: MeshFiles,
+                 source: str):
+    """Pin groups (hard attachments), spring terms (weighted ones) and the solver colliders,
+    for ``requests`` of (merged vertex indices, AttachmentConfig): each vertex bound at the
+    first frame (t = 0) to its collider (``solvers.attachments.SurfaceBinding``)."""
+    from pipeline.scene.colliders import make_colliders
+    from solvers.attachments import AttachmentSpring, SurfaceBinding
+
+    colliders = make_colliders(cfg, meshes, source)
+    by_name = {c.name: col for c, col in zip(cfg.colliders, colliders, strict=True)}
+    groups, terms = [], []
+    for idx, att in requests:
+        binding = SurfaceBinding(by_name[att.collider], rest[idx], 0.0)
+        if att.stiffness is None:
+            start = rest[idx]
+            groups.append(PinGroup(idx, lambda t, b=binding, p=start: b.positions(t) - p,
+                                   binding.velocities))
+        else:
+            terms.append(AttachmentSpring(idx, att.stiffness, binding.positions,
+                                          binding.velocities, n))
+    return groups, terms, colliders
 
 
 def _vertex_masses(g: GarmentConfig, mesh: TriMesh) -> np.ndarray:
@@ -211,6 +241,7 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
     meshes = MeshFiles(cfg, source)
     garment_meshes = _garment_meshes(cfg, meshes, source)
     parts, rests, tris, quads, uvs, masses, pins = [], [], [], [], [], [], []
+    attach: list = []
     springs: dict[str, list] = {name: [] for name in SPRING_SETS}
     continuum: list[ForceTerm] = []
     offset = 0
@@ -218,7 +249,7 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
         mass = _vertex_masses(g, mesh)
         pinned = []
         for pin in g.pins:
-            idx = pin.vertex_indices(mesh)   # not empty, in range: checked by pin_problems
+            idx = _selected(pin, mesh)   # not empty, in range: checked by pin_problems
             # a vertex named by two pin entries (an edge and its corner) follows the first
             idx = np.setdiff1d(idx, np.concatenate(pinned) if pinned else [])
             pinned.append(idx)
@@ -227,6 +258,14 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
                 pins.append(PinGroup(idx + offset, tr, tr.velocity))
             else:
                 pins.append(PinGroup(idx + offset))
+        for att in g.attachments:
+            # pins first: a vertex both pinned and attached follows its pin
+            idx = np.setdiff1d(_selected(att, mesh), np.concatenate(pinned) if pinned else [])
+            if not len(idx):
+                continue
+            if att.stiffness is None:
+                pinned.append(idx)
+            attach.append((idx + offset, att))
         if g.material.model == "continuum":
             from solvers.fem import continuum_terms
 
@@ -268,6 +307,11 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
         terms.append(Wind(merged.triangles, wind.velocity, cfg.wind.drag, n))
     if cfg.air_drag > 0:
         terms.append(AirDrag(vertex_areas(merged), cfg.air_drag))
+    colliders = None
+    if attach:
+        attached, springs_to, colliders = _attachments(cfg, attach, rest, n, meshes, source)
+        pins.extend(attached)
+        terms.extend(springs_to)
     pin_set = Pins(rest, pins)
     projections, collider_infos = (), ()
     if cfg.colliders or cfg.contact.self_collision is not None:
@@ -276,7 +320,7 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
         free = np.ones(n, bool)
         free[pin_set.indices] = False
         extra, projections, collider_infos = contact_setup(cfg, merged, mass, free, terms,
-                                                            source, meshes)
+                                                            source, meshes, colliders)
         terms.extend(extra)
     model = ClothModel(merged, mass, tuple(terms), pin_set, projections)
     return Scene(cfg, model, tuple(parts), wind, collider_infos, str(source))

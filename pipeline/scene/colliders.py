@@ -213,19 +213,27 @@ def _spring_stiffness(terms, n: int) -> np.ndarray:
     return total
 
 
+def make_colliders(cfg: ShotConfig, meshes: MeshFiles, source: str = "<config>") \
+        -> list[Collider]:
+    """The solver colliders of the shot, in config order."""
+    return [_collider(cfg, k, meshes, source) for k in range(len(cfg.colliders))]
+
+
 def contact_setup(cfg: ShotConfig, mesh: TriMesh, mass: np.ndarray, free: np.ndarray,
-                  terms_so_far=(), source: str = "<config>", meshes: MeshFiles | None = None):
+                  terms_so_far=(), source: str = "<config>", meshes: MeshFiles | None = None,
+                  colliders: list[Collider] | None = None):
     """(terms, projections, collider infos) for a shot with colliders or self-collision;
     ``terms_so_far`` are the cloth's own terms (their springs set the default stiffness).
     Mesh colliders are read through ``meshes``, the build's ``MeshFiles`` (a new one if
-    None)."""
+    None), unless ``colliders`` (``make_colliders``) are given."""
     h = cfg.dt
     explicit = not INTEGRATORS[cfg.integrator.name].implicit
     ct = cfg.contact
     n = len(mass)
     terms, projections, infos = [], [], []
     meshes = meshes if meshes is not None else MeshFiles(cfg, source)
-    colliders = [_collider(cfg, k, meshes, source) for k in range(len(cfg.colliders))]
+    if colliders is None:
+        colliders = make_colliders(cfg, meshes, source)
     if colliders:
         k_c = np.full(n, ct.stiffness) if ct.stiffness is not None else \
             (0.5 * mass / h**2 if explicit
