@@ -463,8 +463,15 @@ class SelfContact(ForceTerm):
         k = k_vf + prox._proximity(x, none, cand.ee, self.tris, self.edges, self.d, ids[k_vf:],
                                    alpha[k_vf:], normal[k_vf:], dist[k_vf:])
         far = ~self.finder.near(ids[:k], k_vf)
+        # a fixed order (vertex–triangle pairs first, then by vertex ids), whatever search found
+        # the pairs: the forces' sums and the Gauss–Seidel filter do not depend on the history
+        # of the candidate cache (a resumed bake matches an uninterrupted one)
+        kind = np.r_[np.zeros(k_vf, np.int64), np.ones(k - k_vf, np.int64)]
+        keep = np.flatnonzero(far)
+        i = ids[keep]
+        keep = keep[np.lexsort((i[:, 3], i[:, 2], i[:, 1], i[:, 0], kind[keep]))]
         self._cache_x = x.copy()
-        self._cache = (ids[:k][far], alpha[:k][far], normal[:k][far], dist[:k][far])
+        self._cache = (ids[keep], alpha[keep], normal[keep], dist[keep])
         return self._cache
 
     def forces(self, x, v, t=0.0):

@@ -67,6 +67,12 @@ outputs: [npz, pc2]
 """
 
 
+# the example character: a deforming body, attachments and self-collision
+CHARACTER = (ROOT / "configs" / "character_turn.yaml").read_text().replace(
+    "path: assets/", f"path: {ROOT / 'configs' / 'assets'}/").replace(
+    "outputs: [npz, usd]", "outputs: [npz, pc2]")
+
+
 def muslin(*args, timeout=300):
     return subprocess.run([sys.executable, "-m", "pipeline.cli", *map(str, args)], cwd=ROOT,
                           env=ENV, capture_output=True, text=True, timeout=timeout)
@@ -116,11 +122,12 @@ def assert_same_bake(ref: Path, new: Path, shot: str):
     ("bdf2", sheet_shot("sheet", 15, 120, "bdf2", "npz, pc2")),
     ("plastic", PLASTIC),
     ("contact", CONTACT),
+    ("character", CHARACTER),
 ])
 def test_sigterm_then_resume_gives_the_uninterrupted_bake(tmp_path, name, text):
     cfg = tmp_path / f"{name}.yaml"
     cfg.write_text(text)
-    shot = text.split("\n")[0].split(": ")[1]
+    shot = text.split("shot: ")[1].split("\n")[0]
     ref, out = tmp_path / "ref", tmp_path / "out"
     r = muslin("run", cfg, "--out", ref, "-q")
     assert r.returncode == 0, r.stderr
