@@ -71,20 +71,21 @@ wind:
 
 
 def bake(config: Path) -> tuple[np.ndarray, float, object]:
-    """Simulate a shot without writing anything: its last positions (n, 3), the seconds the
-    steps took, and the scene."""
+    """Simulate a shot without writing anything: its last positions (n, 3), the CPU seconds
+    the steps took (this process's: on a shared machine far steadier than the wall clock; the
+    bake runs on one thread), and the scene."""
     cfg = load_config(config)
     scene = build_scene(cfg, str(config))
     integ = scene.make_integrator()
     state = scene.model.initial_state()
     steps = (cfg.frames.end - cfg.frames.start) * cfg.substeps
-    start = time.perf_counter()
+    start = time.process_time()
     for _ in range(steps):
         state = integ.step(state, scene.dt)
-    return state.x, time.perf_counter() - start, scene
+    return state.x, time.process_time() - start, scene
 
 
-def bench_self_collision(out: Path, seconds: float = 3.0, repeat: int = 2) -> dict:
+def bench_self_collision(out: Path, seconds: float = 3.0, repeat: int = 3) -> dict:
     """Bake the shirt with and without self-collision, alternately ``repeat`` times each
     (the machine's load changes between bakes; the fastest of each is kept): seconds, the
     crossings at the end, and the ratio of the bake times. A short bake of each first loads
@@ -114,7 +115,7 @@ def main(argv: list[str]) -> int:
     out = Path(argv[0]) if argv else Path("outputs/bench_shirt")
     r = bench_self_collision(out)
     for key in ("without", "with"):
-        print(f"{key:>8} self-collision: {r[key]['seconds']:.2f} s, {r[key]['crossings']} "
+        print(f"{key:>8} self-collision: {r[key]['seconds']:.2f} s CPU, {r[key]['crossings']} "
               f"crossings at the end ({r[key]['vertices']} vertices)")
     print(f"ratio {r['ratio']:.2f}; impulses {r['with']['impulses']}, impact-zone rounds "
           f"{r['with']['zone_rounds']}, frozen zones {r['with']['frozen']}")
