@@ -24,6 +24,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import solvers
+from solvers.attachments import AttachmentSpring
 from solvers.colliders import Box, Capsule, Plane, Sphere, TriangleMeshCollider
 from solvers.contact import Contact, SelfContact
 from solvers.fem import HingeBending, Membrane
@@ -184,16 +185,22 @@ def _contact_cases():
 
 
 def _self_contact_cases():
-    """Two 3×3 layers 5 m apart at rest, brought to 2-4 cm of each other: every vertex in
-    contact with the one above or below it (and no other) within the 6 cm thickness."""
+    """Two 3×3 layers 5 m apart at rest, brought to 2-4 cm of each other: every vertex of
+    each layer is in contact (vertex–triangle) with the other within the 6 cm thickness, and
+    edges above edges are in edge–edge contact."""
     rng = np.random.default_rng(6)
-    layer = grid((1.0, 1.0), (3, 3)).rest
+    sheet = grid((1.0, 1.0), (3, 3))
+    layer, tris = sheet.rest, sheet.triangles
     rest = np.concatenate([layer, layer + [0.0, 0.0, 5.0]])
+    triangles = np.concatenate([tris, tris + len(layer)])
     x = np.concatenate([layer, layer + [0.0, 0.0, 0.03]]) + rng.uniform(-0.005, 0.005,
                                                                         rest.shape)
     v = rng.uniform(-1.0, 1.0, x.shape)
-    term = SelfContact(rest, np.ones(len(rest)), 0.06, 500.0)
-    assert len(term.pairs(x)[0]) == len(layer)
+    term = SelfContact(rest, triangles, np.ones(len(rest)), 0.06, 500.0)
+    ids = term.pairs(x)[0]
+    assert np.array_equal(np.unique(ids), np.arange(len(rest)))
+    upper = ids >= len(layer)
+    assert np.all(upper.any(axis=1) & ~upper.all(axis=1))     # every pair joins the layers
     return [Case("two layers", term, x, v, internal=True)]
 
 
@@ -225,11 +232,29 @@ def _stitch_cases():
                  internal=True)]
 
 
+def _attachment_cases():
+    """Six vertices of a jittered sheet on zero-length springs to anchors moving along a
+    curve (so the explicit rate ``force_rate`` is exercised)."""
+    mesh, x, v, rng = _sheet(7)
+    idx = np.array([0, 3, 5, 9, 12, 15])
+    base = rng.uniform(-0.5, 0.5, (len(idx), 3))
+
+    def anchors(t):
+        return base + np.array([np.sin(t), 0.3 * t * t, 0.1])
+
+    def velocities(t):
+        return np.broadcast_to(np.array([np.cos(t), 0.6 * t, 0.0]), base.shape)
+
+    term = AttachmentSpring(idx, rng.uniform(50.0, 150.0, len(idx)), anchors, velocities,
+                            mesh.n_vertices)
+    return [Case("moving anchors", term, x, v, t=0.4)]
+
+
 CASES: dict[type, Callable[[], list[Case]]] = {
     SoftPins: _soft_pin_cases, Stitches: _stitch_cases,
     SpringSet: _spring_cases, Gravity: _gravity_cases, AirDrag: _drag_cases, Wind: _wind_cases,
     Membrane: _membrane_cases, HingeBending: _hinge_cases, Contact: _contact_cases,
-    SelfContact: _self_contact_cases,
+    SelfContact: _self_contact_cases, AttachmentSpring: _attachment_cases,
 }
 
 

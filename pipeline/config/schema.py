@@ -437,7 +437,21 @@ class PinConfig(VertexSelector):
         return self
 
 
-def pin_problems(pins: Sequence[PinConfig], mesh: TriMesh) -> list[tuple[KeyPath, str]]:
+class AttachmentConfig(VertexSelector):
+    """Garment vertices attached to a collider's surface: the vertices a selector picks
+    (exactly one of corner, edge, indices, box, group, with the pins' meaning), each bound at
+    the first frame to its nearest point of the collider (on a mesh: triangle, barycentric
+    coordinates and an offset in the triangle's frame; on a rigid shape: its local frame) and
+    carried by the collider's motion or animation."""
+
+    collider: Identifier = Field(description="Name of the collider to attach to.")
+    stiffness: PositiveFloat | None = Field(None, description="None: hard (the vertices follow "
+                                            "the surface exactly, eliminated like pins); else "
+                                            "a zero-length spring to the bound point, N/m per "
+                                            "vertex.")
+
+
+def pin_problems(pins: Sequence[VertexSelector], mesh: TriMesh) -> list[tuple[KeyPath, str]]:
     """The pin entries that do not fit ``mesh`` (the garment's rest mesh), as (key path below
     the garment's ``pins``, message): corner or edge pins on a mesh that is not a grid, vertex
     indices out of range, boxes that contain no vertex. Empty when every pin selects at least
@@ -721,6 +735,8 @@ class GarmentConfig(_Model):
     pins: tuple[PinConfig, ...] = Field((), description="Pinned vertex groups.")
     sewing: SewingConfig | None = Field(None, description="Seams and stitch parameters "
                                         "(a pattern is sewn with the defaults without it).")
+    attachments: tuple[AttachmentConfig, ...] = Field(
+        (), description="Vertex groups attached to a collider's surface (see AttachmentConfig).")
 
     @model_validator(mode="after")
     def _shape_and_pins(self) -> GarmentConfig:
@@ -730,10 +746,11 @@ class GarmentConfig(_Model):
             where = (shapes[-1],) if len(shapes) > 1 else ()
             raise _At(where, f"give exactly one of grid, mesh, pattern ({got})")
         if self.grid is not None:
-            problems = pin_problems(self.pins, self.grid.rest_mesh())
-            if problems:
-                where, message = problems[0]
-                raise _At(("pins",) + where, message)
+            for key, groups in (("pins", self.pins), ("attachments", self.attachments)):
+                problems = pin_problems(groups, self.grid.rest_mesh())
+                if problems:
+                    where, message = problems[0]
+                    raise _At((key,) + where, message)
         # Mesh pins are checked by the scene builder, against the mesh it reads.
         return self
 
@@ -842,10 +859,26 @@ class CapsuleColliderConfig(_ColliderBase):
 
 
 class MeshColliderConfig(_ColliderBase, MeshConfig):
-    """A rigid triangle mesh read from a file (path/prim/scale as for mesh garments);
-    counter-clockwise faces point out."""
+    """A triangle mesh read from a file (path/prim/scale as for mesh garments);
+    counter-clockwise faces point out. A USD mesh whose points are time-sampled, or a mesh
+    with a PC2 ``cache``, deforms with its animation (time code = frame)."""
 
     type: Literal["mesh"]
+    cache: Path | None = Field(None, description="PC2 point cache animating the mesh's "
+                               "vertices (same vertex order; frame = the cache's start frame "
+                               "plus its sample rate per sample); relative paths resolve "
+                               "against the config file's directory.")
+
+    @field_validator("cache")
+    @classmethod
+    def _cache_exists(cls, path: Path | None, info: ValidationInfo) -> Path | None:
+        if path is None:
+            return None
+        base = Path((info.context or {}).get("base_dir", "."))
+        path = (base / path.expanduser()).resolve()
+        if not path.is_file():
+            raise ValueError(f"point cache not found: {path}")
+        return path
 
 
 ColliderConfig = Annotated[
@@ -861,12 +894,19 @@ _COLLIDER_TYPES = {"plane": PlaneColliderConfig, "sphere": SphereColliderConfig,
 
 
 class SelfCollisionConfig(_Model):
-    """Cloth-cloth repulsion between vertices that are not neighbours at rest."""
+    """Cloth-cloth contact: point-triangle and edge-edge, with continuous checks (see
+    solvers.contact.SelfContact)."""
 
-    thickness: PositiveFloat = Field(description="Distance in m kept between layers; should be "
-                                     "at least about the edge length.")
-    stiffness: PositiveFloat | None = Field(None, description="Repulsion in N/m; default "
-                                            "0.5 * min vertex mass / dt^2 (explicit force).")
+    thickness: PositiveFloat = Field(description="Distance in m kept between layers of cloth "
+                                     "(about the cloth's thickness; smaller than its edges).")
+    stiffness: PositiveFloat | None = Field(None, description="Repulsion in N/m inside the "
+                                            "thickness; default 0.5 * min vertex mass / dt^2 "
+                                            "(explicit force).")
+    friction: NonNegativeFloat = Field(0.3, description="Coulomb friction between layers "
+                                       "(dimensionless).")
+    rings: int = Field(2, ge=1, le=6, description="Rest-mesh neighbours within this many "
+                       "edges do not repel each other (continuous checks still keep them from "
+                       "passing through).")
 
 
 class ContactConfig(_Model):
@@ -993,6 +1033,16 @@ class ShotConfig(_Model):
             raise _At(("substeps",), f"substeps: auto needs an integrator with an error "
                       f"estimate; {integ.name} has none (use auto or one of "
                       f"{', '.join(able)})")
+        return self
+
+    @model_validator(mode="after")
+    def _attached_to_colliders(self) -> ShotConfig:
+        names = {c.name: c for c in self.colliders}
+        for gi, g in enumerate(self.garments):
+            for k, a in enumerate(g.attachments):
+                if a.collider not in names:
+                    raise _At(("garments", gi, "attachments", k, "collider"),
+                              _unknown("collider", a.collider, names))
         return self
 
     @model_validator(mode="after")

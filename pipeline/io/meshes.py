@@ -258,7 +258,8 @@ def _read_obj(path: Path) -> _Raw:
 
 
 def _read_usd(path: Path, prim_path: str | None) -> _Raw:
-    """A ``UsdGeom.Mesh`` at default time: points (world space, stage units), faces, ``st``,
+    """A ``UsdGeom.Mesh`` at default time (its first time sample where its points have only
+    time samples): points (world space, stage units), faces, ``st``,
     point and face ``GeomSubset``s as vertex groups, float primvars as maps, and the stage's
     authored ``metersPerUnit`` and ``upAxis``."""
     from pxr import Usd, UsdGeom
@@ -281,6 +282,9 @@ def _read_usd(path: Path, prim_path: str | None) -> _Raw:
             raise MeshError(f"{path}: the stage contains no UsdGeom.Mesh prim")
     mesh = UsdGeom.Mesh(prim)
     time = Usd.TimeCode.Default()
+    samples = mesh.GetPointsAttr().GetTimeSamples()
+    if mesh.GetPointsAttr().Get(time) is None and samples:
+        time = Usd.TimeCode(samples[0])   # animated points without a default: the first sample
     points = mesh.GetPointsAttr().Get(time)
     counts = mesh.GetFaceVertexCountsAttr().Get(time)
     indices = mesh.GetFaceVertexIndicesAttr().Get(time)

@@ -182,6 +182,29 @@ def _garment_sources(cfg: ShotConfig, meshes: MeshFiles, source: str) -> list[Ga
     return out
 
 
+def _attachments(cfg: ShotConfig, requests, rest: np.ndarray, n: int, meshes: MeshFiles,
+                 source: str):
+    """Pin groups (hard attachments), spring terms (weighted ones) and the solver colliders,
+    for ``requests`` of (merged vertex indices, AttachmentConfig): each vertex bound at the
+    first frame (t = 0) to its collider (``solvers.attachments.SurfaceBinding``)."""
+    from pipeline.scene.colliders import make_colliders
+    from solvers.attachments import AttachmentSpring, SurfaceBinding
+
+    colliders = make_colliders(cfg, meshes, source)
+    by_name = {c.name: col for c, col in zip(cfg.colliders, colliders, strict=True)}
+    groups, terms = [], []
+    for idx, att in requests:
+        binding = SurfaceBinding(by_name[att.collider], rest[idx], 0.0)
+        if att.stiffness is None:
+            start = rest[idx]
+            groups.append(PinGroup(idx, lambda t, b=binding, p=start: b.positions(t) - p,
+                                   binding.velocities))
+        else:
+            terms.append(AttachmentSpring(idx, att.stiffness, binding.positions,
+                                          binding.velocities, n))
+    return groups, terms, colliders
+
+
 def _vertex_masses(g: GarmentConfig, src: GarmentSource) -> np.ndarray:
     mat, mesh = g.material, src.mesh
     if mat.vertex_mass is not None:
@@ -392,6 +415,7 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
     n_total = sum(s.mesh.n_vertices for s in sources)
     up_axis, mpu, warnings = _cache_frame(cfg, sources)
     parts, rests, tris, quads, uvs, masses, pins = [], [], [], [], [], [], []
+    attach: list = []
     springs: dict[str, list] = {name: [] for name in SPRING_SETS}
     continuum: list[ForceTerm] = []
     tethers: list[ForceTerm] = []
@@ -405,6 +429,14 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
         hard, soft, pinned = _pins(g, src, offset, cfg)
         pins += hard
         tethers += soft
+        for att in g.attachments:
+            # pins first: a vertex both pinned and attached follows its pin
+            idx = np.setdiff1d(select_vertices(att, src.selectable), pinned)
+            if not len(idx):
+                continue
+            if att.stiffness is None:
+                pinned = np.union1d(pinned, idx)
+            attach.append((idx + offset, att))
         if g.material.model == "continuum":
             continuum.extend(_continuum(g, src, offset))
         else:
@@ -443,6 +475,11 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
         terms.append(Wind(merged.triangles, wind.velocity, cfg.wind.drag, n))
     if cfg.air_drag > 0:
         terms.append(AirDrag(vertex_areas(merged), cfg.air_drag))
+    colliders = None
+    if attach:
+        attached, springs_to, colliders = _attachments(cfg, attach, rest, n, meshes, source)
+        pins.extend(attached)
+        terms.extend(springs_to)
     pin_set = Pins(rest, pins)
     projections, collider_infos = (), ()
     if cfg.colliders or cfg.contact.self_collision is not None:
@@ -451,7 +488,7 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
         free = np.ones(n, bool)
         free[pin_set.indices] = False
         extra, projections, collider_infos = contact_setup(cfg, merged, mass, free, terms,
-                                                            source, meshes)
+                                                            source, meshes, colliders)
         terms.extend(extra)
     model = ClothModel(merged, mass, tuple(terms), pin_set, projections)
     return Scene(cfg, model, tuple(parts), wind, collider_infos, str(source),

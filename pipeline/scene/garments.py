@@ -73,6 +73,8 @@ def garment_problems(g: GarmentConfig, src: GarmentSource) -> list[tuple[KeyPath
         out += [(("pins", k) + where, msg) for where, msg in selection_problems(pin, sel)]
         if pin.weights is not None and (msg := missing_map(pin.weights, sel)):
             out.append((("pins", k, "weights"), msg))
+    for k, att in enumerate(g.attachments):
+        out += [(("attachments", k) + where, msg) for where, msg in selection_problems(att, sel)]
     if g.material.maps is not None:
         for prop, name in g.material.maps.named().items():
             if msg := missing_map(name, sel):
