@@ -335,7 +335,10 @@ def test_preview_is_a_real_image(shot, tmp_path):
     import imageio.v3 as iio
 
     info, frames = shot
-    ex = make_exporter("preview", tmp_path, grid=(2, 3), panel_px=200)
+    from pipeline.config.schema import PreviewConfig
+
+    ex = make_exporter("preview", tmp_path,
+                       settings=PreviewConfig(resolution=(200, 200), frames=6, columns=3))
     ex.begin(info)
     for fd in frames:
         ex.write_frame(fd)
@@ -450,7 +453,10 @@ def test_preview_falls_back_to_gif_without_ffmpeg(shot, tmp_path, monkeypatch):
 
     info, frames = shot
     monkeypatch.setattr(preview, "ffmpeg_available", lambda: False)
-    png, video = export("preview", tmp_path, info, frames, panel_px=120, video_px=160)
+    from pipeline.config.schema import PreviewConfig
+
+    png, video = export("preview", tmp_path, info, frames,
+                        settings=PreviewConfig(resolution=(160, 160)))
     assert video.name == "test_shot_preview.gif"
     gif = iio.imread(video, index=None)
     assert gif.shape[:3] == (N_FRAMES, 160, 160)

@@ -328,9 +328,12 @@ def config_hash(cfg: ShotConfig) -> str:
     """Hex sha256 of a canonical JSON dump of the validated config.
 
     Mesh paths are replaced by the sha256 of the mesh file's bytes, so the hash does not depend
-    on where the checkout lives but does change when a mesh changes.
+    on where the checkout lives but does change when a mesh changes. The ``preview`` section
+    is left out: it changes how a bake is drawn, not what it computes, so editing the camera
+    neither invalidates a checkpoint nor marks a golden's config as changed.
     """
     data = dump_config(cfg)
+    data.pop("preview", None)
     for g_dump, g in zip(data["garments"], cfg.garments, strict=True):
         if g.mesh is not None:
             digest = hashlib.sha256(g.mesh.path.read_bytes()).hexdigest()

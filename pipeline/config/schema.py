@@ -730,6 +730,65 @@ class ContactConfig(_Model):
                                                        "absent = off.")
 
 
+# --------------------------------------------------------------------------- preview
+UnitFloat = Annotated[float, Strict(), Field(ge=0.0, le=1.0)]
+Pixels = Annotated[int, Strict(), Field(ge=64, le=4096)]
+
+
+class PreviewCameraConfig(_Model):
+    """The preview camera. By default it looks from ``azimuth``/``elevation`` and stands just
+    far enough away to hold the cloth and the drawn colliders over the whole shot."""
+
+    position: Vec3 | None = Field(None, description="Eye position in m; default: framed "
+                                  "on the shot along azimuth/elevation.")
+    target: Vec3 | None = Field(None, description="Point looked at in m; default: the centre "
+                                "of the framed cloth and colliders.")
+    azimuth: Float = Field(-75.0, description="View direction about the up axis in degrees, "
+                           "from +x towards +y (Z up) or -z (Y up): where the eye stands.")
+    elevation: Annotated[float, Strict(), Field(ge=-89.0, le=89.0)] = Field(
+        30.0, description="Eye height above the horizon in degrees, -89..89.")
+    fov: Annotated[float, Strict(), Field(gt=1.0, lt=150.0)] = Field(
+        30.0, description="Vertical field of view in degrees.")
+    follow: Literal["auto"] | bool = Field(
+        "auto", description="Move the camera with the cloth (same direction and distance, "
+        "looking at the cloth's centre smoothed over half a second): true, false, or auto = "
+        "when that centre travels farther than half the cloth's size over the shot.")
+
+    @model_validator(mode="after")
+    def _eye_not_on_target(self) -> PreviewCameraConfig:
+        if self.position is not None and self.target is not None \
+                and np.allclose(self.position, self.target):
+            raise _At(("position",), "camera position and target must differ")
+        return self
+
+
+class PreviewConfig(_Model):
+    """What ``outputs: [preview]`` draws: a contact sheet of panels and a movie."""
+
+    camera: PreviewCameraConfig = Field(default_factory=PreviewCameraConfig,
+                                        description="Camera (default: framed on the shot).")
+    resolution: tuple[Pixels, Pixels] | None = Field(
+        None, description="Width and height of one panel and of the movie in px, 64..4096; "
+        "default 480 wide and as high as the framed scene's shape asks (3:4 to 16:9).")
+    frames: Annotated[int, Strict(), Field(ge=1, le=100)] | tuple[Int, ...] = Field(
+        9, description="Contact-sheet panels: a count of evenly spaced frames (first and "
+        "last included), or a list of frame numbers in the shot's range.")
+    columns: Annotated[int, Strict(), Field(ge=1)] | None = Field(
+        None, description="Contact-sheet columns; default ceil(sqrt(panels)).")
+    colliders: Literal["all", "none"] | tuple[Identifier, ...] = Field(
+        "all", description="Colliders to draw: all, none, or a list of names.")
+    background: tuple[UnitFloat, UnitFloat, UnitFloat] = Field(
+        (1.0, 1.0, 1.0), description="Background colour, RGB in 0..1.")
+    grid: bool = Field(True, description="Draw a ground grid under the scene (on a "
+                       "horizontal plane collider where there is one).")
+    labels: bool = Field(True, description="Write the shot name and frame number on each "
+                         "panel and movie frame.")
+    video: bool = Field(True, description="Also write the movie (<shot>_preview.mp4).")
+    video_frames: Annotated[int, Strict(), Field(ge=2)] = Field(
+        240, description="At most this many movie frames: every ceil(frames / this)-th frame, "
+        "at a frame rate lowered by the same factor.")
+
+
 # --------------------------------------------------------------------------- the shot
 class ShotConfig(_Model):
     """A whole shot: timing, global forces, solver, garments, wind and outputs.
@@ -773,6 +832,9 @@ class ShotConfig(_Model):
         default_factory=ContactConfig, description="Contact stiffness, friction damping and "
         "self-collision."
     )
+    preview: PreviewConfig = Field(
+        default_factory=PreviewConfig, description="Camera, panels and look of the preview "
+        "output.")
 
     @field_validator("garments")
     @classmethod
@@ -808,6 +870,22 @@ class ShotConfig(_Model):
                           f"{seen[c.name]})")
             seen[c.name] = k
         return colliders
+
+    @model_validator(mode="after")
+    def _preview_refs(self) -> ShotConfig:
+        pv = self.preview
+        if not isinstance(pv.frames, int):
+            for k, f in enumerate(pv.frames):
+                if not self.frames.start <= f <= self.frames.end:
+                    raise _At(("preview", "frames", k), f"frame {f} is outside the shot's "
+                              f"range {self.frames.start}..{self.frames.end}")
+        if not isinstance(pv.colliders, str):
+            names = [c.name for c in self.colliders]
+            for k, name in enumerate(pv.colliders):
+                if name not in names:
+                    raise _At(("preview", "colliders", k), f"no collider named '{name}' "
+                              f"(colliders: {', '.join(names) or 'none'})")
+        return self
 
     @model_validator(mode="after")
     def _remember_source(self, info: ValidationInfo) -> ShotConfig:

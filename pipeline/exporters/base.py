@@ -19,7 +19,8 @@ from __future__ import annotations
 
 import abc
 import os
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
@@ -49,6 +50,9 @@ class FrameData:
         Linear / Newton iterations spent on this frame.
     wind : ndarray, shape (3,), or None
         Wind velocity at this frame [m/s], or None if the shot has no wind.
+    scalars : mapping of str to float
+        Any further per-frame series the runner has (e.g. ``solver_residual``, an
+        ``error_estimate`` [m]); exporters that plot series plot these too, by name.
     """
 
     frame: int
@@ -58,6 +62,17 @@ class FrameData:
     max_strain: float
     solver_iterations: int
     wind: np.ndarray | None
+    scalars: Mapping[str, float] = field(default_factory=dict)
+
+    def series(self) -> dict[str, float]:
+        """Every per-frame scalar of this frame by name: the four fixed ones, then
+        ``scalars``."""
+        out = {"kinetic_energy": float(self.kinetic_energy),
+               "potential_energy": float(self.potential_energy),
+               "max_strain": float(self.max_strain),
+               "solver_iterations": float(self.solver_iterations)}
+        out.update((k, float(v)) for k, v in self.scalars.items())
+        return out
 
 
 @runtime_checkable

@@ -1,37 +1,62 @@
 """Preview backend: ``<shot>_preview.png`` contact sheet and ``<shot>_preview.mp4`` (or ``.gif``).
 
-A quick look at a shot without a DCC: shaded cloth (Lambert from face normals, two-sided), pins
-as red dots, colliders as grey wireframes (placed at each frame's time), one fixed camera and
-fixed axis limits framing the whole shot (from the cloth's bounding box over all frames, so
-motion is not hidden by re-framing). Rendering needs the whole shot's bounding box, so it
-happens in ``close``; in the meantime only the frames that will be drawn are kept (float32),
-decimated in time to at most ``max_video_frames``.
+A quick look at a shot without a DCC, drawn by :mod:`pipeline.exporters.render` (OpenGL,
+headless): lit two-sided cloth, colliders semi-transparent and depth-tested against it (one in
+front lets the cloth show through, one behind is hidden by it), pins as red dots, a ground
+grid, and the shot name and frame number on each panel. What is drawn is set by the shot's
+``preview`` section (``ShotInfo.preview``): camera, panel size, which frames, which
+colliders, background, grid, movie.
 
-The video is an MP4 (H.264) through imageio-ffmpeg; without it a GIF through Pillow. Output
-is not byte-deterministic (encoders, fonts); the tests check it is a sane image instead.
+The default camera looks from the configured azimuth and elevation and stands just far
+enough away to hold the cloth over every frame and the drawn colliders at every kept frame
+(infinite planes are not framed: a horizontal one becomes the ground grid), so nothing leaves
+the picture and motion is not hidden by re-framing. Framing needs the whole shot, so drawing
+happens in ``close``; until then only the frames to be drawn are kept (float32).
 
-``matplotlib`` (Agg canvas, no pyplot, so no global figure state and no display) and ``imageio``
-are imported inside the methods: importing this module stays cheap.
+The movie is an MP4 (H.264) through imageio-ffmpeg; without it a GIF through Pillow. Output
+is not byte-deterministic (encoders); the tests check what the pictures show instead.
+
+``moderngl``, ``PIL`` and ``imageio`` are imported inside the methods: importing this module
+stays cheap.
 """
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import math
 from pathlib import Path
 
 import numpy as np
 
-from pipeline.exporters.base import FileExporter, FrameData, face_normals, merge_topology
-from pipeline.scene.info import ShotInfo
+from pipeline.exporters.base import FileExporter, FrameData, merge_topology, vertex_normals
+from pipeline.exporters.render import (
+    Camera,
+    Renderer,
+    Surface,
+    flat_mesh,
+    frame_camera,
+    horizontal_axes,
+    view_direction,
+)
+from pipeline.scene.info import ColliderInfo, ShotInfo
 
 _GARMENT_RGB = np.array(
-    [(0.85, 0.50, 0.40), (0.40, 0.58, 0.85), (0.50, 0.75, 0.45), (0.90, 0.78, 0.40)]
+    [(0.86, 0.45, 0.33), (0.30, 0.52, 0.85), (0.42, 0.70, 0.38), (0.90, 0.74, 0.30)]
 )
-# Light from the upper front-left of the default camera; |n.L| because cloth has two sides.
-_LIGHT = np.array([-0.35, -0.55, 0.76]) / np.linalg.norm([-0.35, -0.55, 0.76])
-_AMBIENT = 0.25
-_ELEV, _AZIM = 22.0, -60.0
+_COLLIDER_RGB = (0.62, 0.66, 0.74)
+COLLIDER_ALPHA = 0.45
+_PIN_RGB = (220, 25, 25)
+# multisampling of the movie's frames: the H.264 encoding softens the edges anyway, so they
+# are drawn without (the contact sheet has four samples)
+VIDEO_SAMPLES = 0
+# cloth vertices per frame that the default camera frames (the box corners are added)
+FRAMED_VERTICES = 2000
+# the default panel: this wide [px], its height from the scene's shape within these aspects
+AUTO_WIDTH = 480
+AUTO_ASPECT = (0.75, 16 / 9)
+# shapes shaded facet by facet (their edges are real); the others get smooth normals
+_FLAT_KINDS = ("box", "plane")
 
 
 def ffmpeg_available() -> bool:
@@ -47,15 +72,24 @@ def ffmpeg_available() -> bool:
     return True
 
 
-def _to_display(p: np.ndarray, up_axis: str) -> np.ndarray:
-    """Map scene coordinates to matplotlib's, whose z axis is up.
+def sheet_indices(n_frames: int, frames, frame_start: int) -> list[int]:
+    """Frame indices (0-based in the shot) of the contact-sheet panels.
 
-    Y-up data is rotated +90 degrees about x, ``(x, y, z) -> (x, -z, y)``: a proper rotation,
-    so winding and shading stay right.
+    ``frames`` is a count (evenly spaced, first and last included) or a tuple of frame
+    numbers.
     """
-    if up_axis == "Y":
-        return np.stack([p[..., 0], -p[..., 2], p[..., 1]], axis=-1)
-    return p
+    if isinstance(frames, int):
+        return sorted(set(np.linspace(0, n_frames - 1, min(frames, n_frames))
+                          .round().astype(int).tolist()))
+    return [f - frame_start for f in frames]
+
+
+def nice_step(length: float) -> float:
+    """A round grid spacing (1, 2 or 5 times a power of ten) giving about 8 cells over
+    ``length`` [m]."""
+    raw = max(length, 1e-6) / 8
+    p = 10 ** math.floor(math.log10(raw))
+    return p * min((1, 2, 5, 10), key=lambda m: abs(m * p - raw))
 
 
 class PreviewExporter(FileExporter):
@@ -65,227 +99,350 @@ class PreviewExporter(FileExporter):
     ----------
     out_dir : Path
         Output directory.
-    grid : (int, int)
-        Rows and columns of the contact sheet; that many evenly spaced frames are shown.
-    panel_px : int
-        Size of one contact-sheet panel [px]; the sheet is ``cols*panel_px x rows*panel_px``.
-    video_px : int
-        Width and height of the video [px] (a multiple of 16 suits H.264).
-    max_video_frames : int
-        The video shows every ``ceil(frames / max_video_frames)``-th frame, at a frame rate
-        lowered by the same factor so it still plays in real time.
-    video : bool
-        Whether to write the video at all.
+    settings : PreviewConfig, optional
+        Overrides the shot's own ``ShotInfo.preview``.
     """
 
-    def __init__(
-        self,
-        out_dir: Path,
-        *,
-        grid: tuple[int, int] = (3, 3),
-        panel_px: int = 300,
-        video_px: int = 480,
-        max_video_frames: int = 240,
-        video: bool = True,
-    ) -> None:
+    def __init__(self, out_dir: Path, *, settings=None) -> None:
         super().__init__(out_dir)
-        self.grid = grid
-        self.panel_px = panel_px
-        self.video_px = video_px
-        self.max_video_frames = max_video_frames
-        self.video = video
+        self._settings = settings
         self._video_ext = ".mp4"
+        self.timings: dict[str, float] = {}
+
+    @property
+    def settings(self):
+        assert self.info is not None or self._settings is not None
+        return self._settings if self._settings is not None else self.info.preview
+
+    @property
+    def layout(self) -> tuple[int, int]:
+        """Contact sheet (rows, columns)."""
+        n = len(self._sheet)
+        cols = self.settings.columns or math.ceil(math.sqrt(n))
+        cols = min(cols, n)
+        return math.ceil(n / cols), cols
 
     @property
     def sheet_size(self) -> tuple[int, int]:
-        """Contact sheet (width, height) [px]."""
-        rows, cols = self.grid
-        return cols * self.panel_px, rows * self.panel_px
+        """Contact sheet (width, height) [px]; known once ``close`` has framed the shot."""
+        rows, cols = self.layout
+        w, h = self.size
+        return cols * w, rows * h
 
     def _outputs(self, info: ShotInfo) -> list[Path]:
         outs = [self.out_dir / f"{info.shot}_preview.png"]
-        if self.video:
+        pv = self._settings if self._settings is not None else info.preview
+        if pv.video:
             self._video_ext = ".mp4" if ffmpeg_available() else ".gif"
             outs.append(self.out_dir / f"{info.shot}_preview{self._video_ext}")
         return outs
 
     def _begin(self, info: ShotInfo) -> None:
+        pv = self.settings
         self._topo = merge_topology(info.garments)
         n = self.n_frames
-        rows, cols = self.grid
-        self._sheet_idx = set(np.linspace(0, n - 1, min(rows * cols, n)).round().astype(int))
-        self._stride = max(1, math.ceil(n / self.max_video_frames))
+        self._sheet = sheet_indices(n, pv.frames, info.frame_start)
+        self._stride = max(1, math.ceil(n / pv.video_frames))
         self._kept: dict[int, np.ndarray] = {}  # frame index in shot -> (N, 3) float32
-        self._lo = np.full(3, np.inf)
-        self._hi = np.full(3, -np.inf)
-        # collider wireframes: the unique edges of each display mesh
-        self._collider_edges = []
-        for c in info.colliders:
-            f = np.asarray(c.faces, np.int64)
-            e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-            self._collider_edges.append(np.unique(e, axis=0))
+        self._static: dict[str, object] = {}    # static collider name -> its Surface
+        names = None if isinstance(pv.colliders, str) else set(pv.colliders)
+        self._colliders: list[ColliderInfo] = [
+            c for c in info.colliders
+            if pv.colliders != "none" and (names is None or c.name in names)]
+        self.size = pv.resolution
+        # Fail before the bake, not after it, where no OpenGL context can be had.
+        self._renderer = Renderer()
 
     def _write(self, data: FrameData) -> None:
         assert self.info is not None
         p = np.concatenate(data.positions)
-        self._lo = np.minimum(self._lo, p.min(axis=0))
-        self._hi = np.maximum(self._hi, p.max(axis=0))
         k = data.frame - self.info.frame_start
-        if k in self._sheet_idx or (self.video and k % self._stride == 0):
+        if k in self._sheet or (self.settings.video and k % self._stride == 0):
             self._kept[k] = p.astype(np.float32)
+
+    # ---- scene ---------------------------------------------------------------------------
+
+    @property
+    def up(self) -> np.ndarray:
+        assert self.info is not None
+        return np.array([0.0, 0.0, 1.0]) if self.info.up_axis == "Z" else np.array([0, 1.0, 0])
+
+    def _framed_points(self) -> dict[int, np.ndarray]:
+        """Per kept frame, the points the default camera must hold there: the cloth's
+        vertices (at most ``FRAMED_VERTICES`` of them, evenly picked) and the bounded
+        colliders' display vertices (infinite planes are left out)."""
+        assert self.info is not None
+        out = {}
+        for k, p in self._kept.items():
+            step = max(1, len(p) // FRAMED_VERTICES)
+            pts = [np.asarray(p[::step], float), p.min(axis=0)[None], p.max(axis=0)[None]]
+            pts += [c.world_vertices(k / self.info.fps) for c in self._colliders
+                    if c.kind != "plane"]
+            out[k] = np.concatenate(pts)
+        return out
+
+    def _cloth_centres(self) -> dict[int, np.ndarray]:
+        return {k: 0.5 * (p.min(axis=0) + p.max(axis=0)) for k, p in self._kept.items()}
+
+    def follows(self) -> bool:
+        """Whether the camera moves with the cloth (``camera.follow``; ``auto``: when the
+        cloth's bounding-box centre travels farther than half its largest extent)."""
+        cam = self.settings.camera
+        if cam.position is not None or cam.target is not None:
+            return False
+        if cam.follow != "auto":
+            return bool(cam.follow)
+        centres = np.array(list(self._cloth_centres().values()))
+        size = max(float(np.linalg.norm(np.ptp(p, axis=0))) for p in self._kept.values())
+        travel = float(np.linalg.norm(centres - centres[0], axis=1).max())
+        return travel > 0.5 * size
+
+    def _auto_size(self, framed: dict[int, np.ndarray], follow: bool) -> tuple[int, int]:
+        """``AUTO_WIDTH`` wide, as high as the scene's projected shape asks (its extents across
+        the view, of each frame when the camera follows, else of the whole shot)."""
+        cam = self.settings.camera
+        if cam.position is not None:
+            eye = np.asarray(cam.position, float)
+            target = np.asarray(cam.target, float) if cam.target is not None else \
+                np.concatenate(list(framed.values())).mean(axis=0)
+            d = eye - target
+        else:
+            d = view_direction(self.up, cam.azimuth, cam.elevation)
+        right, vup, _ = Camera(d, np.zeros(3), self.up, cam.fov).basis()
+        groups = framed.values() if follow else [np.concatenate(list(framed.values()))]
+        wide = max(float(np.ptp(p @ right)) for p in groups)
+        high = max(float(np.ptp(p @ vup)) for p in groups)
+        aspect = float(np.clip(wide / max(high, 1e-9), *AUTO_ASPECT))
+        return AUTO_WIDTH, 2 * round(AUTO_WIDTH / aspect / 2)
+
+    def _cameras(self, framed: dict[int, np.ndarray]) -> dict[int, Camera]:
+        """The camera of every kept frame (one and the same unless it follows the cloth)."""
+        assert self.info is not None
+        cam = self.settings.camera
+        follow = self.follows()
+        if self.size is None:
+            self.size = self._auto_size(framed, follow)
+        w, h = self.size
+        keys = sorted(framed)
+        everything = np.concatenate([framed[k] for k in keys])
+        target = None if cam.target is None else np.asarray(cam.target, float)
+        if cam.position is not None:
+            if target is None:
+                target = 0.5 * (everything.min(axis=0) + everything.max(axis=0))
+            fixed = Camera(np.asarray(cam.position, float), target, self.up, cam.fov)
+            return dict.fromkeys(keys, fixed)
+        args = (self.up, cam.azimuth, cam.elevation, cam.fov, w / h)
+        if not follow:
+            fixed = frame_camera(everything, *args, target=target)
+            return dict.fromkeys(keys, fixed)
+        # each frame centred on its own content, the targets smoothed so that the camera
+        # glides, and one distance for all: the farthest any frame needs
+        centres = np.array([frame_camera(framed[k], *args).target for k in keys])
+        half = max(1, round(0.25 * self.info.fps / self._stride))
+        padded = np.concatenate([centres[:1].repeat(half, 0), centres,
+                                 centres[-1:].repeat(half, 0)])
+        kernel = np.ones(2 * half + 1) / (2 * half + 1)
+        smooth = np.stack([np.convolve(padded[:, i], kernel, "valid") for i in range(3)], 1)
+        dist = max(float(np.linalg.norm(frame_camera(framed[k], *args, target=c).eye - c))
+                   for k, c in zip(keys, smooth))
+        d = view_direction(self.up, cam.azimuth, cam.elevation)
+        return {k: Camera(c + dist * d, c, self.up, cam.fov) for k, c in zip(keys, smooth)}
+
+    def _ground(self, framed: np.ndarray):
+        """(ground height along up [m], the horizontal plane collider drawn as it, or None).
+
+        A horizontal plane collider is the ground; without one the grid lies under the
+        lowest framed point."""
+        up = self.up
+        for c in self._colliders:
+            if c.kind == "plane" and abs(float(np.dot(c.params["normal"], up))) > 0.999:
+                R, p = c.pose(0.0)
+                return float(np.dot(R @ np.asarray(c.params["point"]) + p, up)), c
+        return float((framed @ up).min()), None
+
+    def _grid_lines(self, framed: np.ndarray, height: float) -> np.ndarray:
+        """Ground-grid segments (s, 2, 3) [m] around the framed scene."""
+        up = self.up
+        e1, e2 = horizontal_axes(up)
+        u, v = framed @ e1, framed @ e2
+        half = 0.75 * max(float(np.ptp(u)), float(np.ptp(v)), 1e-3) + 1e-9
+        step = nice_step(2 * half)
+        cu, cv = 0.5 * (u.min() + u.max()), 0.5 * (v.min() + v.max())
+        us = np.arange(math.floor((cu - half) / step), math.ceil((cu + half) / step) + 1) * step
+        vs = np.arange(math.floor((cv - half) / step), math.ceil((cv + half) / step) + 1) * step
+        base = height * up
+        segs = [[base + a * e1 + vs[0] * e2, base + a * e1 + vs[-1] * e2] for a in us]
+        segs += [[base + us[0] * e1 + b * e2, base + us[-1] * e1 + b * e2] for b in vs]
+        return np.asarray(segs, float)
+
+    def _collider_surfaces(self, k: int, framed: np.ndarray, ground) -> list[Surface]:
+        assert self.info is not None
+        t = k / self.info.fps
+        out = []
+        center = 0.5 * (framed.min(axis=0) + framed.max(axis=0))
+        size = float(np.ptp(framed, axis=0).max())
+        for c in self._colliders:
+            if c is ground:
+                continue
+            if not c.moving and c.name in self._static:
+                out.append(self._static[c.name])
+                continue
+            if c.kind == "plane":
+                # a finite square of an infinite plane, centred where the scene is
+                R, p = c.pose(t)
+                n = R @ np.asarray(c.params["normal"], float)
+                n = n / np.linalg.norm(n)
+                q = R @ np.asarray(c.params["point"], float) + p
+                foot = center - np.dot(center - q, n) * n
+                e1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
+                e1 /= np.linalg.norm(e1)
+                e2 = np.cross(n, e1)
+                s = 0.75 * size
+                v = foot + s * np.array([-e1 - e2, e1 - e2, e1 + e2, -e1 + e2])
+                f = np.array([[0, 1, 2], [0, 2, 3]])
+            else:
+                v, f = c.world_vertices(t), np.asarray(c.faces)
+            if c.kind in _FLAT_KINDS:
+                pos, nrm = flat_mesh(v, f)
+                faces = np.arange(len(pos)).reshape(-1, 3)
+            else:
+                pos, nrm, faces = v, vertex_normals(v, f), f
+            # closed shapes show their outside only; a plane is seen from both sides
+            surface = Surface(pos, nrm, faces, _COLLIDER_RGB,
+                              tuple(0.8 * np.array(_COLLIDER_RGB)), COLLIDER_ALPHA,
+                              two_sided=c.kind == "plane", key=("collider", c.name),
+                              static=not c.moving)
+            if not c.moving:
+                self._static[c.name] = surface
+            out.append(surface)
+        return out
+
+    def _cloth_surfaces(self, p: np.ndarray) -> list[Surface]:
+        topo = self._topo
+        out = []
+        for g in range(len(topo.offsets) - 1):
+            a, b = topo.offsets[g], topo.offsets[g + 1]
+            fa, fb = topo.face_offsets[g], topo.face_offsets[g + 1]
+            faces = topo.faces[fa:fb] - a
+            pos = p[a:b]
+            rgb = _GARMENT_RGB[g % len(_GARMENT_RGB)]
+            back = 0.55 * rgb + 0.12
+            out.append(Surface(pos, vertex_normals(pos, faces), faces, tuple(rgb),
+                               tuple(back), key=("garment", g)))
+        return out
 
     # ---- rendering -----------------------------------------------------------------------
 
-    def _face_colors(self, p: np.ndarray) -> np.ndarray:
-        """Lambert-shaded RGB per face, shape (M, 3), from display-space positions."""
-        topo = self._topo
-        fn = face_normals(p, topo.faces)
-        length = np.linalg.norm(fn, axis=1, keepdims=True)
-        fn = np.divide(fn, length, out=np.zeros_like(fn), where=length > 0)
-        shade = _AMBIENT + (1.0 - _AMBIENT) * np.abs(fn @ _LIGHT)
-        base = _GARMENT_RGB[
-            np.repeat(
-                np.arange(len(topo.face_offsets) - 1) % len(_GARMENT_RGB),
-                np.diff(topo.face_offsets),
-            )
-        ]
-        return np.clip(base * shade[:, None], 0.0, 1.0)
+    def _scene(self):
+        per_frame = self._framed_points()
+        cameras = self._cameras(per_frame)
+        framed = np.concatenate(list(per_frame.values()))
+        height, ground = self._ground(framed)
+        lines = self._grid_lines(framed, height) if self.settings.grid else None
+        return framed, cameras, ground, lines
 
-    def _shade(self, coll, p: np.ndarray) -> None:
-        colors = self._face_colors(p)
-        coll.set_facecolor(colors)
-        coll.set_edgecolor(colors)
+    def _panel(self, k: int, framed, cameras, ground, lines, samples: int = 4):
+        """One frame as an (h, w, 3) uint8 image with its label and pins."""
+        from PIL import Image, ImageDraw
 
-    def _setup_axes(self, ax) -> None:
-        """Fixed camera and cube limits around the whole shot's bounding box."""
         assert self.info is not None
-        corners = _to_display(np.array([self._lo, self._hi]), self.info.up_axis)
-        lo, hi = corners.min(axis=0), corners.max(axis=0)
-        center = 0.5 * (lo + hi)
-        half = 0.55 * max(float((hi - lo).max()), 1e-6)
-        ax.set_xlim(center[0] - half, center[0] + half)
-        ax.set_ylim(center[1] - half, center[1] + half)
-        ax.set_zlim(center[2] - half, center[2] + half)
-        ax.set_box_aspect((1, 1, 1))
-        ax.view_init(elev=_ELEV, azim=_AZIM)
-        ax.set_axis_off()
-
-    def _add_cloth(self, ax, p: np.ndarray):
-        """Add the shaded mesh and the pins for display-space positions ``p``; return artists."""
-        from mpl_toolkits.mplot3d.art3d import Poly3DCollection
-
-        # Edges in the face colour hide the hairline seams antialiasing leaves between triangles.
-        coll = Poly3DCollection(p[self._topo.faces], linewidths=0.4)
-        self._shade(coll, p)
-        ax.add_collection3d(coll)
+        camera = cameras[k]
+        p = self._kept[k].astype(np.float64)
+        surfaces = self._cloth_surfaces(p) + self._collider_surfaces(k, framed, ground)
+        img = self._renderer.render(self.size, camera, surfaces, lines,
+                                    background=tuple(self.settings.background),
+                                    samples=samples)
+        pil = Image.fromarray(img)
+        draw = ImageDraw.Draw(pil)
+        w, h = pil.size
         pins = p[self._topo.pinned]
-        (dots,) = ax.plot(
-            pins[:, 0], pins[:, 1], pins[:, 2], "o", color="red", markersize=3.5, zorder=10
-        )
-        return coll, dots
+        if len(pins):
+            xy = project(camera, pins, w, h)
+            r = max(2.0, h / 140)
+            for x, y in xy:
+                draw.ellipse((x - r, y - r, x + r, y + r), fill=_PIN_RGB)
+        if self.settings.labels:
+            label = f"{self.info.shot}   frame {self.info.frame_start + k}"
+            draw.text((int(0.03 * w), int(0.025 * h)), label, fill=(20, 20, 20),
+                      font=_font(max(11, h // 24)))
+        return np.asarray(pil)
 
-    def _collider_segments(self, k: int) -> np.ndarray:
-        """Display-space wireframe segments (s, 2, 3) of all colliders at shot frame index k."""
-        assert self.info is not None
-        segs = [np.zeros((0, 2, 3))]
-        t = k / self.info.fps
-        for c, e in zip(self.info.colliders, self._collider_edges):
-            p = _to_display(c.world_vertices(t), self.info.up_axis)
-            segs.append(p[e])
-        return np.concatenate(segs)
+    def _render_sheet(self, path: Path, scene) -> None:
+        import imageio.v3 as iio
 
-    def _add_colliders(self, ax, k: int):
-        from mpl_toolkits.mplot3d.art3d import Line3DCollection
+        rows, cols = self.layout
+        w, h = self.size
+        sheet = np.empty((rows * h, cols * w, 3), np.uint8)
+        sheet[:] = (np.asarray(self.settings.background) * 255).round().astype(np.uint8)
+        for i, k in enumerate(self._sheet):
+            r, c = divmod(i, cols)
+            sheet[r * h:(r + 1) * h, c * w:(c + 1) * w] = self._panel(k, *scene)
+        # thin separators so panels read as panels on any background
+        sheet[np.arange(1, rows) * h, :] = 160
+        sheet[:, np.arange(1, cols) * w] = 160
+        # fast zlib level: a few percent larger, several times quicker than the default
+        iio.imwrite(path, sheet, extension=".png", compress_level=1)
 
-        lines = Line3DCollection(self._collider_segments(k), colors=[(0.45, 0.45, 0.5)],
-                                 linewidths=0.5)
-        ax.add_collection3d(lines)
-        return lines
-
-    def _render_sheet(self, path: Path) -> None:
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-
-        assert self.info is not None
-        rows, cols = self.grid
-        dpi = 100
-        fig = Figure(figsize=(cols * self.panel_px / dpi, rows * self.panel_px / dpi), dpi=dpi)
-        FigureCanvasAgg(fig)
-        fig.subplots_adjust(left=0, right=1, bottom=0, top=1, wspace=0, hspace=0)
-        for i, k in enumerate(sorted(self._sheet_idx)):
-            ax = fig.add_subplot(rows, cols, i + 1, projection="3d", computed_zorder=False)
-            self._setup_axes(ax)
-            if self.info.colliders:
-                self._add_colliders(ax, k)
-            self._add_cloth(ax, _to_display(self._kept[k].astype(np.float64), self.info.up_axis))
-            ax.text2D(
-                0.04,
-                0.92,
-                f"{self.info.shot}  frame {self.info.frame_start + k}",
-                transform=ax.transAxes,
-                fontsize=9,
-            )
-        # No bbox_inches="tight": the sheet must have the size promised by ``sheet_size``.
-        fig.savefig(path, format="png", dpi=dpi)
-
-    def _render_video(self, path: Path) -> None:
+    def _render_video(self, path: Path, scene) -> None:
         import imageio.v2 as iio2
         import imageio.v3 as iio
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
 
         assert self.info is not None
-        dpi = 100
-        fig = Figure(figsize=(self.video_px / dpi, self.video_px / dpi), dpi=dpi)
-        canvas = FigureCanvasAgg(fig)
-        # computed_zorder=False: pins are markers and stay drawn over the cloth.
-        ax = fig.add_axes((0, 0, 1, 1), projection="3d", computed_zorder=False)
-        self._setup_axes(ax)
         keys = [k for k in sorted(self._kept) if k % self._stride == 0]
-        first = _to_display(self._kept[keys[0]].astype(np.float64), self.info.up_axis)
-        # One figure, artists updated in place: rebuilding the axes per frame costs ~3x more.
-        lines = self._add_colliders(ax, keys[0]) if self.info.colliders else None
-        coll, dots = self._add_cloth(ax, first)
-        label = ax.text2D(0.03, 0.95, "", transform=ax.transAxes, fontsize=10)
         fps = self.info.fps / self._stride
+        w, h = self.size
+        w2, h2 = w - w % 2, h - h % 2    # H.264 with yuv420p needs even sizes
 
         def frames():
             for k in keys:
-                p = _to_display(self._kept[k].astype(np.float64), self.info.up_axis)
-                coll.set_verts(p[self._topo.faces])
-                self._shade(coll, p)
-                pins = p[self._topo.pinned]
-                dots.set_data_3d(pins[:, 0], pins[:, 1], pins[:, 2])
-                if lines is not None:
-                    lines.set_segments(self._collider_segments(k))
-                label.set_text(f"{self.info.shot}  frame {self.info.frame_start + k}")
-                canvas.draw()
-                yield np.asarray(canvas.buffer_rgba())[..., :3].copy()
+                yield self._panel(k, *scene, samples=VIDEO_SAMPLES)[:h2, :w2]
 
         if self._video_ext == ".mp4":
-            writer = iio2.get_writer(
-                path,
-                format="FFMPEG",
-                mode="I",
-                fps=fps,
-                codec="libx264",
-                pixelformat="yuv420p",
-                macro_block_size=16,
-                ffmpeg_log_level="error",
-            )
+            writer = iio2.get_writer(path, format="FFMPEG", mode="I", fps=fps, codec="libx264",
+                                     pixelformat="yuv420p", macro_block_size=1,
+                                     ffmpeg_log_level="error", quality=None,
+                                     output_params=["-preset", "veryfast", "-crf", "20"])
             with writer:
                 for img in frames():
                     writer.append_data(img)
         else:
-            iio.imwrite(
-                path, np.stack(list(frames())), extension=".gif", duration=1000.0 / fps, loop=0
-            )
+            iio.imwrite(path, np.stack(list(frames())), extension=".gif",
+                        duration=1000.0 / fps, loop=0)
 
     def _finish(self) -> None:
-        self._render_sheet(self.temp(self._finals[0]))
-        if self.video:
-            self._render_video(self.temp(self._finals[1]))
-        self._kept.clear()
+        try:
+            scene = self._scene()
+            self._render_sheet(self.temp(self._finals[0]), scene)
+            if self.settings.video:
+                self._render_video(self.temp(self._finals[1]), scene)
+        finally:
+            self._release()
 
     def _release(self) -> None:
         self._kept = {}
+        renderer = getattr(self, "_renderer", None)
+        if renderer is not None:
+            renderer.release()
+            self._renderer = None
+
+
+def box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The 8 corners (8, 3) of the axis-aligned box ``lo..hi``."""
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                     for z in (lo[2], hi[2])], float)
+
+
+def project(camera: Camera, points: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Pixel coordinates (k, 2) (x right, y down) of world points seen by ``camera``."""
+    near, far = camera.depth_range(points)
+    m = camera.matrix(width / height, near, far)
+    q = np.hstack([np.asarray(points, float), np.ones((len(points), 1))]) @ m.T
+    ndc = q[:, :2] / q[:, 3:4]
+    return np.stack([(ndc[:, 0] + 1) * 0.5 * width, (1 - ndc[:, 1]) * 0.5 * height], axis=1)
+
+
+@functools.lru_cache(maxsize=4)
+def _font(size: int):
+    from PIL import ImageFont
+
+    return ImageFont.load_default(size=size)

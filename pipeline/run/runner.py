@@ -12,6 +12,7 @@ shot that finishes (ok or diverged) removes it.
 from __future__ import annotations
 
 import json
+import numbers
 import platform
 import sys
 import time
@@ -103,6 +104,19 @@ def solver_report(cfg: ShotConfig, integ) -> tuple[dict, list[str]]:
     return info, warnings
 
 
+# per-frame statistics that are not series to plot: wall times differ between two bakes of
+# the same config, and exporters' outputs must not
+NOT_SERIES = ("frame", "wall_time")
+
+
+def series(stats: dict) -> dict[str, float]:
+    """The per-frame statistics handed to exporters as series (``FrameData.scalars``): every
+    numeric entry but ``NOT_SERIES``, so a statistic added to a frame's record is plotted
+    without exporter code."""
+    return {k: float(v) for k, v in stats.items()
+            if k not in NOT_SERIES and isinstance(v, numbers.Real) and not isinstance(v, bool)}
+
+
 def _frame_stats(scene: Scene, state, iterations: int, residual: float, wall: float):
     m = scene.model
     return {
@@ -184,6 +198,7 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
     integ = scene.make_integrator()   # a ConfigError here, before anything is written
     t_built = time.perf_counter()
     exporters = [make_exporter(kind, out_dir) for kind in cfg.outputs]
+    spent = dict.fromkeys(cfg.outputs, 0.0)   # s in each exporter: begin, frames, close
     per_frame: list[dict] = []
     report = {
         "shot": cfg.shot, "config": source, "config_hash": config_hash(cfg),
@@ -206,9 +221,12 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
                          potential_energy=stats["potential_energy"],
                          max_strain=stats["max_strain"],
                          solver_iterations=stats["solver_iterations"],
-                         wind=None if wind is None else np.asarray(wind.velocity(t)))
-        for e in exporters:
+                         wind=None if wind is None else np.asarray(wind.velocity(t)),
+                         scalars=series(stats))
+        for kind, e in zip(cfg.outputs, exporters):
+            t0 = time.perf_counter()
             e.write_frame(data)
+            spent[kind] += time.perf_counter() - t0
 
     def on_frame(frame, state, stats):
         export(frame, state.x, state.t, stats)
@@ -219,8 +237,10 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
     written: list[str] = []
     start = None
     try:
-        for e in exporters:
+        for kind, e in zip(cfg.outputs, exporters):
+            t0 = time.perf_counter()
             e.begin(info)
+            spent[kind] += time.perf_counter() - t0
         if resume is not None:
             for rec in resume.frames():
                 export(rec.frame, rec.x, rec.t, rec.stats)
@@ -230,8 +250,10 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
                 term.set_state(saved)
         integ = simulate(scene, on_frame, progress, integ, start)
         t_sim = time.perf_counter()
-        for e in exporters:
+        for kind, e in zip(cfg.outputs, exporters):
+            t0 = time.perf_counter()
             written += [str(p) for p in e.close()]
+            spent[kind] += time.perf_counter() - t0
     except DivergenceError as exc:
         for e in exporters:
             e.abort()
@@ -261,6 +283,7 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
     report.update(
         status=status, message=message,
         timings={"build": t_built - t_start, "simulate": sim_time, "export": t_end - t_sim,
+                 "exporters": spent,
                  "total": t_end - t_start},
         frames_baked=len(per_frame), frames_simulated=n_frames, frames_stepped=stepped,
         frames_per_second=stepped / sim_time if sim_time > 0 else 0.0,

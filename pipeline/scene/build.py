@@ -76,7 +76,7 @@ class Scene:
             garments=tuple(GarmentTopology(g.name, g.mesh.triangles.astype(np.int32),
                                            g.mesh.rest, g.mesh.uvs, g.pinned)
                            for g in self.garments),
-            colliders=self.colliders)
+            colliders=self.colliders, preview=cfg.preview)
 
     def split(self, x: np.ndarray) -> tuple[np.ndarray, ...]:
         """Per-garment views (n_g, 3) of merged positions."""

@@ -187,10 +187,11 @@ def contact_setup(cfg: ShotConfig, mesh: TriMesh, mass: np.ndarray, free: np.nda
                              friction_damping=ratio * mass / h, active=free))
         projections.append(ContactProjection(colliders, free,
                                               [c.thickness for c in cfg.colliders]))
-        for col in colliders:
+        for col, c in zip(colliders, cfg.colliders):
             v, f, params = _display(col)
             infos.append(ColliderInfo(col.name, col.kind, np.asarray(v, np.float64), f, params,
-                                      col.transform))
+                                      col.transform, thickness=c.thickness,
+                                      distance=col.signed_distance))
     sc = ct.self_collision
     if sc is not None:
         k_s = sc.stiffness if sc.stiffness is not None else 0.5 * float(mass.min()) / h**2

@@ -8,6 +8,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline.config.schema import PreviewConfig
+
 
 @dataclass(frozen=True)
 class GarmentTopology:
@@ -55,6 +57,14 @@ class ColliderInfo:
     transform : callable or None
         ``t [s since frame_start] -> (R (3, 3), p (3,) [m])``, world = R @ local + p; None
         for a static collider.
+    points : callable or None
+        For a deforming collider, ``t [s] -> (k, 3)`` display vertices in the collider frame
+        [m] at time t (the transform still applies); None when ``vertices`` never change.
+    thickness : float
+        Contact layer [m]: cloth this close to the surface is in contact.
+    distance : callable or None
+        ``(x (k, 3) [m], t [s]) -> (k,)``: signed distance [m] of world points from the
+        surface at time t (negative inside); None where unknown.
     """
 
     name: str
@@ -63,6 +73,14 @@ class ColliderInfo:
     faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int32))
     params: dict = field(default_factory=dict)
     transform: Callable[[float], tuple[np.ndarray, np.ndarray]] | None = None
+    points: Callable[[float], np.ndarray] | None = None
+    thickness: float = 0.0
+    distance: Callable[[np.ndarray, float], np.ndarray] | None = None
+
+    @property
+    def moving(self) -> bool:
+        """Whether the display geometry changes over the shot (transform or deformation)."""
+        return self.transform is not None or self.points is not None
 
     def pose(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(R, p) at time t [s]; the identity for a static collider."""
@@ -74,7 +92,11 @@ class ColliderInfo:
     def world_vertices(self, t: float) -> np.ndarray:
         """The display vertices (k, 3) placed at time t [s]."""
         R, p = self.pose(t)
-        return np.asarray(self.vertices, np.float64) @ R.T + p
+        return np.asarray(self.local_vertices(t), np.float64) @ R.T + p
+
+    def local_vertices(self, t: float) -> np.ndarray:
+        """The display vertices (k, 3) in the collider frame at time t [s]."""
+        return self.vertices if self.points is None else self.points(t)
 
 
 @dataclass(frozen=True)
@@ -99,6 +121,8 @@ class ShotInfo:
     colliders : tuple of ColliderInfo
         Rigid colliders to display (may be empty); frame f is at ``t = (f - frame_start) /
         fps`` of their ``transform``.
+    preview : PreviewConfig
+        How the preview draws the shot (the config's ``preview`` section).
     """
 
     shot: str
@@ -109,6 +133,7 @@ class ShotInfo:
     up_axis: str = "Z"
     meters_per_unit: float = 1.0
     colliders: tuple[ColliderInfo, ...] = ()
+    preview: PreviewConfig = field(default_factory=PreviewConfig)
 
     def time_of(self, frame: int) -> float:
         """Time [s] of a frame, 0 at ``frame_start``."""
