@@ -162,6 +162,37 @@ def validate(configs, overrides):
 
 
 @main.command()
+@click.argument("a", type=click.Path(exists=True))
+@click.argument("b", type=click.Path(exists=True))
+@click.option("--out", "out", type=click.Path(dir_okay=False), default=None,
+              help="The recording to write (default: <a>_vs_<b>.rrd in the current folder).")
+@click.option("--scale", type=click.FloatRange(min=0, min_open=True), default=None,
+              metavar="M", help="Distance in m drawn fully red (default: the largest).")
+def review(a, b, out, scale):
+    """Two bakes side by side with their difference, in one Rerun recording.
+
+    A and B are shot output folders (outputs/<shot>/) or .rrd / .npz files."""
+    from pipeline.checks.review import ReviewError, load_bake, write_review
+
+    try:
+        bake_a, bake_b = load_bake(Path(a)), load_bake(Path(b))
+        dest = Path(out) if out else Path(f"{bake_a.label}_vs_{bake_b.label}.rrd")
+        rev = write_review(dest, bake_a, bake_b, scale)
+    except ReviewError as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(EXIT_INVALID)
+    frames = f"frames {rev.frames[0]}-{rev.frames[-1]} ({len(rev.frames)})"
+    if rev.comparable:
+        k = int(rev.max_difference.argmax())
+        click.echo(f"{bake_a.label} vs {bake_b.label}: {frames}, largest difference "
+                   f"{rev.max_difference[k]:.3g} m at frame {rev.frames[k]}")
+    else:
+        click.echo(f"{bake_a.label} vs {bake_b.label}: {frames}, side by side only "
+                   f"({rev.reason})")
+    click.echo(f"review: {dest}  (open with: rerun {dest})")
+
+
+@main.command()
 def schema():
     """Print the JSON Schema of shot configs (for editors)."""
     from pipeline.config import config_schema

@@ -22,6 +22,7 @@ stays cheap.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import importlib.util
 import math
@@ -276,32 +277,32 @@ class PreviewExporter(FileExporter):
         return np.asarray(segs, float)
 
     def _collider_surfaces(self, k: int, framed: np.ndarray, ground) -> list[Surface]:
+        """The drawn colliders at shot frame index ``k``: rigid ones in their own frame,
+        placed by their pose (so their buffers are uploaded once), deforming ones as they
+        are at that time."""
         assert self.info is not None
         t = k / self.info.fps
         out = []
-        center = 0.5 * (framed.min(axis=0) + framed.max(axis=0))
-        size = float(np.ptp(framed, axis=0).max())
         for c in self._colliders:
             if c is ground:
                 continue
-            if not c.moving and c.name in self._static:
-                out.append(self._static[c.name])
+            if c.points is None and c.name in self._static:
+                out.append(dataclasses.replace(self._static[c.name], pose=c.pose(t)))
                 continue
             if c.kind == "plane":
-                # a finite square of an infinite plane, centred where the scene is
-                R, p = c.pose(t)
-                n = R @ np.asarray(c.params["normal"], float)
+                # a finite square of an infinite plane, centred below the scene
+                n = np.asarray(c.params["normal"], float)
                 n = n / np.linalg.norm(n)
-                q = R @ np.asarray(c.params["point"], float) + p
+                q = np.asarray(c.params["point"], float)
+                center, size = self._extent
                 foot = center - np.dot(center - q, n) * n
                 e1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
                 e1 /= np.linalg.norm(e1)
                 e2 = np.cross(n, e1)
-                s = 0.75 * size
-                v = foot + s * np.array([-e1 - e2, e1 - e2, e1 + e2, -e1 + e2])
+                v = foot + 0.75 * size * np.array([-e1 - e2, e1 - e2, e1 + e2, -e1 + e2])
                 f = np.array([[0, 1, 2], [0, 2, 3]])
             else:
-                v, f = c.world_vertices(t), np.asarray(c.faces)
+                v, f = c.local_vertices(t), np.asarray(c.faces)
             if c.kind in _FLAT_KINDS:
                 pos, nrm = flat_mesh(v, f)
                 faces = np.arange(len(pos)).reshape(-1, 3)
@@ -311,8 +312,8 @@ class PreviewExporter(FileExporter):
             surface = Surface(pos, nrm, faces, _COLLIDER_RGB,
                               tuple(0.8 * np.array(_COLLIDER_RGB)), COLLIDER_ALPHA,
                               two_sided=c.kind == "plane", key=("collider", c.name),
-                              static=not c.moving)
-            if not c.moving:
+                              static=c.points is None, pose=c.pose(t))
+            if c.points is None:
                 self._static[c.name] = surface
             out.append(surface)
         return out
@@ -337,6 +338,8 @@ class PreviewExporter(FileExporter):
         per_frame = self._framed_points()
         cameras = self._cameras(per_frame)
         framed = np.concatenate(list(per_frame.values()))
+        self._extent = (0.5 * (framed.min(axis=0) + framed.max(axis=0)),
+                        float(np.ptp(framed, axis=0).max()))
         height, ground = self._ground(framed)
         lines = self._grid_lines(framed, height) if self.settings.grid else None
         return framed, cameras, ground, lines
@@ -401,7 +404,7 @@ class PreviewExporter(FileExporter):
             writer = iio2.get_writer(path, format="FFMPEG", mode="I", fps=fps, codec="libx264",
                                      pixelformat="yuv420p", macro_block_size=1,
                                      ffmpeg_log_level="error", quality=None,
-                                     output_params=["-preset", "veryfast", "-crf", "20"])
+                                     output_params=["-preset", "ultrafast", "-crf", "20"])
             with writer:
                 for img in frames():
                     writer.append_data(img)

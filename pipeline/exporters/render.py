@@ -21,14 +21,16 @@ import numpy as np
 _MESH_VS = """
 #version 330
 uniform mat4 mvp;
+uniform mat3 rotation;
+uniform vec3 translation;
 in vec3 in_pos;
 in vec3 in_normal;
 out vec3 v_normal;
 out vec3 v_pos;
 void main() {
-    v_normal = in_normal;
-    v_pos = in_pos;
-    gl_Position = mvp * vec4(in_pos, 1.0);
+    v_normal = rotation * in_normal;
+    v_pos = rotation * in_pos + translation;
+    gl_Position = mvp * vec4(v_pos, 1.0);
 }
 """
 
@@ -234,6 +236,9 @@ class Surface:
         uploaded once, the vertices again only if ``static`` is False (same vertex count).
     static : bool
         With a ``key``: the vertices never change either.
+    pose : (R (3, 3), p (3,)), optional
+        A rigid placement, world = R @ vertex + p (applied on the GPU, so a rigid collider
+        that moves is still ``static``); None for vertices already in the world.
     """
 
     positions: np.ndarray
@@ -245,6 +250,14 @@ class Surface:
     two_sided: bool = True
     key: object = None
     static: bool = False
+    pose: tuple[np.ndarray, np.ndarray] | None = None
+
+    def world_positions(self) -> np.ndarray:
+        """The vertices (n, 3) [m] placed by ``pose``."""
+        if self.pose is None:
+            return np.asarray(self.positions)
+        R, p = self.pose
+        return np.asarray(self.positions) @ np.asarray(R).T + p
 
 
 class Renderer:
@@ -339,7 +352,7 @@ class Renderer:
 
         ctx = self.ctx
         w, h = size
-        pts = [np.asarray(s.positions) for s in surfaces]
+        pts = [s.world_positions() for s in surfaces]
         if lines is not None and len(lines):
             pts.append(np.asarray(lines).reshape(-1, 3))
         near, far = camera.depth_range(np.concatenate(pts) if pts else camera.target[None])
@@ -397,6 +410,9 @@ class Renderer:
         import moderngl
 
         prog = self._mesh_prog
+        R, p = s.pose if s.pose is not None else (np.eye(3), np.zeros(3))
+        prog["rotation"].write(np.asarray(R, "f4").T.copy().tobytes())   # column-major
+        prog["translation"].value = tuple(float(c) for c in p)
         prog["color"].value = tuple(s.color)
         prog["back_color"].value = tuple(s.back_color)
         prog["alpha"].value = float(s.alpha)
