@@ -239,11 +239,10 @@ class PreviewExporter(FileExporter):
         # each frame centred on its own content, the targets smoothed so that the camera
         # glides, and one distance for all: the farthest any frame needs
         centres = np.array([frame_camera(framed[k], *args).target for k in keys])
-        half = max(1, round(0.25 * self.info.fps / self._stride))
-        padded = np.concatenate([centres[:1].repeat(half, 0), centres,
-                                 centres[-1:].repeat(half, 0)])
-        kernel = np.ones(2 * half + 1) / (2 * half + 1)
-        smooth = np.stack([np.convolve(padded[:, i], kernel, "valid") for i in range(3)], 1)
+        # mean over the kept frames within a quarter second either side
+        ks = np.asarray(keys, float)
+        near = np.abs(ks[:, None] - ks[None, :]) <= 0.25 * self.info.fps
+        smooth = (near @ centres) / near.sum(axis=1, keepdims=True)
         dist = max(float(np.linalg.norm(frame_camera(framed[k], *args, target=c).eye - c))
                    for k, c in zip(keys, smooth))
         d = view_direction(self.up, cam.azimuth, cam.elevation)

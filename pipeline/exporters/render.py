@@ -187,23 +187,25 @@ def frame_camera(points: np.ndarray, up: np.ndarray, azimuth: float, elevation: 
     tx = ty * aspect
     fixed = target is not None
     c = np.asarray(target, float) if fixed else 0.5 * (p.min(axis=0) + p.max(axis=0))
-    for _ in range(3 if not fixed else 1):
-        cam = Camera(c + d, c, up, fov)
-        right, vup, back = cam.basis()
+    right, vup, back = Camera(c + d, c, up, fov).basis()   # the same for any target
+
+    def distance(c: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
         q = p - c
         x, y, z = q @ right, q @ vup, q @ back
         # a point at depth D - z must satisfy |x| <= tx (D - z): D >= z + |x| / tx
         dist = max(float(np.max(z + np.abs(x) / tx)), float(np.max(z + np.abs(y) / ty)), 1e-3)
-        if fixed:
-            break
+        return dist, x, y, z
+
+    dist, x, y, z = distance(c)
+    for _ in range(0 if fixed else 8):
         # centre the projection: shift the target across the view by the mid-offset of the
         # projected extents, measured at the target's depth
-        depth = dist - z
-        u, v = x / depth, y / depth
+        u, v = x / (dist - z), y / (dist - z)
         du, dv = 0.5 * (u.min() + u.max()), 0.5 * (v.min() + v.max())
-        if abs(du) < 1e-4 and abs(dv) < 1e-4:
+        if abs(du) < 1e-6 and abs(dv) < 1e-6:
             break
         c = c + dist * (du * right + dv * vup)
+        dist, x, y, z = distance(c)
     return Camera(c + dist * d, c, up, fov)
 
 
@@ -382,21 +384,21 @@ class Renderer:
                 vbo = ctx.buffer(np.asarray(lines, np.float32).tobytes())
                 vao = ctx.vertex_array(lp, [(vbo, "3f", "in_pos")])
                 made += [vao, vbo]
-                ctx.depth_mask = False
+                _masks(target, depth=False)
                 vao.render(moderngl.LINES)
-                ctx.depth_mask = True
+                _masks(target)
             vaos = [self._vao(s, made) for s in clear]
             # depth-only pass: the nearest translucent surface per pixel ...
-            ctx.color_mask = (False, False, False, False)
+            _masks(target, color=False)
             for vao, s in zip(vaos, clear):
                 self._draw(vao, s)
-            ctx.color_mask = (True, True, True, True)
+            _masks(target)
             # ... then its colour alone (equal depth), blended once over what is behind it
             ctx.depth_func = "<="
-            ctx.depth_mask = False
+            _masks(target, depth=False)
             for vao, s in zip(vaos, clear):
                 self._draw(vao, s)
-            ctx.depth_mask = True
+            _masks(target)
         finally:
             for obj in made:
                 obj.release()
@@ -421,6 +423,13 @@ class Renderer:
         else:
             self.ctx.enable(moderngl.CULL_FACE)
         vao.render(moderngl.TRIANGLES)
+
+
+def _masks(target, color: bool = True, depth: bool = True) -> None:
+    """Set what the draws write; moderngl applies a framebuffer's masks when it is bound."""
+    target.color_mask = (color,) * 4
+    target.depth_mask = depth
+    target.use()
 
 
 def _interleave(s: Surface) -> bytes:
