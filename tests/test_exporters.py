@@ -476,3 +476,104 @@ def test_usd_writes_stage_units_and_up_axis(shot, npz, tmp_path):
     pts = np.asarray(mesh.GetPointsAttr().Get(FRAME_START + 4))
     # Positions arrive in metres; a centimetre stage stores 100x the values.
     np.testing.assert_allclose(pts, 100.0 * npz["positions"][4, :20], rtol=1e-6)
+
+
+# ---- Rerun: series, strain, contact, colliders ----------------------------------------------
+
+
+def test_rerun_plots_every_series_it_is_handed(shot, tmp_path):
+    """A per-frame scalar the runner adds (here an error estimate) becomes a plot with no
+    exporter code: its values read back frame by frame."""
+    info, frames = shot
+    extra = [dataclasses.replace(fd, scalars={"error_estimate": 1e-4 * (k + 1),
+                                              "solver_residual": 0.5 ** k})
+             for k, fd in enumerate(frames)]
+    (path,) = export("rerun", tmp_path, info, extra)
+    est = rrd_temporal(path, "/stats/error_estimate", "Scalars:scalars")
+    assert sorted(est) == [fd.frame for fd in frames]
+    assert [float(est[fd.frame][0]) for fd in frames] == [1e-4 * (k + 1)
+                                                          for k in range(len(frames))]
+    res = rrd_temporal(path, "/stats/solver_residual", "Scalars:scalars")
+    assert float(res[frames[3].frame][0]) == 0.5 ** 3
+
+
+def test_runner_hands_every_numeric_statistic_but_wall_time():
+    from pipeline.run.runner import series
+
+    stats = {"frame": 3, "kinetic_energy": 1.5, "solver_iterations": np.int64(7),
+             "error_estimate": np.float64(2e-4), "wall_time": 0.01, "converged": True,
+             "note": "x"}
+    assert series(stats) == {"kinetic_energy": 1.5, "solver_iterations": 7.0,
+                             "error_estimate": 2e-4}
+
+
+def test_vertex_strain_and_its_colours():
+    from pipeline.exporters.rrd import (
+        STRAIN_SCALE,
+        strain_colors,
+        unique_edges,
+        vertex_strain,
+    )
+
+    g = grid_garment("g", 3, 3)
+    edges = unique_edges(g.faces)
+    assert len(edges) == 16   # 12 grid edges and 4 diagonals
+    rest = np.linalg.norm(g.rest_positions[edges[:, 1]] - g.rest_positions[edges[:, 0]], axis=1)
+    p = g.rest_positions * [1.05, 1.0, 1.0]   # stretched 5 % along x
+    s = vertex_strain(p, edges, rest)
+    # every vertex has an x edge (strain 0.05); a diagonal stretches by sqrt(1.05^2+1)/sqrt 2 - 1
+    np.testing.assert_allclose(s, 0.05, rtol=1e-12)
+    squeezed = vertex_strain(g.rest_positions * [0.9, 1.0, 1.0], edges, rest)
+    np.testing.assert_allclose(squeezed, -0.1, rtol=1e-12)
+    rgb = strain_colors(np.array([0.0, STRAIN_SCALE, 2 * STRAIN_SCALE, -STRAIN_SCALE]))
+    assert rgb.tolist() == [[235, 235, 235], [215, 40, 30], [215, 40, 30], [40, 90, 215]]
+
+
+def test_rerun_colliders_move_deform_and_colour_the_contact(shot, tmp_path):
+    from pipeline.exporters import ColliderInfo
+    from pipeline.exporters.rrd import contact_colors
+
+    info, frames = shot
+    box_v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
+    tri = np.array([[0, 1, 2]], np.int32)
+
+    def slide(t):   # a rigid motion: turn about z and rise
+        c, s = np.cos(t), np.sin(t)
+        return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]), np.array([0, 0, 0.1 * t])
+
+    def breathe(t):   # a deforming collider's points
+        return box_v * (1 + t)
+
+    def floor_distance(x, t):   # the plane z = 0.99, just under the big garment (z <= 1)
+        return x[:, 2] - 0.99
+
+    moving = ColliderInfo("mover", "mesh", box_v, tri, {}, slide)
+    deforming = ColliderInfo("lung", "mesh", box_v, tri, {}, None, points=breathe)
+    floor = ColliderInfo("floor", "plane", box_v, tri, {}, None, thickness=0.005,
+                         distance=floor_distance)
+    info = dataclasses.replace(info, colliders=(moving, deforming, floor))
+    (path,) = export("rerun", tmp_path, info, frames)
+    wanted = [fd.frame for fd in frames]
+    mats = rrd_temporal(path, "/world/colliders/mover", "Transform3D:mat3x3")
+    shifts = rrd_temporal(path, "/world/colliders/mover", "Transform3D:translation")
+    assert sorted(mats) == wanted
+    for f in wanted:
+        R, p = slide(info.time_of(f))
+        # rerun stores 3x3 matrices column-major
+        np.testing.assert_allclose(np.ravel(mats[f]).reshape(3, 3).T, R, atol=1e-7)
+        np.testing.assert_allclose(np.ravel(shifts[f]), p, atol=1e-7)
+    pts = rrd_temporal(path, "/world/colliders/lung", "Mesh3D:vertex_positions")
+    assert sorted(pts) == wanted
+    for f in wanted:
+        np.testing.assert_allclose(pts[f], breathe(info.time_of(f)), rtol=1e-6)
+    colors = rrd_temporal(path, "/world/shirt_front/contact", "Mesh3D:vertex_colors")
+    fd = frames[-1]
+    gap = fd.positions[0][:, 2] - 0.99
+    expected = contact_colors(gap, np.full(len(gap), 0.005))
+    # rerun packs RGBA into one uint32, 0xRRGGBBAA
+    got = np.array(colors[fd.frame], np.uint32)
+    rgb = np.stack([(got >> 24) & 255, (got >> 16) & 255, (got >> 8) & 255], axis=1)
+    assert np.array_equal(rgb, expected)
+    assert len(np.unique(rgb, axis=0)) > 3    # the sagging middle is nearer than the ends
+    strain = rrd_temporal(path, "/world/shirt_front/strain", "Mesh3D:vertex_positions")
+    np.testing.assert_allclose(strain[fd.frame], fd.positions[0], rtol=1e-6)
