@@ -26,6 +26,8 @@ import dataclasses
 import functools
 import importlib.util
 import math
+import queue
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -46,7 +48,7 @@ _GARMENT_RGB = np.array(
     [(0.86, 0.45, 0.33), (0.30, 0.52, 0.85), (0.42, 0.70, 0.38), (0.90, 0.74, 0.30)]
 )
 _COLLIDER_RGB = (0.62, 0.66, 0.74)
-COLLIDER_ALPHA = 0.45
+COLLIDER_ALPHA = 0.55
 _PIN_RGB = (220, 25, 25)
 # multisampling of the movie's frames: the H.264 encoding softens the edges anyway, so they
 # are drawn without (the contact sheet has four samples)
@@ -326,7 +328,7 @@ class PreviewExporter(FileExporter):
             faces = topo.faces[fa:fb] - a
             pos = p[a:b]
             rgb = _GARMENT_RGB[g % len(_GARMENT_RGB)]
-            back = 0.55 * rgb + 0.12
+            back = 0.65 * rgb + 0.1
             out.append(Surface(pos, vertex_normals(pos, faces), faces, tuple(rgb),
                                tuple(back), key=("garment", g)))
         return out
@@ -366,12 +368,11 @@ class PreviewExporter(FileExporter):
         if self.settings.labels:
             label = f"{self.info.shot}   frame {self.info.frame_start + k}"
             draw.text((int(0.03 * w), int(0.025 * h)), label, fill=(20, 20, 20),
-                      font=_font(max(11, h // 24)))
+                      font=_font(max(12, h // 20)))
         return np.asarray(pil)
 
-    def _render_sheet(self, path: Path, scene) -> None:
-        import imageio.v3 as iio
-
+    def _render_sheet(self, scene) -> np.ndarray:
+        """The contact sheet, (rows h, cols w, 3) uint8."""
         rows, cols = self.layout
         w, h = self.size
         sheet = np.empty((rows * h, cols * w, 3), np.uint8)
@@ -382,41 +383,61 @@ class PreviewExporter(FileExporter):
         # thin separators so panels read as panels on any background
         sheet[np.arange(1, rows) * h, :] = 160
         sheet[:, np.arange(1, cols) * w] = 160
-        # fast zlib level: a few percent larger, several times quicker than the default
-        iio.imwrite(path, sheet, extension=".png", compress_level=1)
+        return sheet
 
-    def _render_video(self, path: Path, scene) -> None:
+    def _video_frames(self, scene):
+        """The movie's frames, (h, w, 3) uint8 each, w and h cut to even numbers (H.264 with
+        yuv420p needs them)."""
+        keys = [k for k in sorted(self._kept) if k % self._stride == 0]
+        w, h = self.size
+        for k in keys:
+            yield self._panel(k, *scene, samples=VIDEO_SAMPLES)[:h - h % 2, :w - w % 2]
+
+    def _write_video(self, path: Path, frames) -> None:
+        """Encode ``frames`` (an iterable of images) into ``path``."""
         import imageio.v2 as iio2
         import imageio.v3 as iio
 
         assert self.info is not None
-        keys = [k for k in sorted(self._kept) if k % self._stride == 0]
         fps = self.info.fps / self._stride
-        w, h = self.size
-        w2, h2 = w - w % 2, h - h % 2    # H.264 with yuv420p needs even sizes
-
-        def frames():
-            for k in keys:
-                yield self._panel(k, *scene, samples=VIDEO_SAMPLES)[:h2, :w2]
-
         if self._video_ext == ".mp4":
             writer = iio2.get_writer(path, format="FFMPEG", mode="I", fps=fps, codec="libx264",
                                      pixelformat="yuv420p", macro_block_size=1,
                                      ffmpeg_log_level="error", quality=None,
                                      output_params=["-preset", "ultrafast", "-crf", "20"])
             with writer:
-                for img in frames():
+                for img in frames:
                     writer.append_data(img)
         else:
-            iio.imwrite(path, np.stack(list(frames())), extension=".gif",
+            iio.imwrite(path, np.stack(list(frames)), extension=".gif",
                         duration=1000.0 / fps, loop=0)
 
     def _finish(self) -> None:
+        import imageio.v3 as iio
+
+        # Drawing (this thread, and Mesa's) overlaps with encoding on a writer thread: zlib
+        # and the pipe to ffmpeg release the GIL.
         try:
             scene = self._scene()
-            self._render_sheet(self.temp(self._finals[0]), scene)
-            if self.settings.video:
-                self._render_video(self.temp(self._finals[1]), scene)
+            sheet = self._render_sheet(scene)
+            with ThreadPoolExecutor(max_workers=1) as pool:
+                # fast zlib level: a little larger, several times quicker than the default
+                png = pool.submit(iio.imwrite, self.temp(self._finals[0]), sheet,
+                                  extension=".png", compress_level=1)
+                if self.settings.video:
+                    frames: queue.Queue = queue.Queue(maxsize=4)
+
+                    def drain():
+                        while (img := frames.get()) is not None:
+                            yield img
+
+                    video = pool.submit(self._write_video, self.temp(self._finals[1]), drain())
+                    for img in self._video_frames(scene):
+                        if not _put(frames, img, video):
+                            break
+                    _put(frames, None, video)
+                    video.result()
+                png.result()
         finally:
             self._release()
 
@@ -426,6 +447,18 @@ class PreviewExporter(FileExporter):
         if renderer is not None:
             renderer.release()
             self._renderer = None
+
+
+def _put(frames: queue.Queue, item, writer) -> bool:
+    """Hand ``item`` to the writer thread; False (item dropped) once the writer has stopped,
+    as after an error, so that drawing never waits on a queue nobody reads."""
+    while not writer.done():
+        try:
+            frames.put(item, timeout=0.1)
+            return True
+        except queue.Full:
+            continue
+    return False
 
 
 def box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
