@@ -167,3 +167,77 @@ def edit_line(text: str, line: int, new: str) -> str:
     old = lines[line - 1]
     lines[line - 1] = old[: len(old) - len(old.lstrip())] + new
     return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------- a dressed body
+def _revolve(z, r, n_around: int, depth: float = 0.65, bottom: bool = True, top: bool = True):
+    """A surface of revolution about the z axis with an elliptic section (x radius r, y
+    radius depth r): vertices (n, 3) and counter-clockwise (outward) triangles."""
+    th = np.linspace(0, 2 * np.pi, n_around, endpoint=False)
+    v = np.stack([np.outer(r, np.cos(th)).ravel(), depth * np.outer(r, np.sin(th)).ravel(),
+                  np.repeat(z, n_around)], axis=1)
+    i = np.arange(len(z) - 1)[:, None] * n_around
+    j = np.arange(n_around)[None, :]
+    a, b = (i + j).ravel(), (i + (j + 1) % n_around).ravel()
+    faces = [np.stack([a, b, b + n_around], 1), np.stack([a, b + n_around, a + n_around], 1)]
+    if bottom:
+        v = np.vstack([v, [0, 0, z[0]]])
+        faces.append(np.stack([np.full(n_around, len(v) - 1), (j.ravel() + 1) % n_around,
+                               j.ravel()], 1))
+    if top:
+        v = np.vstack([v, [0, 0, z[-1]]])
+        o = (len(z) - 1) * n_around
+        faces.append(np.stack([np.full(n_around, len(v) - 1), o + j.ravel(),
+                               o + (j.ravel() + 1) % n_around], 1))
+    return v, np.concatenate(faces)
+
+
+def _write_obj(path: Path, v: np.ndarray, f: np.ndarray) -> None:
+    lines = [f"v {a:.6f} {b:.6f} {c:.6f}" for a, b, c in v]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in f]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _torso_radius(z):
+    """Hips, waist, chest, shoulders and neck of a mannequin [m] at heights z [m]."""
+    return np.interp(z, [0.90, 1.00, 1.10, 1.30, 1.42, 1.47, 1.50, 1.53, 1.58],
+                     [0.17, 0.17, 0.14, 0.17, 0.19, 0.15, 0.07, 0.06, 0.06])
+
+
+def shirt_on_body(folder: Path, frames: int = 48) -> Path:
+    """A shirt on a 14 041-vertex mannequin (torso, neck and head as one closed surface of
+    revolution), written as ``body.obj``, ``shirt.obj`` (a 3 168-vertex tube 3 cm outside
+    the torso, open at the neck) and ``shirt_on_body.yaml`` (outputs npz and preview) in
+    ``folder``; returns the config's path. The preview benchmark scene of the README."""
+    zt = np.linspace(0.90, 1.58, 84)
+    ang = np.linspace(-np.pi / 2 + 0.5, np.pi / 2, 34)[1:]
+    z = np.concatenate([zt, 1.68 + 0.11 * np.sin(ang)])
+    r = np.concatenate([_torso_radius(zt), 0.11 * np.cos(ang)])
+    r[-1] = 1e-3
+    _write_obj(folder / "body.obj", *_revolve(z, r, 120, top=False))
+    zs = np.linspace(0.95, 1.50, 44)
+    rs = _torso_radius(zs) + 0.03
+    rs[-3:] = [0.16, 0.13, 0.11]
+    _write_obj(folder / "shirt.obj", *_revolve(zs, rs, 72, bottom=False, top=False))
+    path = folder / "shirt_on_body.yaml"
+    path.write_text(f"""\
+shot: shirt_on_body
+fps: 24
+frames: {{start: 1, end: {frames}}}
+substeps: 2
+integrator: {{name: backward_euler}}
+air_drag: 0.05
+garments:
+  - name: shirt
+    mesh: {{path: shirt.obj}}
+    material:
+      density: 0.15
+      springs:
+        structural: {{stiffness: 1500, damping: 0.01}}
+        shear:      {{stiffness: 400,  damping: 0.01}}
+        bend:       {{stiffness: 2,    damping: 0.005}}
+colliders:
+  - {{name: body, type: mesh, path: body.obj, thickness: 0.008, friction: 0.4}}
+outputs: [npz, preview]
+""")
+    return path

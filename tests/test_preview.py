@@ -201,3 +201,34 @@ def test_example_shots_fill_a_quarter_of_every_panel(shot, tmp_path):
     img = iio.imread(tmp_path / shot / f"{shot}_preview.png")[..., :3].astype(int)
     fill = [float((np.abs(p - 255).max(axis=2) > 8).mean()) for p in panels(img, 3, 3)]
     assert min(fill) >= 0.25, fill
+
+
+def test_body_behind_the_shirt_is_hidden_and_its_head_is_drawn(tmp_path):
+    """On the dressed mannequin of the README's benchmark, one frame seen by a fixed camera
+    with and without the body: where the shirt covers the chest the pixels are identical
+    (the body behind it is hidden per pixel), where only the head is they are not."""
+    import imageio.v3 as iio
+    from models import shirt_on_body
+
+    from pipeline.api import run_shot
+    from pipeline.exporters.preview import project
+
+    cfg = shirt_on_body(tmp_path, frames=2)
+    eye, target, size = (1.0, -2.6, 1.5), (0.0, 0.0, 1.3), (240, 320)
+    view = [f"preview.camera.position={list(eye)}", f"preview.camera.target={list(target)}",
+            f"preview.resolution={list(size)}", "preview.frames=[1]", "preview.video=false",
+            "preview.grid=false", "preview.labels=false", "outputs=[preview]"]
+    images = {}
+    for drawn in ("all", "none"):
+        run_shot(cfg, tmp_path / drawn, overrides=view + [f"preview.colliders={drawn}"])
+        images[drawn] = iio.imread(tmp_path / drawn / "shirt_on_body" /
+                                   "shirt_on_body_preview.png")[..., :3]
+    cam = Camera(np.array(eye), np.array(target), np.array([0.0, 0.0, 1.0]), 30.0)
+    (cx, cy), (hx, hy) = project(cam, np.array([[0.0, -0.14, 1.25], [0.0, -0.05, 1.70]]),
+                                 *size).round().astype(int)
+    chest = (slice(cy - 4, cy + 5), slice(cx - 4, cx + 5))
+    head = (slice(hy - 3, hy + 4), slice(hx - 3, hx + 4))
+    assert np.array_equal(images["all"][chest], images["none"][chest])
+    assert (images["none"][chest].astype(int).sum(axis=2) < 600).all()   # the shirt is there
+    assert (images["none"][head] == 255).all()                           # nothing without it
+    assert (images["all"][head].astype(int).sum(axis=2) < 700).all()     # the head, drawn
