@@ -338,7 +338,8 @@ def test_preview_is_a_real_image(shot, tmp_path):
     from pipeline.config.schema import PreviewConfig
 
     ex = make_exporter("preview", tmp_path,
-                       settings=PreviewConfig(resolution=(200, 200), frames=6, columns=3))
+                       settings=PreviewConfig(resolution=(200, 200), frames=6, columns=3,
+                                              video_fps=None))
     ex.begin(info)
     for fd in frames:
         ex.write_frame(fd)
@@ -355,6 +356,10 @@ def test_preview_is_a_real_image(shot, tmp_path):
     assert video.suffix in (".mp4", ".gif") and video.stat().st_size > 0
     n_video_frames = sum(1 for _ in iio.imiter(video))
     assert n_video_frames == N_FRAMES
+    # at 15 frames a second the movie of a 30 fps shot shows every other frame
+    (_, half_rate) = export("preview", tmp_path / "15", info, frames,
+                            settings=PreviewConfig(resolution=(200, 200), video_fps=15.0))
+    assert sum(1 for _ in iio.imiter(half_rate)) == N_FRAMES // 2
 
 
 # ---- atomicity -----------------------------------------------------------------------------
@@ -456,7 +461,7 @@ def test_preview_falls_back_to_gif_without_ffmpeg(shot, tmp_path, monkeypatch):
     from pipeline.config.schema import PreviewConfig
 
     png, video = export("preview", tmp_path, info, frames,
-                        settings=PreviewConfig(resolution=(160, 160)))
+                        settings=PreviewConfig(resolution=(160, 160), video_fps=None))
     assert video.name == "test_shot_preview.gif"
     gif = iio.imread(video, index=None)
     assert gif.shape[:3] == (N_FRAMES, 160, 160)

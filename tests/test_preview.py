@@ -110,7 +110,8 @@ def moving_shot(travel: float, n: int = 48) -> tuple[ShotInfo, list[FrameData]]:
 def test_camera_follows_travelling_cloth_only(tmp_path):
     for travel, follows in ((3.0, True), (0.1, False)):
         info, frames = moving_shot(travel)
-        ex = make_exporter("preview", tmp_path / str(travel), settings=PreviewConfig())
+        ex = make_exporter("preview", tmp_path / str(travel),
+                           settings=PreviewConfig(video_fps=None))
         ex.begin(info)
         for fd in frames:
             ex.write_frame(fd)

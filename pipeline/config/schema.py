@@ -784,9 +784,9 @@ class PreviewConfig(_Model):
     labels: bool = Field(True, description="Write the shot name and frame number on each "
                          "panel and movie frame.")
     video: bool = Field(True, description="Also write the movie (<shot>_preview.mp4).")
-    video_frames: Annotated[int, Strict(), Field(ge=2)] = Field(
-        240, description="At most this many movie frames: every ceil(frames / this)-th frame, "
-        "at a frame rate lowered by the same factor.")
+    video_fps: PositiveFloat | None = Field(
+        12.0, description="Movie frame rate in 1/s: every round(fps / video_fps)-th frame of "
+        "the shot, played in real time; null: every frame.")
 
 
 # --------------------------------------------------------------------------- the shot

@@ -145,7 +145,7 @@ class PreviewExporter(FileExporter):
         self._topo = merge_topology(info.garments)
         n = self.n_frames
         self._sheet = sheet_indices(n, pv.frames, info.frame_start)
-        self._stride = max(1, math.ceil(n / pv.video_frames))
+        self._stride = 1 if pv.video_fps is None else max(1, round(info.fps / pv.video_fps))
         self._kept: dict[int, np.ndarray] = {}  # frame index in shot -> (N, 3) float32
         self._static: dict[str, object] = {}    # static collider name -> its Surface
         names = None if isinstance(pv.colliders, str) else set(pv.colliders)
@@ -357,7 +357,7 @@ class PreviewExporter(FileExporter):
                                     background=tuple(self.settings.background),
                                     samples=samples)
         pil = Image.fromarray(img)
-        draw = ImageDraw.Draw(pil)
+        draw = ImageDraw.Draw(pil, "RGBA")
         w, h = pil.size
         pins = p[self._topo.pinned]
         if len(pins):
@@ -367,8 +367,13 @@ class PreviewExporter(FileExporter):
                 draw.ellipse((x - r, y - r, x + r, y + r), fill=_PIN_RGB)
         if self.settings.labels:
             label = f"{self.info.shot}   frame {self.info.frame_start + k}"
-            draw.text((int(0.03 * w), int(0.025 * h)), label, fill=(20, 20, 20),
-                      font=_font(max(12, h // 20)))
+            xy, font = (int(0.03 * w), int(0.025 * h)), _font(max(12, h // 20))
+            box = draw.textbbox(xy, label, font=font)
+            pad = max(2, h // 120)
+            # a light translucent plate keeps the label readable over the scene
+            draw.rectangle((box[0] - pad, box[1] - pad, box[2] + pad, box[3] + pad),
+                           fill=(255, 255, 255, 150))
+            draw.text(xy, label, fill=(20, 20, 20), font=font)
         return np.asarray(pil)
 
     def _render_sheet(self, scene) -> np.ndarray:
@@ -415,12 +420,12 @@ class PreviewExporter(FileExporter):
     def _finish(self) -> None:
         import imageio.v3 as iio
 
-        # Drawing (this thread, and Mesa's) overlaps with encoding on a writer thread: zlib
+        # Drawing (this thread, and Mesa's) overlaps with encoding on writer threads: zlib
         # and the pipe to ffmpeg release the GIL.
         try:
             scene = self._scene()
             sheet = self._render_sheet(scene)
-            with ThreadPoolExecutor(max_workers=1) as pool:
+            with ThreadPoolExecutor(max_workers=2) as pool:
                 # fast zlib level: a little larger, several times quicker than the default
                 png = pool.submit(iio.imwrite, self.temp(self._finals[0]), sheet,
                                   extension=".png", compress_level=1)
