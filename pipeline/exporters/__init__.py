@@ -1,7 +1,7 @@
 """Exporters: one protocol (:class:`~pipeline.exporters.base.Exporter`), several backends.
 
 ``make_exporter(kind, out_dir)`` imports only the backend it is asked for, and the backends
-import their heavy libraries (``pxr``, ``rerun``, ``matplotlib``, ``imageio``) only inside their
+import their heavy libraries (``pxr``, ``rerun``, ``moderngl``, ``imageio``) only inside their
 methods, so importing this package costs no more than numpy. ``EXPORTERS`` (kind -> class) is
 built on first access, importing the light backend modules but none of those libraries.
 
@@ -13,7 +13,7 @@ usd        ``<shot>.usdc``                               usd-core
 usda       ``<shot>.usda``                               usd-core
 pc2        ``<shot>.pc2``, ``<shot>_rest.obj``           numpy
 rerun      ``<shot>.rrd``                                rerun-sdk
-preview    ``<shot>_preview.png``, ``_preview.mp4``      matplotlib, imageio(-ffmpeg)
+preview    ``<shot>_preview.png``, ``_preview.mp4``      moderngl (EGL), Pillow, imageio(-ffmpeg)
 null       nothing                                       -
 =========  ===========================================  ===================================
 """

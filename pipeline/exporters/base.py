@@ -12,7 +12,7 @@ and ``exporter.abort()`` on any failure. Every file is written under a temporary
 ``abort`` never leaves a partial file under a final name.
 
 This module imports numpy only: backends import their heavy libraries (``pxr``, ``rerun``,
-``matplotlib``, ``imageio``) inside the methods that need them.
+``moderngl``, ``imageio``) inside the methods that need them.
 """
 
 from __future__ import annotations

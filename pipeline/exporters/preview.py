@@ -110,12 +110,12 @@ class PreviewExporter(FileExporter):
         super().__init__(out_dir)
         self._settings = settings
         self._video_ext = ".mp4"
-        self.timings: dict[str, float] = {}
 
     @property
     def settings(self):
-        assert self.info is not None or self._settings is not None
-        return self._settings if self._settings is not None else self.info.preview
+        """The preview settings in force: the constructor's, else the shot's, else the
+        defaults."""
+        return _settings(self._settings, self.info)
 
     @property
     def layout(self) -> tuple[int, int]:
@@ -134,7 +134,7 @@ class PreviewExporter(FileExporter):
 
     def _outputs(self, info: ShotInfo) -> list[Path]:
         outs = [self.out_dir / f"{info.shot}_preview.png"]
-        pv = self._settings if self._settings is not None else info.preview
+        pv = _settings(self._settings, info)
         if pv.video:
             self._video_ext = ".mp4" if ffmpeg_available() else ".gif"
             outs.append(self.out_dir / f"{info.shot}_preview{self._video_ext}")
@@ -452,6 +452,16 @@ class PreviewExporter(FileExporter):
         if renderer is not None:
             renderer.release()
             self._renderer = None
+
+
+def _settings(given, info: ShotInfo | None):
+    if given is not None:
+        return given
+    if info is not None and info.preview is not None:
+        return info.preview
+    from pipeline.config.schema import PreviewConfig
+
+    return PreviewConfig()
 
 
 def _put(frames: queue.Queue, item, writer) -> bool:

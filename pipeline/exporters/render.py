@@ -135,8 +135,9 @@ class Camera:
 def view_direction(up: np.ndarray, azimuth: float, elevation: float) -> np.ndarray:
     """Unit vector from the target towards the eye.
 
-    ``azimuth`` [deg] is measured about ``up`` from the first horizontal axis (x for Z up, z
-    for Y up ... see :func:`horizontal_axes`), ``elevation`` [deg] above the horizon.
+    ``azimuth`` [deg] is measured about ``up`` from the first horizontal axis towards the
+    second (x towards y for Z up, x towards -z for Y up: :func:`horizontal_axes`),
+    ``elevation`` [deg] above the horizon.
     """
     e1, e2 = horizontal_axes(up)
     a, el = math.radians(azimuth), math.radians(elevation)

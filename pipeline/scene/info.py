@@ -5,10 +5,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pipeline.config.schema import PreviewConfig
+if TYPE_CHECKING:   # the config models are heavier than what exporters otherwise import
+    from pipeline.config.schema import PreviewConfig
 
 
 @dataclass(frozen=True)
@@ -121,8 +123,9 @@ class ShotInfo:
     colliders : tuple of ColliderInfo
         Rigid colliders to display (may be empty); frame f is at ``t = (f - frame_start) /
         fps`` of their ``transform``.
-    preview : PreviewConfig
-        How the preview draws the shot (the config's ``preview`` section).
+    preview : PreviewConfig or None
+        How the preview draws the shot (the config's ``preview`` section); None: its
+        defaults.
     """
 
     shot: str
@@ -133,7 +136,7 @@ class ShotInfo:
     up_axis: str = "Z"
     meters_per_unit: float = 1.0
     colliders: tuple[ColliderInfo, ...] = ()
-    preview: PreviewConfig = field(default_factory=PreviewConfig)
+    preview: PreviewConfig | None = None
 
     def time_of(self, frame: int) -> float:
         """Time [s] of a frame, 0 at ``frame_start``."""
