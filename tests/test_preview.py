@@ -233,3 +233,14 @@ def test_body_behind_the_shirt_is_hidden_and_its_head_is_drawn(tmp_path):
     assert (images["none"][chest].astype(int).sum(axis=2) < 600).all()   # the shirt is there
     assert (images["none"][head] == 255).all()                           # nothing without it
     assert (images["all"][head].astype(int).sum(axis=2) < 700).all()     # the head, drawn
+
+
+def test_sheet_frames_fall_on_movie_frames():
+    """Evenly spaced panels, first and last frame included, the others on the movie's step
+    so that the movie reuses their drawings."""
+    from pipeline.exporters.preview import sheet_indices
+
+    assert sheet_indices(48, 9, 1, 2) == [0, 6, 12, 18, 24, 30, 36, 42, 47]
+    assert sheet_indices(60, 9, 1, 2) == [0, 8, 14, 22, 30, 36, 44, 52, 59]
+    assert sheet_indices(6, 9, 1) == [0, 1, 2, 3, 4, 5]          # fewer frames than panels
+    assert sheet_indices(60, (1, 30, 60), 1, 2) == [0, 29, 59]   # frame numbers as given

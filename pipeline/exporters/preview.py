@@ -75,15 +75,17 @@ def ffmpeg_available() -> bool:
     return True
 
 
-def sheet_indices(n_frames: int, frames, frame_start: int) -> list[int]:
+def sheet_indices(n_frames: int, frames, frame_start: int, stride: int = 1) -> list[int]:
     """Frame indices (0-based in the shot) of the contact-sheet panels.
 
-    ``frames`` is a count (evenly spaced, first and last included) or a tuple of frame
-    numbers.
+    ``frames`` is a count (evenly spaced, first and last included, the others on the
+    nearest multiple of ``stride``, the movie's step, so that the movie reuses those panels)
+    or a tuple of frame numbers.
     """
     if isinstance(frames, int):
-        return sorted(set(np.linspace(0, n_frames - 1, min(frames, n_frames))
-                          .round().astype(int).tolist()))
+        k = np.linspace(0, n_frames - 1, min(frames, n_frames))
+        k[1:-1] = np.round(k[1:-1] / stride) * stride
+        return sorted(set(np.clip(k.round().astype(int), 0, n_frames - 1).tolist()))
     return [f - frame_start for f in frames]
 
 
@@ -144,8 +146,10 @@ class PreviewExporter(FileExporter):
         pv = self.settings
         self._topo = merge_topology(info.garments)
         n = self.n_frames
-        self._sheet = sheet_indices(n, pv.frames, info.frame_start)
         self._stride = 1 if pv.video_fps is None else max(1, round(info.fps / pv.video_fps))
+        self._sheet = sheet_indices(n, pv.frames, info.frame_start,
+                                    self._stride if pv.video else 1)
+        self._panels: dict[int, np.ndarray] = {}   # the sheet's panels, for the movie too
         self._kept: dict[int, np.ndarray] = {}  # frame index in shot -> (N, 3) float32
         self._static: dict[str, object] = {}    # static collider name -> its Surface
         names = None if isinstance(pv.colliders, str) else set(pv.colliders)
@@ -384,7 +388,8 @@ class PreviewExporter(FileExporter):
         sheet[:] = (np.asarray(self.settings.background) * 255).round().astype(np.uint8)
         for i, k in enumerate(self._sheet):
             r, c = divmod(i, cols)
-            sheet[r * h:(r + 1) * h, c * w:(c + 1) * w] = self._panel(k, *scene)
+            self._panels[k] = self._panel(k, *scene)
+            sheet[r * h:(r + 1) * h, c * w:(c + 1) * w] = self._panels[k]
         # thin separators so panels read as panels on any background
         sheet[np.arange(1, rows) * h, :] = 160
         sheet[:, np.arange(1, cols) * w] = 160
@@ -396,7 +401,10 @@ class PreviewExporter(FileExporter):
         keys = [k for k in sorted(self._kept) if k % self._stride == 0]
         w, h = self.size
         for k in keys:
-            yield self._panel(k, *scene, samples=VIDEO_SAMPLES)[:h - h % 2, :w - w % 2]
+            img = self._panels.get(k)
+            if img is None:
+                img = self._panel(k, *scene, samples=VIDEO_SAMPLES)
+            yield img[:h - h % 2, :w - w % 2]
 
     def _write_video(self, path: Path, frames) -> None:
         """Encode ``frames`` (an iterable of images) into ``path``."""
@@ -448,6 +456,7 @@ class PreviewExporter(FileExporter):
 
     def _release(self) -> None:
         self._kept = {}
+        self._panels = {}
         renderer = getattr(self, "_renderer", None)
         if renderer is not None:
             renderer.release()
