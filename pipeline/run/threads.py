@@ -78,6 +78,15 @@ def configure(threads: int | None = None) -> dict:
     given = {k: os.environ[k] for k in chosen if k in os.environ}
     if threads is not None:        # an explicit --threads overrides the environment
         given = {k: v for k, v in given.items() if k == "OPENBLAS_NUM_THREADS"}
+    if "numba" in sys.modules:
+        # numba reads NUMBA_NUM_THREADS when it loads and refuses a different value once its
+        # threads run: in a process that has it loaded already, set the count at run time
+        # (at most the threads it launched with) and leave the variable as it is
+        import numba
+
+        del chosen["NUMBA_NUM_THREADS"]
+        given.pop("NUMBA_NUM_THREADS", None)
+        numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))
     os.environ.update({**chosen, **given})
     single_threaded_blas()
     _CHOSEN.clear()

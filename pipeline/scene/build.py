@@ -95,7 +95,7 @@ class Scene:
             garments=tuple(_topology(g, self._to_cache) for g in self.garments),
             up_axis=self.up_axis, meters_per_unit=self.meters_per_unit,
             colliders=tuple(_collider_in(c, self._to_cache) for c in self.colliders)
-            if self.up_axis == "Y" else self.colliders)
+            if self.up_axis == "Y" else self.colliders, preview=cfg.preview)
 
     def _to_cache(self, p: np.ndarray) -> np.ndarray:
         """Simulation coordinates (z up) in the cache axes, m."""
@@ -160,7 +160,11 @@ def _collider_in(c: ColliderInfo, to_cache) -> ColliderInfo:
         def transform(t, f=c.transform):
             R, p = f(t)
             return C @ np.asarray(R) @ C.T, C @ np.asarray(p)
-    return ColliderInfo(c.name, c.kind, to_cache(c.vertices), c.faces, params, transform)
+    points = None if c.points is None else (lambda t, f=c.points: to_cache(f(t)))
+    distance = None if c.distance is None else (
+        lambda x, t, d=c.distance: d(np.asarray(x) @ C, t))   # cache axes back to z up
+    return ColliderInfo(c.name, c.kind, to_cache(c.vertices), c.faces, params, transform,
+                        points, c.thickness, distance)
 
 
 def _garment_sources(cfg: ShotConfig, meshes: MeshFiles, source: str) -> list[GarmentSource]:

@@ -5,8 +5,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:   # the config models are heavier than what exporters otherwise import
+    from pipeline.config.schema import PreviewConfig
 
 
 @dataclass(frozen=True)
@@ -92,6 +96,11 @@ class ColliderInfo:
     points : callable or None
         A deforming mesh: ``t [s since frame_start] -> (k, 3) [m]``, its vertices (the
         display vertices) in the world at t; None for a rigid collider.
+    thickness : float
+        Contact layer [m]: cloth this close to the surface is in contact.
+    distance : callable or None
+        ``(x (k, 3) [m], t [s]) -> (k,)``: signed distance [m] of world points from the
+        surface at time t (negative inside); None where unknown.
     """
 
     name: str
@@ -101,6 +110,13 @@ class ColliderInfo:
     params: dict = field(default_factory=dict)
     transform: Callable[[float], tuple[np.ndarray, np.ndarray]] | None = None
     points: Callable[[float], np.ndarray] | None = None
+    thickness: float = 0.0
+    distance: Callable[[np.ndarray, float], np.ndarray] | None = None
+
+    @property
+    def moving(self) -> bool:
+        """Whether the display geometry changes over the shot (transform or deformation)."""
+        return self.transform is not None or self.points is not None
 
     def pose(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(R, p) at time t [s]; the identity for a static collider."""
@@ -114,7 +130,11 @@ class ColliderInfo:
         if self.points is not None:
             return np.asarray(self.points(t), np.float64)
         R, p = self.pose(t)
-        return np.asarray(self.vertices, np.float64) @ R.T + p
+        return np.asarray(self.local_vertices(t), np.float64) @ R.T + p
+
+    def local_vertices(self, t: float) -> np.ndarray:
+        """The display vertices (k, 3) in the collider frame at time t [s]."""
+        return self.vertices if self.points is None else self.points(t)
 
 
 @dataclass(frozen=True)
@@ -141,6 +161,9 @@ class ShotInfo:
     colliders : tuple of ColliderInfo
         Rigid colliders to display (may be empty); frame f is at ``t = (f - frame_start) /
         fps`` of their ``transform``.
+    preview : PreviewConfig or None
+        How the preview draws the shot (the config's ``preview`` section); None: its
+        defaults.
     """
 
     shot: str
@@ -151,6 +174,7 @@ class ShotInfo:
     up_axis: str = "Z"
     meters_per_unit: float = 1.0
     colliders: tuple[ColliderInfo, ...] = ()
+    preview: PreviewConfig | None = None
 
     def time_of(self, frame: int) -> float:
         """Time [s] of a frame, 0 at ``frame_start``."""
