@@ -414,10 +414,11 @@ def _verlet_steps(x, v, a, steps, h, ei, ej, l0, ks, kd, with_d, coef, inv_l, pt
                 x[i, c] += h * v[i, c]
         for s in prange(m):
             _spring_coefficient_c(s, x, w, ei, ej, l0, ks, kd, with_d, coef, inv_l)
-        for i in prange(n):
-            _gather_vertex_c(i, x, w, coef, ptr, nbr, spr, inv_m, base, drag, free, a_new)
+        # the gather reads the springs' coefficients and the positions only, so each vertex
+        # can close its own step in the same pass
         err2 = 0.0
         for i in prange(n):
+            _gather_vertex_c(i, x, w, coef, ptr, nbr, spr, inv_m, base, drag, free, a_new)
             for c in range(3):
                 d = a_new[i, c] - a[i, c]
                 err2 += d * d
