@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.checks.truth import rms
 from pipeline.io.atomic import atomic_path
 from pipeline.run.stepping import Stepped, step_frames
 from solvers.forces import Gravity, SpringSet
@@ -133,8 +134,7 @@ def reference_positions(resolution: int, frames: int, cache_dir: Path | None = N
 
 def rms_deviations(positions, reference) -> np.ndarray:
     """RMS over the vertices of the distance (m) between two stacks of frames (k, n, 3)."""
-    d = np.asarray(positions) - np.asarray(reference)
-    return np.sqrt(np.mean(np.einsum("fij,fij->fi", d, d), axis=1))
+    return rms(np.asarray(positions) - np.asarray(reference))
 
 
 def _runs(integrators, linear_solvers, projective_iterations=(10,), newton_iterations=()):
@@ -274,9 +274,10 @@ def run_bench(sizes=(33, 65, 129), integrators=None, linear_solvers=None, frames
     return rows
 
 
-def write_csv(rows, path: Path) -> None:
+def write_csv(rows, path: Path, columns=COLUMNS) -> None:
+    """Bench rows as CSV (``columns`` of each row), written atomically."""
     with atomic_path(Path(path)) as tmp, open(tmp, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=COLUMNS, extrasaction="ignore")
+        w = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)
 
@@ -324,7 +325,13 @@ def format_table(rows) -> str:
             "max_strain", "note")
     heads = ("size", "integrator", "solver", "options", "status", "ms/frame", "asm ms/step",
              "solve ms/step", "RMS dev", "worst RMS dev", "at frame", "max strain", "note")
-    cells = [heads] + [tuple(_fmt(k, r.get(k, "")) for k in keys) for r in rows]
+    return text_table(rows, keys, heads, _fmt)
+
+
+def text_table(rows, keys, heads, fmt) -> str:
+    """Rows (dicts) as aligned plain text: a header of ``heads``, a rule, then ``fmt(key,
+    value)`` of each row's ``keys``."""
+    cells = [tuple(heads)] + [tuple(fmt(k, r.get(k, "")) for k in keys) for r in rows]
     widths = [max(len(c[i]) for c in cells) for i in range(len(keys))]
     lines = ["  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in cells]
     lines.insert(1, "  ".join("-" * w for w in widths))

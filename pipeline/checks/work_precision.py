@@ -12,7 +12,6 @@ its own quality-400 bake when ``MUSLIN_BLENDER_PYTHON`` names a Python with ``bp
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import os
@@ -24,7 +23,15 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.checks.bench import DAMPING, DENSITY, GRAVITY, STIFFNESS, reference_sheet
+from pipeline.checks.bench import (
+    DAMPING,
+    DENSITY,
+    GRAVITY,
+    STIFFNESS,
+    reference_sheet,
+    text_table,
+    write_csv,
+)
 from pipeline.checks.truth import Truth, rms, stability_substeps, true_motion
 from pipeline.io.atomic import atomic_path
 from pipeline.run.stepping import step_frames
@@ -219,17 +226,16 @@ def ratios(rows) -> list[str]:
                 lines.append(f"  auto at {tol * 1e3:g} mm: {auto['error_m'] * 1e3:.2f} mm in "
                              f"{auto['ms_per_frame']:.0f} ms/frame = "
                              f"{auto['ms_per_frame'] / b10:.3f} x Blender's 10-mm time")
+        measured = [r for r in mine if r["status"] == "ok" and r["error_m"] != ""]
         if q5 is not None:
-            cheap = [r for r in mine if r["status"] == "ok" and r["error_m"] != ""
-                     and r["ms_per_frame"] <= q5["ms_per_frame"]]
+            cheap = [r for r in measured if r["ms_per_frame"] <= q5["ms_per_frame"]]
             if cheap:
                 best = min(cheap, key=lambda r: r["error_m"])
                 lines.append(f"  at Blender q5's cost ({q5['ms_per_frame']:.0f} ms): "
                              f"{best['method']} x{best['substeps']} {best['error_m'] * 1e3:.2f}"
                              f" mm, {q5['error_m'] / best['error_m']:.1f} x lower error than "
                              f"q5's {q5['error_m'] * 1e3:.0f} mm")
-            good = [r for r in mine if r["status"] == "ok" and r["error_m"] != ""
-                    and r["error_m"] <= q5["error_m"]]
+            good = [r for r in measured if r["error_m"] <= q5["error_m"]]
             if good:
                 fast = min(good, key=lambda r: r["ms_per_frame"])
                 lines.append(f"  at Blender q5's error ({q5['error_m'] * 1e3:.0f} mm): "
@@ -237,13 +243,6 @@ def ratios(rows) -> list[str]:
                              f"{fast['ms_per_frame']:.1f} ms, "
                              f"{q5['ms_per_frame'] / fast['ms_per_frame']:.1f} x less time")
     return lines
-
-
-def write_csv(rows, path: Path) -> None:
-    with atomic_path(Path(path)) as tmp, open(tmp, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=COLUMNS, extrasaction="ignore")
-        w.writeheader()
-        w.writerows(rows)
 
 
 def plot(rows, path: Path) -> None:
@@ -289,11 +288,7 @@ def format_table(rows) -> str:
             return f"{v * 1e3:.3g} mm"
         return str(v)
 
-    cells = [heads] + [tuple(fmt(k, r.get(k, "")) for k in keys) for r in rows]
-    widths = [max(len(c[i]) for c in cells) for i in range(len(keys))]
-    lines = ["  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in cells]
-    lines.insert(1, "  ".join("-" * w for w in widths))
-    return "\n".join(lines)
+    return text_table(rows, keys, heads, fmt)
 
 
 def main(sizes=(33, 65, 129), out_dir: Path = Path("outputs/bench"), blender: bool = True,
@@ -324,7 +319,7 @@ def main(sizes=(33, 65, 129), out_dir: Path = Path("outputs/bench"), blender: bo
     echo(format_table(rows))
     for line in ratios(rows):
         echo(line)
-    write_csv(rows, out_dir / "work_precision.csv")
+    write_csv(rows, out_dir / "work_precision.csv", COLUMNS)
     plot(rows, out_dir / "work_precision.png")
     echo(f"wrote {out_dir / 'work_precision.csv'} and {out_dir / 'work_precision.png'}")
     return rows
