@@ -227,7 +227,7 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
     if controller is not None:
         report["error_control"] = {"tolerance": controller.tolerance, "integrator": integ.name}
         if cfg.integrator.name == AUTO:
-            report["error_control"]["chosen_because"] = scene.chosen_integrator()[1]
+            report["error_control"]["chosen_because"] = scene.chosen_integrator[1]
     info = scene.shot_info()
     wind = scene.wind
     recorder = Recorder(out_dir, report["config_hash"], integ, scene.model.terms,

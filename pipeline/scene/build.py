@@ -13,6 +13,7 @@ create their assembler only when they are implicit).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -107,8 +108,10 @@ class Scene:
         return tuple(self._to_cache(x[g.offset:g.offset + g.mesh.n_vertices])
                      for g in self.garments)
 
+    @cached_property
     def chosen_integrator(self) -> tuple[str, str]:
-        """The method ``integrator: {name: auto}`` stands for on this scene, and why."""
+        """The method ``integrator: {name: auto}`` stands for on this scene, and why (worked
+        out once: it estimates the fastest mode)."""
         cfg = self.config
         return choose_integrator(self.model, 1.0 / cfg.fps, cfg.integrator.tolerance_or_default)
 
@@ -126,7 +129,7 @@ class Scene:
                    if mon is not None else None)
         name, options = cfg.integrator.name, cfg.integrator.options()
         if name == AUTO:
-            name, _why = self.chosen_integrator()
+            name, _why = self.chosen_integrator
         try:   # the section was validated against the method's own options
             return make_integrator(name, self.model, monitor, **options)
         except (ValueError, TypeError) as exc:

@@ -58,7 +58,7 @@ class SubstepController:
     """
 
     def __init__(self, integ: Integrator, frame_dt: float, tolerance: float = DEFAULT_TOLERANCE,
-                 max_substeps: int | None = None, first: int | None = None):
+                 max_substeps: int | None = None):
         if integ.error_control is None:
             raise ValueError(f"{integ.name} has no error estimate; substeps: auto needs one of "
                              f"the integrators that have one")
@@ -74,7 +74,7 @@ class SubstepController:
             max_substeps = MAX_IMPLICIT_SUBSTEPS if integ.implicit else MAX_SUBSTEPS
         self.max_substeps = int(max_substeps)
         self.order = max(int(integ.order), 1)
-        self.n = first
+        self.n: int | None = None   # substeps of the next frame, once there is an estimate
         self.floor = 1
         self._mode = None
         self.warnings: list[tuple[int, str]] = []
