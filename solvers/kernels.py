@@ -445,3 +445,122 @@ def _pjit(fn):
 
 spring_accelerations = _pjit(_spring_accelerations)
 verlet_steps = _pjit(_verlet_steps)
+
+
+# The leapfrog kernel is compiled with reassociation and fused multiply-adds (the vertex's
+# sum over its springs vectorizes): deterministic on a machine, but not the same rounding
+# as the numpy path (which stays the oracle to ~1e-12 m).
+_LEAPFROG_MATH = {"contract", "reassoc", "nsz"}
+_TINY = 1e-300     # added to |e|² so that a padding slot (e = 0, k = 0) gives 0, not NaN
+
+
+def _leapfrog_steps(x, v, a, ad, steps, h, nb, kl, ks, kd, with_d, inv_m, base, drag, free,
+                    x1, v1, est):
+    """``steps`` leapfrog steps of ``h`` s on ``(x, v, a, ad)``, one pass over the vertices
+    a step; the new state is left in ``x``, ``v``, ``a`` (``x1``, ``v1``: scratch).
+
+    Kick–drift–kick with the kicks between steps merged: the frame opens with ``v½ = v +
+    ½h a``, ``x ← x + h v½``; each pass computes every vertex's acceleration ``a(x, v½)``
+    from its own springs (``nb``/``kl``/``ks``/``kd``: per-vertex slots, padding slots point
+    at the vertex itself with zero stiffness) and kicks and drifts it (``v½ ← v½ + h a``,
+    ``x ← x + h v½``) into the other buffer; the last pass only half-kicks, so the frame ends
+    with the synchronized velocity. The dampers (springs' and air's) see the velocity half a
+    step old. ``ad`` carries the dampers' share of ``a``; ``est[k]`` is step k's local error
+    estimate of the positions (m, RMS over the vertices): ``h²/6 |Δa|`` (the leading
+    ``h³ x⁽³⁾/6``) plus ``h²/2 |Δa_d|`` (the dampers' half-step lag).
+    """
+    n, slots = nb.shape
+    half = 0.5 * h
+    for i in prange(n):
+        for c in range(3):
+            v[i, c] += half * a[i, c]
+            x[i, c] += h * v[i, c]
+    for k in range(steps):
+        last = k == steps - 1
+        kick = half if last else h
+        drift = 0.0 if last else h
+        err_a = 0.0
+        err_d = 0.0
+        for i in prange(n):
+            if not free[i]:
+                for c in range(3):
+                    x1[i, c] = x[i, c]
+                    v1[i, c] = 0.0
+                    a[i, c] = 0.0
+                    ad[i, c] = 0.0
+                continue
+            xi0 = x[i, 0]
+            xi1 = x[i, 1]
+            xi2 = x[i, 2]
+            vi0 = v[i, 0]
+            vi1 = v[i, 1]
+            vi2 = v[i, 2]
+            f0 = 0.0
+            f1 = 0.0
+            f2 = 0.0
+            g0 = 0.0
+            g1 = 0.0
+            g2 = 0.0
+            if with_d:
+                for q in range(slots):
+                    j = nb[i, q]
+                    e0 = xi0 - x[j, 0]
+                    e1 = xi1 - x[j, 1]
+                    e2 = xi2 - x[j, 2]
+                    inv = 1.0 / np.sqrt(e0 * e0 + e1 * e1 + e2 * e2 + _TINY)
+                    c = ks[i, q] - kl[i, q] * inv
+                    cd = kd[i, q] * ((vi0 - v[j, 0]) * e0 + (vi1 - v[j, 1]) * e1
+                                     + (vi2 - v[j, 2]) * e2) * (inv * inv)
+                    f0 -= c * e0
+                    f1 -= c * e1
+                    f2 -= c * e2
+                    g0 -= cd * e0
+                    g1 -= cd * e1
+                    g2 -= cd * e2
+            else:
+                for q in range(slots):
+                    j = nb[i, q]
+                    e0 = xi0 - x[j, 0]
+                    e1 = xi1 - x[j, 1]
+                    e2 = xi2 - x[j, 2]
+                    c = ks[i, q] - kl[i, q] / np.sqrt(e0 * e0 + e1 * e1 + e2 * e2 + _TINY)
+                    f0 -= c * e0
+                    f1 -= c * e1
+                    f2 -= c * e2
+            w = inv_m[i]
+            d0 = w * g0 - drag[i] * vi0
+            d1 = w * g1 - drag[i] * vi1
+            d2 = w * g2 - drag[i] * vi2
+            a0 = base[i, 0] + w * f0 + d0
+            a1 = base[i, 1] + w * f1 + d1
+            a2 = base[i, 2] + w * f2 + d2
+            err_a += ((a0 - a[i, 0]) ** 2 + (a1 - a[i, 1]) ** 2 + (a2 - a[i, 2]) ** 2)
+            err_d += ((d0 - ad[i, 0]) ** 2 + (d1 - ad[i, 1]) ** 2 + (d2 - ad[i, 2]) ** 2)
+            a[i, 0] = a0
+            a[i, 1] = a1
+            a[i, 2] = a2
+            ad[i, 0] = d0
+            ad[i, 1] = d1
+            ad[i, 2] = d2
+            u0 = vi0 + kick * a0
+            u1 = vi1 + kick * a1
+            u2 = vi2 + kick * a2
+            v1[i, 0] = u0
+            v1[i, 1] = u1
+            v1[i, 2] = u2
+            x1[i, 0] = xi0 + drift * u0
+            x1[i, 1] = xi1 + drift * u1
+            x1[i, 2] = xi2 + drift * u2
+        est[k] = h * h * (np.sqrt(err_a / n) / 6.0 + 0.5 * np.sqrt(err_d / n))
+        x, x1 = x1, x
+        v, v1 = v1, v
+    if steps % 2:
+        # the state ended in the scratch buffers: copy it back
+        for i in prange(n):
+            for c in range(3):
+                x1[i, c] = x[i, c]
+                v1[i, c] = v[i, c]
+
+
+leapfrog_steps = numba.njit(cache=True, fastmath=_LEAPFROG_MATH, nogil=True, parallel=True)(
+    _leapfrog_steps) if HAVE_NUMBA else None

@@ -1,6 +1,6 @@
 """Accuracy against the true motion: the truth's convergence and window, the substep
 controller keeping its tolerance, the integrator ``auto`` picks, orders where the definite
-Jacobian is not the true one, and the compiled Verlet path."""
+Jacobian is not the true one, and the compiled Verlet and leapfrog paths."""
 
 from __future__ import annotations
 
@@ -92,7 +92,8 @@ def damped():
     return hanging(9, kd=0.01, drag=0.3)
 
 
-@pytest.mark.parametrize("name,tolerance", [("verlet", 0.03), ("verlet", 0.001)])
+@pytest.mark.parametrize("name,tolerance", [("verlet", 0.03), ("verlet", 0.001),
+                                            ("leapfrog", 0.03), ("leapfrog", 0.001)])
 def test_substeps_auto_keeps_its_tolerance_against_the_truth(truth9, name, tolerance):
     positions, run, works, controller = bake(hanging(9), name, truth9.window, tolerance)
     assert run.divergence is None and not controller.warnings
@@ -126,20 +127,20 @@ def test_a_tolerance_the_substep_cap_cannot_meet_is_a_warning_naming_the_frame()
     assert "frame 2:" in controller.warnings[1][1] and "not met" in controller.warnings[1][1]
 
 
-def test_auto_picks_verlet_for_cloth_and_backward_euler_where_its_limit_is_too_costly():
-    assert choose_integrator(hanging(9), 1 / FPS, 0.01)[0] == "verlet"
+def test_auto_picks_leapfrog_for_cloth_and_backward_euler_where_its_limit_is_too_costly():
+    assert choose_integrator(hanging(9), 1 / FPS, 0.01)[0] == "leapfrog"
     assert choose_integrator(hanging(9, k=1e14), 1 / FPS, 0.01)[0] == "backward_euler"
 
 
 def test_a_1e9_sheet_under_substeps_auto_falls_as_the_true_motion():
-    """1e9 N/m on a 5² sheet: auto takes Verlet at its (tiny) stability step and follows the
+    """1e9 N/m on a 5² sheet: auto takes leapfrog at its (tiny) stability step and follows the
     truth, where backward Euler at one step a frame falls in slow motion."""
     model = hanging(5, k=1e9)
     truth = true_motion(model, FPS, 3)
     frames = truth.window
     assert frames >= 2
-    assert choose_integrator(model, 1 / FPS, 0.01)[0] == "verlet"
-    positions, run, _, controller = bake(model, "verlet", frames, 0.01)
+    assert choose_integrator(model, 1 / FPS, 0.01)[0] == "leapfrog"
+    positions, run, _, controller = bake(model, "leapfrog", frames, 0.01)
     assert run.divergence is None and not controller.warnings
     assert truth.errors(positions)["worst"] <= 0.001
     slow = truth.errors(bake(model, "backward_euler", frames, substeps=1)[0])["worst"]
@@ -181,6 +182,58 @@ def test_compiled_verlet_frames_match_its_steps():
         s = slow.step(s, h)
     assert np.abs(whole.x - s.x).max() < 1e-12 and np.abs(whole.v - s.v).max() < 1e-9
     assert fast.counters()["n_steps"] == n
+
+
+def test_compiled_leapfrog_frames_match_its_steps_and_resume_from_a_checkpoint():
+    """The one-pass kernel (reassociated sums, fused multiply-adds) takes the numpy steps'
+    path to round-off; a checkpoint of its carried accelerations resumes bit for bit."""
+    model = hanging(9)
+    h, n = 1 / (FPS * 200), 200
+    fast = make_integrator("leapfrog", model)
+    assert fast._gather is not None
+    whole = fast.advance(model.initial_state(), h, n)
+    slow = make_integrator("leapfrog", model)
+    s = model.initial_state()
+    estimated = 0.0
+    for _ in range(n):
+        s = slow.step(s, h)
+        estimated += slow.error_estimate
+    assert np.abs(whole.x - s.x).max() < 1e-12 and np.abs(whole.v - s.v).max() < 1e-9
+    assert fast.frame_error == pytest.approx(estimated, rel=1e-6)
+    saved = fast.get_state(whole)
+    again = make_integrator("leapfrog", model)
+    again.set_state(saved, whole)
+    a = fast.advance(whole, h, n)
+    b = again.advance(whole, h, n)
+    assert np.array_equal(a.x, b.x) and np.array_equal(a.v, b.v)
+
+
+def test_leapfrog_is_second_order_without_dampers_and_first_order_with_them():
+    """Its declared order is 1: the dampers lag half a step. Undamped, it is velocity Verlet
+    (order 2); with the reference sheet's light damping the first-order term is so small that
+    its error at the stability limit equals Verlet's."""
+    def slope(model, ns, t_end=0.25):
+        ref_model = model
+        ref = make_integrator("verlet", ref_model)
+        s = model.initial_state()
+        for _ in range(8 * ns[-1]):
+            s = ref.step(s, t_end / (8 * ns[-1]))
+        errs = []
+        for n in ns:
+            integ = make_integrator("leapfrog", model)
+            x = integ.advance(model.initial_state(), t_end / n, n).x
+            errs.append(float(rms(x - s.x)))
+        return -np.polyfit(np.log(ns), np.log(errs), 1)[0], errs
+
+    undamped, _ = slope(hanging(5, kd=0.0), (400, 800, 1600))
+    assert abs(undamped - 2.0) < 0.1
+    damped_order, _ = slope(hanging(5, kd=0.05, drag=2.0), (1600, 3200, 6400))
+    assert abs(damped_order - 1.0) < 0.2
+    truth = true_motion(hanging(9), FPS, 10)
+    limit = stability_substeps(hanging(9), FPS)
+    errors = [truth.errors(bake(hanging(9), name, truth.window, substeps=limit)[0])["worst"]
+              for name in ("leapfrog", "verlet")]
+    assert errors[0] == pytest.approx(errors[1], rel=0.05)
 
 
 def test_fastest_frequency_of_a_chain_is_the_closed_form():
@@ -237,7 +290,7 @@ def test_report_has_the_error_control_and_each_frames_estimate(tiny_shot, tmp_pa
     report = run_shot(tiny_shot, tmp_path / "out", overrides=["substeps=auto", "integrator={}"])
     assert report["status"] == "ok"
     ec = report["error_control"]
-    assert ec["integrator"] == "verlet" and ec["tolerance"] == 0.01 and "verlet" in \
+    assert ec["integrator"] == "leapfrog" and ec["tolerance"] == 0.01 and "leapfrog" in \
         ec["chosen_because"]
     frames = report["per_frame"][1:]
     assert all(f["substeps"] >= ec["substeps"]["min"] > 1 and f["error_estimate"] > 0
@@ -257,7 +310,8 @@ def test_work_precision_bench_without_blender(tmp_path, monkeypatch):
     assert (tmp_path / "work_precision.csv").is_file()
     assert (tmp_path / "work_precision.png").stat().st_size > 0
     methods = {r["method"] for r in rows}
-    assert {"backward_euler", "bdf2", "verlet", "auto"} <= methods and "blender" not in methods
+    assert {"backward_euler", "bdf2", "verlet", "leapfrog", "auto"} <= methods
+    assert "blender" not in methods
     # every run that finished has an error against the truth, and auto keeps its tolerances
     assert all(r["error_m"] != "" for r in rows if r["status"] == "ok")
     assert all(r["error_m"] <= r["tolerance_m"] for r in rows if r["method"] == "auto")

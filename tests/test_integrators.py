@@ -50,6 +50,7 @@ def _free_fall_error(name, h, n):
         "projective": +0.5 * G3 * h * t,
         # exact on quadratics: the Taylor series of x ends at h², and rk4's stages are exact
         "verlet": 0.0 * G3,
+        "leapfrog": 0.0 * G3,
         "rk4": 0.0 * G3,
         # exact on quadratics except for its backward-Euler first step (error ½ g h² in x, v
         # exact); the error then obeys e_{k+1} = (4 e_k - e_{k-1})/3: e_n = ¾ g h² (1 - 3⁻ⁿ)
@@ -259,6 +260,8 @@ def _energy_run(name, n_steps=10_000):
     ("symplectic_euler", lambda wh: wh),
     # velocity Verlet conserves H̃ = H + O(h²): |ΔE|/E ≲ (ω_max h)²/4, twice that
     ("verlet", lambda wh: wh**2 / 2),
+    # undamped, leapfrog is velocity Verlet
+    ("leapfrog", lambda wh: wh**2 / 2),
 ])
 def test_symplectic_energy_bounded(name, bound):
     dev, wh = _energy_run(name)

@@ -88,8 +88,9 @@ def test_observed_order_matches_declared(name, chain_reference):
                           x0=x0, v0=v0)
     assert all(r.ok for r in rows), [r.diverged for r in rows]
     order = fit_order([r.dt for r in rows], [r.rms_error for r in rows])
-    assert abs(order - INTEGRATORS[name].order) < 0.2, (name, order,
-                                                         [r.rms_error for r in rows])
+    # the chain is undamped: a method whose dampers lower its order shows its undamped one
+    declared = getattr(INTEGRATORS[name], "undamped_order", INTEGRATORS[name].order)
+    assert abs(order - declared) < 0.2, (name, order, [r.rms_error for r in rows])
 
 
 def test_study_options_apply_to_the_methods_that_take_them():

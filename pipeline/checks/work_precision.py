@@ -46,28 +46,29 @@ PROJECTIVE = ((10, 1), (10, 2), (10, 4), (10, 8), (40, 1), (40, 4))   # (iterati
 EXPLICIT_MULTIPLES = (1, 2)                     # of the stability limit's substeps
 # the explicit methods without a compiled path (numpy steps) only up to this size
 NUMPY_EXPLICIT_MAX_SIZE = 65
+COMPILED_EXPLICIT = ("leapfrog", "verlet")
 BLENDER_QUALITIES = (1, 2, 5, 10, 20, 50, 100, 200)
 BLENDER_REFERENCE = 400
 BLENDER_ENV = "MUSLIN_BLENDER_PYTHON"
 # Blender's angular bending stiffness that matches the bend springs' energy at 0.1 rad
 BLENDER_BENDING = 0.00217
 
-COLUMNS = ("size", "method", "integrator", "substeps", "options", "tolerance_m", "status",
-           "ms_per_frame", "error_m", "worst_frame", "final_error_m", "window", "note")
+COLUMNS = ("size", "stiffness_n_m", "method", "integrator", "substeps", "options", "tolerance_m",
+           "status", "ms_per_frame", "error_m", "worst_frame", "final_error_m", "window", "note")
 
 
-def _runs(size: int):
+def _runs(size: int, stiffness: float = STIFFNESS["structural"]):
     """(method label, integrator name, substeps or "auto", options, tolerance) of every
-    Muslin run at ``size``."""
-    model = reference_sheet(size)
+    Muslin run at ``size`` and ``stiffness``."""
+    model = reference_sheet(size, stiffness)
     limit = stability_substeps(model, FPS)
     for name in ("backward_euler", "bdf2"):
         for n in IMPLICIT_SUBSTEPS:
             yield name, name, n, {}, None
     for iterations, n in PROJECTIVE:
         yield f"projective {iterations} it.", "projective", n, {"iterations": iterations}, None
-    for name in ("verlet", "rk4", "symplectic_euler"):
-        if name != "verlet" and size > NUMPY_EXPLICIT_MAX_SIZE:
+    for name in ("leapfrog", "verlet", "rk4", "symplectic_euler"):
+        if name not in COMPILED_EXPLICIT and size > NUMPY_EXPLICIT_MAX_SIZE:
             continue
         floor = math.ceil(limit * 2.0 / INTEGRATORS[name].stability_extent)
         for k in EXPLICIT_MULTIPLES:
@@ -107,15 +108,17 @@ def _warm_up():
         _bake(model, name, substeps if substeps == "auto" else 2, options, tol, 1)
 
 
-def muslin_rows(size: int, truth: Truth, progress=None) -> list[dict]:
-    """The bench rows of every Muslin run at ``size`` against ``truth``."""
+def muslin_rows(size: int, truth: Truth, progress=None,
+                stiffness: float = STIFFNESS["structural"]) -> list[dict]:
+    """The bench rows of every Muslin run at ``size`` and ``stiffness`` against ``truth``."""
     rows = []
     frames = truth.window
-    for label, name, substeps, options, tol in _runs(size):
-        model = reference_sheet(size)
+    for label, name, substeps, options, tol in _runs(size, stiffness):
+        model = reference_sheet(size, stiffness)
         positions, run, integ, used = _bake(model, name, substeps, options, tol, frames)
         row = dict.fromkeys(COLUMNS, "")
-        row.update(size=size, method=label, integrator=integ.name, window=frames,
+        row.update(size=size, stiffness_n_m=stiffness, method=label, integrator=integ.name,
+                   window=frames,
                    substeps=substeps if substeps != "auto" else
                    f"auto {min(used, default=0)}-{max(used, default=0)}",
                    options=" ".join(f"{k}={v}" for k, v in options.items()),
@@ -144,12 +147,15 @@ def blender_python() -> str | None:
     return path or None
 
 
-def blender_bake(python: str, size: int, frames: int, qualities) -> dict:
-    """Blender's bakes of the sheet at ``size`` over frames 0..frames (Blender's 1..F+1) at
-    each quality: ``{"positions": (q, frames + 1, n, 3), "seconds": (q,)}``."""
+def blender_bake(python: str, size: int, frames: int, qualities,
+                 stiffness: float = STIFFNESS["structural"]) -> dict:
+    """Blender's bakes of the sheet at ``size`` and ``stiffness`` over frames 0..frames
+    (Blender's 1..F+1) at each quality: ``{"positions": (q, frames + 1, n, 3), "seconds":
+    (q,)}``. Blender's angular bending stiffness scales with the bend springs'."""
+    scale = stiffness / STIFFNESS["structural"]
     spec = {"resolution": size, "frames": frames + 1, "qualities": list(qualities),
-            "mass_kg": DENSITY * 1.0, "stiffness": STIFFNESS["structural"],
-            "damping": DAMPING, "bending_stiffness": BLENDER_BENDING, "fps": FPS,
+            "mass_kg": DENSITY * 1.0, "stiffness": float(stiffness),
+            "damping": DAMPING, "bending_stiffness": BLENDER_BENDING * scale, "fps": FPS,
             "gravity": list(GRAVITY)}
     script = Path(__file__).with_name("blender_sheet.py")
     with tempfile.TemporaryDirectory() as tmp:
@@ -163,17 +169,20 @@ def blender_bake(python: str, size: int, frames: int, qualities) -> dict:
             return {"positions": z["positions"], "seconds": z["seconds"]}
 
 
-def blender_rows(python: str, size: int, truth: Truth) -> list[dict]:
-    """Blender's rows at ``size``: each quality against Blender's own quality-400 bake over
-    the truth's window; the note of the reference row gives its distance from the truth."""
+def blender_rows(python: str, size: int, truth: Truth,
+                 stiffness: float = STIFFNESS["structural"]) -> list[dict]:
+    """Blender's rows at ``size`` and ``stiffness``: each quality against Blender's own
+    quality-400 bake over the truth's window; the note of the reference row gives its
+    distance from the truth."""
     frames = truth.window
     qualities = (*BLENDER_QUALITIES, BLENDER_REFERENCE)
-    baked = blender_bake(python, size, frames, qualities)
+    baked = blender_bake(python, size, frames, qualities, stiffness)
     ref = baked["positions"][-1]
     rows = []
     for q, positions, seconds in zip(qualities, baked["positions"], baked["seconds"]):
         row = dict.fromkeys(COLUMNS, "")
-        row.update(size=size, method="blender", integrator="blender 5.0", substeps=q,
+        row.update(size=size, stiffness_n_m=stiffness, method="blender",
+                   integrator="blender 5.0", substeps=q,
                    status="ok", ms_per_frame=1e3 * seconds / frames, window=frames)
         per_frame = rms(positions[1:] - ref[1:])
         if q == BLENDER_REFERENCE:
@@ -209,15 +218,15 @@ def time_at_error(rows, target: float) -> float | None:
 def ratios(rows) -> list[str]:
     """The comparisons with Blender, per size, in words (the issue's targets)."""
     lines = []
-    for size in sorted({r["size"] for r in rows}):
-        mine = [r for r in rows if r["size"] == size and r["method"] != "blender"]
-        blender = [r for r in rows if r["size"] == size and r["method"] == "blender"
-                   and r["error_m"] != ""]
+    for size, k in sorted({(r["size"], r["stiffness_n_m"]) for r in rows}):
+        here = [r for r in rows if r["size"] == size and r["stiffness_n_m"] == k]
+        mine = [r for r in here if r["method"] != "blender"]
+        blender = [r for r in here if r["method"] == "blender" and r["error_m"] != ""]
         if not blender:
             continue
         b10 = time_at_error(blender, 0.01)
         q5 = next((r for r in blender if r["substeps"] == 5), None)
-        lines.append(f"{size}²: Blender reaches 10 mm at "
+        lines.append(f"{size}², {k:g} N/m: Blender reaches 10 mm at "
                      + (f"{b10:.0f} ms/frame" if b10 else "no quality tried"))
         for tol in (0.01, 0.001):
             auto = next((r for r in mine if r["method"] == "auto" and r["tolerance_m"] == tol
@@ -252,10 +261,10 @@ def plot(rows, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    sizes = sorted({r["size"] for r in rows})
-    fig, axes = plt.subplots(1, len(sizes), figsize=(5.5 * len(sizes), 4.5), squeeze=False)
-    for ax, size in zip(axes[0], sizes):
-        here = [r for r in rows if r["size"] == size]
+    sheets = sorted({(r["size"], r["stiffness_n_m"]) for r in rows})
+    fig, axes = plt.subplots(1, len(sheets), figsize=(5.5 * len(sheets), 4.5), squeeze=False)
+    for ax, (size, k) in zip(axes[0], sheets):
+        here = [r for r in rows if r["size"] == size and r["stiffness_n_m"] == k]
         for method in dict.fromkeys(r["method"] for r in here):
             pts = _front([r for r in here if r["method"] == method])
             if pts:
@@ -263,7 +272,7 @@ def plot(rows, path: Path) -> None:
                 style = "k--o" if method == "blender" else "-o"
                 ax.loglog(t, np.array(e) * 1e3, style, label=method, ms=4)
         ax.axhline(10, color="grey", lw=0.5)
-        ax.set_title(f"{size}² sheet, window of {here[0]['window']} frames")
+        ax.set_title(f"{size}² sheet, {k:g} N/m, window of {here[0]['window']} frames")
         ax.set_xlabel("ms per frame")
         ax.set_ylabel("worst-frame RMS error from the true motion, mm")
         ax.legend(fontsize=7)
@@ -274,9 +283,9 @@ def plot(rows, path: Path) -> None:
 
 
 def format_table(rows) -> str:
-    keys = ("size", "method", "substeps", "options", "tolerance_m", "status", "ms_per_frame",
-            "error_m", "worst_frame", "final_error_m", "note")
-    heads = ("size", "method", "substeps", "options", "tol", "status", "ms/frame", "error",
+    keys = ("size", "stiffness_n_m", "method", "substeps", "options", "tolerance_m", "status",
+            "ms_per_frame", "error_m", "worst_frame", "final_error_m", "note")
+    heads = ("size", "N/m", "method", "substeps", "options", "tol", "status", "ms/frame", "error",
              "at frame", "final", "note")
 
     def fmt(key, v):
@@ -292,8 +301,9 @@ def format_table(rows) -> str:
 
 
 def main(sizes=(33, 65, 129), out_dir: Path = Path("outputs/bench"), blender: bool = True,
-         echo=print) -> list[dict]:
-    """Run the work–precision bench, print its table and the comparisons with Blender, write
+         echo=print, stiffnesses=(STIFFNESS["structural"],)) -> list[dict]:
+    """Run the work–precision bench at every size × stiffness (N/m, structural and shear;
+    bend at a tenth), print its table and the comparisons with Blender, write
     ``work_precision.csv`` and ``work_precision.png`` in ``out_dir`` (the truths are cached
     there)."""
     out_dir = Path(out_dir)
@@ -306,16 +316,21 @@ def main(sizes=(33, 65, 129), out_dir: Path = Path("outputs/bench"), blender: bo
     _warm_up()
     echo(f"warm-up {time.perf_counter() - t0:.1f} s (untimed)")
     rows = []
-    for size in sizes:
-        truth = true_motion(reference_sheet(size), FPS, 120,
-                            cache=out_dir / f"truth_{size}.npz")
-        echo(f"{size}²: truth = verlet at {truth.substeps} substeps a frame (halving changes "
-             f"a window frame by at most {1e3 * truth.halving[:truth.window + 1].max():.3f} mm);"
-             f" predictable window frames 1-{truth.window} ({truth.seconds:.0f} s)")
-        rows += muslin_rows(size, truth, progress=lambda r: print(
-            f"  {r['method']} x{r['substeps']}: {r['status']}", file=sys.stderr))
-        if python is not None:
-            rows += blender_rows(python, size, truth)
+    for k in stiffnesses:
+        k = float(k)
+        for size in sizes:
+            tag = "" if k == STIFFNESS["structural"] else f"_k{k:g}"
+            truth = true_motion(reference_sheet(size, k), FPS, 120,
+                                cache=out_dir / f"truth_{size}{tag}.npz")
+            echo(f"{size}², {k:g} N/m: truth = verlet at {truth.substeps} substeps a frame "
+                 f"(halving changes a window frame by at most "
+                 f"{1e3 * truth.halving[:truth.window + 1].max():.3f} mm); predictable window "
+                 f"frames 1-{truth.window} ({truth.seconds:.0f} s)")
+            rows += muslin_rows(size, truth, progress=lambda r: print(
+                f"  {r['method']} x{r['substeps']}: {r['status']}", file=sys.stderr),
+                stiffness=k)
+            if python is not None:
+                rows += blender_rows(python, size, truth, k)
     echo(format_table(rows))
     for line in ratios(rows):
         echo(line)

@@ -15,46 +15,46 @@ from solvers.model import ClothModel
 from solvers.monitor import StabilityMonitor
 
 from .base import Integrator
-from .explicit import RK4, ExplicitEuler, SymplecticEuler, Verlet
+from .explicit import RK4, ExplicitEuler, Leapfrog, SymplecticEuler, Verlet
 from .implicit import BDF2, BackwardEuler, ImplicitEulerNewton, ImplicitIntegrator
 from .options import Option
 from .projective import Projective
 
 INTEGRATORS: dict[str, type[Integrator]] = {
-    cls.name: cls for cls in (ExplicitEuler, SymplecticEuler, Verlet, RK4, BackwardEuler,
-                              ImplicitEulerNewton, BDF2, Projective)
+    cls.name: cls for cls in (ExplicitEuler, SymplecticEuler, Verlet, Leapfrog, RK4,
+                              BackwardEuler, ImplicitEulerNewton, BDF2, Projective)
 }
 
 
 # the config name of "the method that meets the tolerance at the least cost"
 AUTO = "auto"
 
-# Measured on the reference sheet (README, Accuracy): one implicit step (assembly, PARDISO
-# factorization and solve) costs about as much as this many compiled Verlet steps, and
-# backward Euler needs about this many steps a frame, times (1 cm / tolerance), to keep a
-# tolerance. Verlet is the cheaper while its stability limit needs fewer steps than the two
-# multiplied.
-IMPLICIT_STEP_COST = 300          # compiled Verlet steps
+# Measured on the reference sheet at 65² (README, Accuracy): one implicit step (assembly,
+# PARDISO factorization and solve, 42 ms) costs about as much as this many compiled leapfrog
+# steps (~0.1 ms each on two threads), and backward Euler needs about this many steps a
+# frame, times (1 cm / tolerance), to keep a tolerance. Leapfrog is the cheaper while its
+# stability limit needs fewer steps than the two multiplied.
+IMPLICIT_STEP_COST = 400          # compiled leapfrog steps
 IMPLICIT_STEPS_AT_1CM = 1000      # backward-Euler steps a frame for a 1 cm tolerance
 
 
 def choose_integrator(model: ClothModel, frame_dt: float, tolerance: float) -> tuple[str, str]:
     """The registered method that keeps ``tolerance`` (m) on ``model`` over frames of
-    ``frame_dt`` s at the least cost, and why: ``verlet`` (second order, compiled) while the
-    substeps its stability limit needs at the fastest mode cost less than the implicit steps
-    the tolerance needs, else ``backward_euler`` (unconditionally stable)."""
+    ``frame_dt`` s at the least cost, and why: ``leapfrog`` (one compiled pass a step) while
+    the substeps its stability limit needs at the fastest mode cost less than the implicit
+    steps the tolerance needs, else ``backward_euler`` (unconditionally stable)."""
     from solvers.monitor import fastest_frequency
 
     omega, _ = fastest_frequency(model, model.mesh.rest)
-    explicit = frame_dt * omega / (0.9 * Verlet.stability_extent)
+    explicit = frame_dt * omega / (0.9 * Leapfrog.stability_extent)
     implicit = IMPLICIT_STEP_COST * IMPLICIT_STEPS_AT_1CM * (0.01 / tolerance)
     if explicit <= implicit:
-        return "verlet", (f"verlet: its stability limit needs about {explicit:.0f} steps a "
-                          f"frame, cheaper than about {implicit:.0f} steps' worth of implicit "
-                          f"solves for {tolerance:g} m")
-    return "backward_euler", (f"backward_euler: verlet would need about {explicit:.0f} steps "
-                              f"a frame (stiff cloth), more than about {implicit:.0f} steps' "
-                              f"worth of implicit solves for {tolerance:g} m")
+        return "leapfrog", (f"leapfrog: its stability limit needs about {explicit:.0f} steps "
+                            f"a frame, cheaper than about {implicit:.0f} steps' worth of "
+                            f"implicit solves for {tolerance:g} m")
+    return "backward_euler", (f"backward_euler: leapfrog would need about {explicit:.0f} "
+                              f"steps a frame (stiff cloth), more than about {implicit:.0f} "
+                              f"steps' worth of implicit solves for {tolerance:g} m")
 
 
 def _registered(name: str) -> type[Integrator]:
@@ -91,5 +91,6 @@ def options_for(name: str, options: Mapping[str, Any]) -> dict[str, Any]:
 
 
 __all__ = ["AUTO", "BDF2", "INTEGRATORS", "RK4", "BackwardEuler", "ExplicitEuler",
-           "ImplicitEulerNewton", "ImplicitIntegrator", "Integrator", "Option", "Projective",
+           "ImplicitEulerNewton", "ImplicitIntegrator", "Integrator", "Leapfrog", "Option",
+           "Projective",
            "SymplecticEuler", "Verlet", "choose_integrator", "make_integrator", "options_for"]

@@ -1,4 +1,5 @@
-"""Explicit integrators: forward and symplectic Euler, velocity Verlet, classical RK4."""
+"""Explicit integrators: forward and symplectic Euler, velocity Verlet, leapfrog, classical
+RK4."""
 
 from __future__ import annotations
 
@@ -71,6 +72,27 @@ class _SpringGather:
         self.drag[~self.free] = 0.0
         self._coef = np.empty(len(edges))
         self._inv_l = np.empty(len(edges))
+        self._slots = None
+
+    def slots(self):
+        """The leapfrog kernel's per-vertex spring slots ``(nb, kl, ks, kd)``, each (n, K) with
+        K the largest vertex degree: neighbour, ``k_s l0``, ``k_s``, ``k_d`` of each spring at
+        the vertex, in the adjacency's order; the padding slots point at the vertex itself
+        with zero stiffness. Built on first use."""
+        if self._slots is None:
+            n = len(self.inv_m)
+            degree = np.diff(self.ptr)
+            width = max(int(degree.max(initial=0)), 1)
+            row = np.repeat(np.arange(n), degree)
+            col = np.arange(len(self.nbr)) - np.repeat(self.ptr[:-1], degree)
+            nb = np.repeat(np.arange(n, dtype=np.int32)[:, None], width, axis=1)
+            nb[row, col] = self.nbr
+            kl, ks, kd = (np.zeros((n, width)) for _ in range(3))
+            ks[row, col] = self.ks[self.spr]
+            kl[row, col] = self.ks[self.spr] * self.l0[self.spr]
+            kd[row, col] = self.kd[self.spr]
+            self._slots = (nb, kl, ks, kd)
+        return self._slots
 
     @classmethod
     def of(cls, model):
@@ -164,6 +186,123 @@ class Verlet(Integrator):
         super().set_state(saved, state)
         a = np.asarray(saved["acceleration"], np.float64)
         self._last, self._a = (state, a.copy()) if a.size else (None, None)
+
+
+class Leapfrog(Integrator):
+    """Leapfrog (Störmer–Verlet, kick–drift–kick) with the dampers half a step behind:
+    ``v½ = v + ½h a``, ``x' = x + h v½``, ``a' = a(x', v½)``, ``v' = v½ + ½h a'``, and ``a'``
+    carried into the next step (one evaluation a step). Without velocity-dependent forces
+    this is velocity Verlet exactly (second order, symplectic). The dampers (springs' ``k_d``,
+    air drag), seen at the half-step velocity, add an error term of first order, proportional
+    to the damping: the declared order is 1, which a damped oscillator shows; on lightly
+    damped cloth that term is far below the second-order one (the reference sheet: the same
+    error as ``verlet`` at the same step, README, Accuracy). It is stable to the same step as
+    the undamped method (a damper at the predicted ``v + h a``, without ``verlet``'s
+    correction pass, is not).
+
+    On a model of spring sets, gravity and air drag with fixed pins, whole frames run in one
+    compiled call (``advance``): one pass over the vertices a step, each vertex summing its
+    own springs (both ends of a spring are computed, no scatter, no atomics), the fastest
+    explicit path here (README, Accuracy). Other models take the numpy steps, which pay a
+    second evaluation a step for the dampers' share of the error estimate.
+
+    ``error_estimate`` after a step: ``h²/6 · rms|a' - a|`` (the leading term of the
+    positions' local error) plus ``h²/2 · rms|a'_d - a_d|`` (the dampers' lag, ``a_d`` their
+    share of the acceleration), in m.
+    """
+
+    name, order = "leapfrog", 1
+    # its order on models without velocity-dependent forces (velocity Verlet's)
+    undamped_order = 2
+    stability_extent = 2.0
+    error_control = "embedded"
+
+    def __init__(self, model, monitor=None, **options):
+        super().__init__(model, monitor, **options)
+        self._gather = _SpringGather.of(model)
+        self._carry = None     # (a, a_d) at the state in self._last
+        self._last = None
+        self._pending = None
+
+    def _continues(self, s):
+        last = self._last
+        return last is not None and s.x is last.x and s.v is last.v
+
+    def _damper_share(self, x, v, t, a):
+        """The velocity-dependent part of ``a = a(x, v)`` (linear in v for the dampers)."""
+        return a - self._acc(x, np.zeros_like(v), t)
+
+    def _opening(self, s):
+        if self._continues(s):
+            return self._carry
+        a = self._acc(s.x, s.v, s.t)
+        return a, self._damper_share(s.x, s.v, s.t, a)
+
+    def _step_impl(self, s, h):
+        a, ad = self._opening(s)
+        v_half = s.v + 0.5 * h * a
+        x = s.x + h * v_half
+        t = s.t + h
+        self.model.pins.apply(x, v_half, t)
+        a1 = self._acc(x, v_half, t)
+        ad1 = self._damper_share(x, v_half, t, a1)
+        self.error_estimate = h * h * (float(np.sqrt(np.mean(np.sum((a1 - a) ** 2, 1)))) / 6.0
+                                       + 0.5 * float(np.sqrt(np.mean(np.sum((ad1 - ad) ** 2,
+                                                                             1)))))
+        new = State(x, v_half + 0.5 * h * a1, t)
+        self._pending = (new, (a1, ad1))
+        return new
+
+    def step(self, state, h):
+        new = super().step(state, h)
+        pending, self._pending = self._pending, None
+        if pending is not None and new.x is pending[0].x and new.v is pending[0].v:
+            self._last, self._carry = new, pending[1]
+        else:   # a projection replaced the state: the next step evaluates afresh
+            self._last, self._carry = None, None
+        return new
+
+    def advance(self, state, h, n):
+        """``n`` steps of ``h`` in one compiled call where the model allows (see the class),
+        the monitor checked after the last; None where it does not."""
+        if self._gather is None or self._plastic or n < 1:
+            return None
+        g = self._gather
+        if self._continues(state):
+            a, ad = (c.copy() for c in self._carry)
+        else:
+            self.n_force_evals += 2
+            a = g.acceleration(state.x, state.v)
+            ad = a - g.acceleration(state.x, np.zeros_like(state.v))
+        x, v = state.x.copy(), state.v.copy()
+        est = np.zeros(n)
+        kernels.leapfrog_steps(x, v, a, ad, n, float(h), *g.slots(), g.with_d, g.inv_m,
+                               g.base, g.drag, g.free, np.empty_like(x), np.empty_like(x), est)
+        new = State(x, v, state.t + n * h)
+        self.model.pins.apply(new.x, new.v, new.t)
+        self.n_steps += n
+        self.n_force_evals += n
+        self.error_estimate = float(est[-1])
+        self.frame_error = float(est.sum())
+        self._last, self._carry = new, (a, ad)
+        if self.monitor is not None:
+            self.monitor.check(new, self.n_steps - 1, h, self)
+        return new
+
+    def get_state(self, state):
+        """The base state plus ``acceleration`` and ``damper_acceleration`` (n, 3) at
+        ``state`` where it is the one this integrator produced last (empty otherwise)."""
+        carry = self._carry if self._continues(state) else None
+        empty = np.zeros((0, 3))
+        return {**super().get_state(state),
+                "acceleration": empty if carry is None else carry[0].copy(),
+                "damper_acceleration": empty if carry is None else carry[1].copy()}
+
+    def set_state(self, saved, state):
+        super().set_state(saved, state)
+        a = np.asarray(saved["acceleration"], np.float64)
+        ad = np.asarray(saved["damper_acceleration"], np.float64)
+        self._last, self._carry = (state, (a.copy(), ad.copy())) if a.size else (None, None)
 
 
 class RK4(Integrator):
