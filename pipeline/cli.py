@@ -213,6 +213,17 @@ def _counts(ctx, param, text):
     return values
 
 
+def _floats(text):
+    """A comma-separated list of positive numbers."""
+    try:
+        values = [float(part) for part in text.split(",")]
+    except ValueError:
+        values = []
+    if not values or min(values) <= 0:
+        raise click.BadParameter(f"expected comma-separated positive numbers, got {text!r}")
+    return values
+
+
 @main.command()
 @click.option("--sizes", default="33,65,129", show_default=True, callback=_counts,
               help="Grid resolutions, comma separated.")
@@ -238,8 +249,12 @@ def _counts(ctx, param, text):
                    "the options above apply to it.")
 @click.option("--no-blender", is_flag=True,
               help="Do not bake in Blender even where MUSLIN_BLENDER_PYTHON is set.")
+@click.option("--stiffness", "stiffnesses", default="1000", show_default=True,
+              callback=lambda _ctx, _param, text: _floats(text),
+              help="Comma-separated structural/shear stiffnesses (N/m, bend at a tenth): one "
+                   "work-precision sheet each (1e4: a stiffer cotton).")
 def bench(sizes, frames, integrators, linear_solvers, no_reference, out, projective_iterations,
-          newton_iterations, solver_error, no_blender):
+          newton_iterations, solver_error, no_blender, stiffnesses):
     """Benchmark the reference sheet (1 m, two corners pinned, k = 1000/1000/100 N/m, 0.1 kg).
 
     By default the work-precision table: every integrator × substeps (× iterations) and
@@ -250,7 +265,8 @@ def bench(sizes, frames, integrators, linear_solvers, no_reference, out, project
     if not solver_error:
         from pipeline.checks.work_precision import main as work_precision
 
-        work_precision(sizes, Path(out), blender=not no_blender, echo=click.echo)
+        work_precision(sizes, Path(out), blender=not no_blender, echo=click.echo,
+                       stiffnesses=stiffnesses)
         return
     from pipeline.checks.bench import main as bench_main
 

@@ -54,13 +54,15 @@ COLUMNS = ("size", "n_vertices", "integrator", "linear_solver", "options", "stat
            "n_factorizations", "note")
 
 
-def reference_sheet(resolution: int) -> ClothModel:
-    """The benchmark sheet at ``resolution × resolution`` vertices."""
+def reference_sheet(resolution: int, stiffness: float | None = None) -> ClothModel:
+    """The benchmark sheet at ``resolution × resolution`` vertices; ``stiffness`` (N/m) sets
+    the structural and shear springs (bend at a tenth of it), default ``STIFFNESS``."""
     nx = int(resolution)
+    scale = 1.0 if stiffness is None else float(stiffness) / STIFFNESS["structural"]
     mesh = grid((1.0, 1.0), (nx, nx), origin=(0.0, 0.0, 1.0), plane="xy")
     mass = lumped_masses(mesh, DENSITY)
     springs = grid_springs(nx, nx)
-    terms = [SpringSet.at_rest(name, springs[name], mesh.rest, k, DAMPING,
+    terms = [SpringSet.at_rest(name, springs[name], mesh.rest, k * scale, DAMPING,
                                limit_strain=name == "structural")
              for name, k in STIFFNESS.items()]
     terms.append(Gravity(mass, GRAVITY))
