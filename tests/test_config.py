@@ -199,6 +199,18 @@ def test_dump_and_hash(tmp_path):
     assert config_hash(load_config(write_config(other, FULL))) == h
 
 
+def test_hash_follows_collider_files_not_their_location(tmp_path):
+    # a golden recorded in one checkout must not read "config changed" in another
+    text = FULL + "colliders: [{name: body, type: mesh, path: two_quads.obj}]\n"
+    h = config_hash(load_config(write_config(tmp_path, text)))
+    other = tmp_path / "elsewhere"
+    other.mkdir()
+    assert config_hash(load_config(write_config(other, text))) == h
+    with open(other / "two_quads.obj", "a") as fh:
+        fh.write("# edited\n")
+    assert config_hash(load_config(other / "shot.yaml")) != h
+
+
 @pytest.mark.parametrize("name", sorted(PRESETS))
 def test_presets_resolve(tmp_path, name):
     text = BASE.replace(

@@ -324,23 +324,30 @@ def dump_config(cfg: ShotConfig) -> dict:
     return cfg.model_dump(mode="json")
 
 
+def _file_digest(path: Path) -> str:
+    return f"sha256:{hashlib.sha256(Path(path).read_bytes()).hexdigest()}"
+
+
 def config_hash(cfg: ShotConfig) -> str:
     """Hex sha256 of a canonical JSON dump of the validated config.
 
-    Mesh and pattern paths are replaced by the sha256 of the file's bytes, so the hash does
-    not depend on where the checkout lives but does change when a mesh changes. The
-    ``preview`` section is left out: it changes how a bake is drawn, not what it computes, so
-    editing the camera neither invalidates a checkpoint nor marks a golden's config as changed.
+    Garment mesh, pattern, collider mesh and point-cache paths are replaced by the sha256 of
+    the file's bytes, so the hash does not depend on where the checkout lives but does change
+    when a file's contents change. The ``preview`` section is left out: it changes how a bake
+    is drawn, not what it computes, so editing the camera neither invalidates a checkpoint nor
+    marks a golden's config as changed.
     """
     data = dump_config(cfg)
     data.pop("preview", None)
     for g_dump, g in zip(data["garments"], cfg.garments, strict=True):
         if g.mesh is not None:
-            digest = hashlib.sha256(g.mesh.path.read_bytes()).hexdigest()
-            g_dump["mesh"]["path"] = f"sha256:{digest}"
+            g_dump["mesh"]["path"] = _file_digest(g.mesh.path)
         if g.pattern is not None:
-            digest = hashlib.sha256(g.pattern.path.read_bytes()).hexdigest()
-            g_dump["pattern"]["path"] = f"sha256:{digest}"
+            g_dump["pattern"]["path"] = _file_digest(g.pattern.path)
+    for c_dump, c in zip(data["colliders"], cfg.colliders, strict=True):
+        for key in ("path", "cache"):
+            if getattr(c, key, None) is not None:
+                c_dump[key] = _file_digest(getattr(c, key))
     text = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
