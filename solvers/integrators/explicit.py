@@ -114,6 +114,20 @@ class _SpringGather:
         return out
 
 
+def _close_advance(integ: Integrator, new: State, h: float, n: int, est) -> State:
+    """The common end of a compiled ``advance`` of ``n`` steps: pins set at the end time,
+    the work counters (one force evaluation a step), the last step's and the frame's error
+    estimates from the per-step ``est``, and the monitor's check."""
+    integ.model.pins.apply(new.x, new.v, new.t)
+    integ.n_steps += n
+    integ.n_force_evals += n
+    integ.error_estimate = float(est[-1])
+    integ.frame_error = float(est.sum())
+    if integ.monitor is not None:
+        integ.monitor.check(new, integ.n_steps - 1, h, integ)
+    return new
+
+
 class Verlet(Integrator):
     """Velocity Verlet: ``v½ = v + ½h a``, ``x' = x + h v½``, ``a' = a(x', v + h a)``,
     ``v' = v½ + ½h a'``. Velocity-dependent forces are taken at the predicted velocity
@@ -164,15 +178,8 @@ class Verlet(Integrator):
         est = np.zeros(n)
         kernels.verlet_steps(x, v, a, n, float(h), *g.arrays(), np.empty_like(x),
                              np.empty_like(x), np.zeros_like(x), est)
-        new = State(x, v, state.t + n * h)
-        self.model.pins.apply(new.x, new.v, new.t)
-        self.n_steps += n
-        self.n_force_evals += n
-        self.error_estimate = float(est[-1])
-        self.frame_error = float(est.sum())
+        new = _close_advance(self, State(x, v, state.t + n * h), h, n, est)
         self._last, self._a = new, a
-        if self.monitor is not None:
-            self.monitor.check(new, self.n_steps - 1, h, self)
         return new
 
     def get_state(self, state):
@@ -278,15 +285,8 @@ class Leapfrog(Integrator):
         est = np.zeros(n)
         kernels.leapfrog_steps(x, v, a, ad, n, float(h), *g.slots(), g.with_d, g.inv_m,
                                g.base, g.drag, g.free, np.empty_like(x), np.empty_like(x), est)
-        new = State(x, v, state.t + n * h)
-        self.model.pins.apply(new.x, new.v, new.t)
-        self.n_steps += n
-        self.n_force_evals += n
-        self.error_estimate = float(est[-1])
-        self.frame_error = float(est.sum())
+        new = _close_advance(self, State(x, v, state.t + n * h), h, n, est)
         self._last, self._carry = new, (a, ad)
-        if self.monitor is not None:
-            self.monitor.check(new, self.n_steps - 1, h, self)
         return new
 
     def get_state(self, state):
