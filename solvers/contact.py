@@ -228,6 +228,16 @@ class ContactProjection:
         self.max_trace = int(max_trace)
         self.n_projected = 0
 
+    def counters(self) -> dict[str, int]:
+        return {"n_projected": int(self.n_projected)}
+
+    def get_state(self) -> dict[str, np.ndarray]:
+        """The work counter, for a checkpoint (a resumed bake reports the whole bake's)."""
+        return {"n_projected": np.int64(self.n_projected)}
+
+    def set_state(self, saved) -> None:
+        self.n_projected = int(saved["n_projected"])
+
     def _trace(self, col, y0, d, length, barrier, psi0):
         """Sphere tracing of ``ψ = φ − barrier`` along ``y0 + s d``, s in [0, length]:
         (hit (k,), s at the hit (k,))."""
@@ -443,6 +453,19 @@ class SelfContact(ForceTerm):
         self._cache = None
 
     # ---- proximity
+    _COUNTERS = ("n_impulses", "n_zone_rounds", "n_frozen")
+
+    def counters(self) -> dict[str, int]:
+        return {k: int(getattr(self, k)) for k in self._COUNTERS}
+
+    def get_state(self) -> dict[str, np.ndarray]:
+        """The work counters, for a checkpoint (a resumed bake reports the whole bake's)."""
+        return {k: np.int64(getattr(self, k)) for k in self._COUNTERS}
+
+    def set_state(self, saved) -> None:
+        for k in self._COUNTERS:
+            setattr(self, k, int(saved[k]))
+
     def pairs(self, x):
         """The pairs within the thickness at positions x (n, 3), outside the rest-mesh rings:
         vertex ids (k, 4), weights α (k, 4), unit normals r/|r| (k, 3), distances |r| (k,) m."""

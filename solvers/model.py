@@ -136,6 +136,25 @@ class ClothModel:
         return self.mesh.n_vertices
 
     @property
+    def stateful(self) -> tuple:
+        """The terms, then the projections that are not also terms: every part whose
+        ``get_state``/``set_state`` a checkpoint keeps (a projection without them keeps
+        nothing)."""
+        extra = tuple(p for p in self.projections
+                      if not any(p is t for t in self.terms) and hasattr(p, "get_state"))
+        return self.terms + extra
+
+    def counters(self) -> dict[str, int]:
+        """The work counters of the terms and projections that keep any (``counters()``:
+        contact's ``n_projected``, self-contact's ``n_impulses``, ...), merged; empty for a
+        model without them."""
+        out: dict[str, int] = {}
+        for part in self.terms + self.projections:
+            if hasattr(part, "counters"):
+                out.update(part.counters())
+        return out
+
+    @property
     def springs(self) -> tuple[SpringSet, ...]:
         return tuple(t for t in self.terms if isinstance(t, SpringSet))
 

@@ -146,11 +146,21 @@ def test_sigterm_then_resume_gives_the_uninterrupted_bake(tmp_path, name, text):
         assert creep and np.abs(creep[0]).max() > 0
     if name == "contact":
         assert state["integrator/warm_start"].size > 0
+    if name in ("contact", "character"):   # the contact counters are carried too
+        assert any(k.endswith("/n_projected") for k in state)
+    if name == "character":
+        assert any(k.endswith("/n_impulses") for k in state)
 
     r = muslin("run", cfg, "--out", out, "--resume")
     assert r.returncode == 0, r.stderr
     assert f"{shot}: resuming after frame {int(state['frame'])}" in r.stderr
     assert_same_bake(ref, out, shot)
+    # the report's work holds the contact counters (equal to the uninterrupted bake's above)
+    work = json.loads((out / shot / "report.json").read_text())["work"]
+    if name in ("contact", "character"):
+        assert work["n_projected"] > 0
+    if name == "character":
+        assert {"n_impulses", "n_zone_rounds", "n_frozen"} <= set(work)
 
 
 def test_sigint_exits_130_with_a_checkpoint(tmp_path):

@@ -6,8 +6,8 @@ Under ``<out>/<shot>/checkpoint/``:
 ``state.npz``
     The complete state at the last finished frame: ``frame``, ``t`` (s), positions ``x`` and
     velocities ``v`` (n, 3), the integrator's state (``integrator/<key>``, from
-    ``Integrator.get_state``), each force term's (``term<k>/<key>``, from
-    ``ForceTerm.get_state``, k the term's index in the model), ``config_hash`` and ``chunks``,
+    ``Integrator.get_state``), each force term's and projection's (``term<k>/<key>``, from
+    their ``get_state``, k the index in ``ClothModel.stateful``), ``config_hash`` and ``chunks``,
     the frame files below that hold frames ``start..frame``, in order.
 ``frames-<first>-<last>-<token>.npz``
     Frames ``first..last`` as the exporters and the report received them: ``frame`` (k,),
@@ -170,7 +170,8 @@ class Recorder:
     shot_dir : the shot's output folder.
     config_hash : the config's hash, stored for the resume check.
     integ : the integrator (``get_state`` is taken after every frame).
-    terms : the model's force terms (their ``get_state`` likewise).
+    terms : the model's parts that keep state (``ClothModel.stateful``; their
+        ``get_state`` likewise).
     every : frames between periodic checkpoints, 0 for none.
     resumed : the checkpoint this run continues, whose frame files stay listed.
     """

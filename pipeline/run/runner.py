@@ -230,7 +230,7 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
             report["error_control"]["chosen_because"] = scene.chosen_integrator[1]
     info = scene.shot_info()
     wind = scene.wind
-    recorder = Recorder(out_dir, report["config_hash"], integ, scene.model.terms,
+    recorder = Recorder(out_dir, report["config_hash"], integ, scene.model.stateful,
                         checkpoint_every, resume) if checkpoint_every else None
 
     def export(frame, x, t, stats):
@@ -265,7 +265,7 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
                 export(rec.frame, rec.x, rec.t, rec.stats)
             start = (resume.frame, State(resume.x.copy(), resume.v.copy(), resume.t))
             integ.set_state(resume.integrator, start[1])
-            for term, saved in zip(scene.model.terms, resume.terms, strict=True):
+            for term, saved in zip(scene.model.stateful, resume.terms, strict=True):
                 term.set_state(saved)
         integ = simulate(scene, on_frame, progress, integ, start, controller)
         t_sim = time.perf_counter()
@@ -308,7 +308,7 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
         frames_per_second=stepped / sim_time if sim_time > 0 else 0.0,
         resumed_from=None if resume is None else resume.frame,
         max_strain=max_strain,
-        work=integ.counters(),
+        work={**integ.counters(), **scene.model.counters()},
         threads=threads.describe(), kernels=kernels.kernel_status(),
         written=written, per_frame=per_frame)
     warnings = list(scene.warnings) + list(solver_warnings)
