@@ -14,6 +14,7 @@ from pipeline.io.animation import (
     read_usd_point_samples,
     write_usd_point_samples,
 )
+from pipeline.io.meshes import MeshError
 from pipeline.scene import build_scene
 from solvers.colliders import DeformingMeshCollider
 from solvers.contact import ContactProjection
@@ -80,6 +81,22 @@ def test_usd_time_samples_and_pc2_read_back_exactly(tmp_path):
     cache = read_point_cache(tmp_path / "b.pc2")
     np.testing.assert_array_equal(cache.frames, frames)
     np.testing.assert_array_equal(cache.points, pts)
+
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda raw: raw[:20], "too short"),
+    (lambda raw: b"POINTCACHE3" + raw[11:], "not a POINTCACHE2 version 1 file"),
+    (lambda raw: raw[:-12], "fewer samples than its header says"),
+])
+def test_a_damaged_point_cache_is_an_error_naming_the_file(tmp_path, damage, message):
+    v, _ = ball(20)
+    frames = np.arange(1.0, 4.0)
+    write_pc2(tmp_path / "b.pc2", PointSamples(frames, np.stack([v] * len(frames))))
+    path = tmp_path / "bad.pc2"
+    path.write_bytes(damage((tmp_path / "b.pc2").read_bytes()))
+    with pytest.raises(MeshError, match=message) as info:
+        read_point_cache(path)
+    assert str(path) in str(info.value)
 
 
 # --------------------------------------------------------------------------- solver side

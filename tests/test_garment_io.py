@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from pipeline.api import load_shot, run_shot
-from pipeline.exporters.pc2 import read_pc2
 from pipeline.io.meshes import load_mesh, y_up_to_z_up
+from pipeline.io.pc2 import read_pc2
 
 
 # A 3 x 2 quad panel in centimetres (4 x 3 vertices, 40 x 20 cm) and a pentagon beside it,

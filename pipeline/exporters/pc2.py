@@ -3,10 +3,8 @@
 Both are written in the shot's file unit and axes (``ShotInfo.meters_per_unit``,
 ``up_axis``: the garment file's), so the cache applies to the artist's mesh unchanged.
 
-POINTCACHE2 (Blender's Mesh Cache modifier, 3ds Max, Maya) is little-endian::
-
-    char[12] "POINTCACHE2\\0" | int32 version = 1 | int32 num_points | float32 start_frame |
-    float32 sample_rate | int32 num_samples | num_samples x num_points x 3 float32, frame-major
+POINTCACHE2 (Blender's Mesh Cache modifier, 3ds Max, Maya; the format and its reader are in
+``pipeline.io.pc2``).
 
 All garments are concatenated in garment order into one point set, matching the single mesh in
 the OBJ. Frames are streamed to the file as they arrive; ``num_samples`` is written as 0 at
@@ -22,36 +20,10 @@ from typing import IO
 import numpy as np
 
 from pipeline.exporters.base import FileExporter, FrameData, merge_topology
+from pipeline.io.pc2 import PC2_HEADER
 from pipeline.scene.info import ShotInfo
 
-PC2_HEADER = np.dtype(
-    [
-        ("magic", "S12"),
-        ("version", "<i4"),
-        ("num_points", "<i4"),
-        ("start_frame", "<f4"),
-        ("sample_rate", "<f4"),
-        ("num_samples", "<i4"),
-    ]
-)
 _NUM_SAMPLES_OFFSET = PC2_HEADER.fields["num_samples"][1]
-
-
-def read_pc2(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a PC2 file.
-
-    Returns
-    -------
-    header : structured ndarray, shape (), dtype ``PC2_HEADER``
-    points : ndarray, shape (num_samples, num_points, 3), float32
-    """
-    raw = Path(path).read_bytes()
-    header = np.frombuffer(raw, PC2_HEADER, count=1)[0]
-    if header["magic"] != b"POINTCACHE2" or header["version"] != 1:
-        raise ValueError(f"{path}: not a POINTCACHE2 version 1 file")
-    shape = (int(header["num_samples"]), int(header["num_points"]), 3)
-    points = np.frombuffer(raw, "<f4", offset=PC2_HEADER.itemsize, count=int(np.prod(shape)))
-    return header, points.reshape(shape)
 
 
 def obj_text(info: ShotInfo) -> str:

@@ -14,9 +14,7 @@ import numpy as np
 
 from pipeline.io.formats import USD_SUFFIXES
 from pipeline.io.meshes import MeshError
-
-_PC2_HEADER = np.dtype([("magic", "S12"), ("version", "<i4"), ("num_points", "<i4"),
-                        ("start_frame", "<f4"), ("sample_rate", "<f4"), ("num_samples", "<i4")])
+from pipeline.io.pc2 import read_pc2
 
 
 @dataclass(frozen=True)
@@ -59,22 +57,15 @@ class PointSamples:
 def read_point_cache(path: Path, scale: float = 1.0) -> PointSamples:
     """A PC2 point cache (little-endian POINTCACHE2 version 1)."""
     try:
-        raw = Path(path).read_bytes()
+        header, pts = read_pc2(path)
     except OSError as exc:
         raise MeshError(f"cannot read point cache {path}: {exc}") from exc
-    if len(raw) < _PC2_HEADER.itemsize:
-        raise MeshError(f"{path}: not a PC2 point cache (too short)")
-    header = np.frombuffer(raw, _PC2_HEADER, count=1)[0]
-    if header["magic"] != b"POINTCACHE2" or header["version"] != 1:
-        raise MeshError(f"{path}: not a POINTCACHE2 version 1 file")
-    shape = (int(header["num_samples"]), int(header["num_points"]), 3)
-    if shape[0] < 1 or not float(header["sample_rate"]) > 0:
+    except ValueError as exc:
+        raise MeshError(str(exc)) from None
+    if pts.shape[0] < 1 or not float(header["sample_rate"]) > 0:
         raise MeshError(f"{path}: a point cache needs samples and a positive sample rate")
-    if len(raw) < _PC2_HEADER.itemsize + 12 * shape[0] * shape[1]:
-        raise MeshError(f"{path}: the file holds fewer samples than its header says")
-    pts = np.frombuffer(raw, "<f4", offset=_PC2_HEADER.itemsize, count=int(np.prod(shape)))
-    frames = float(header["start_frame"]) + float(header["sample_rate"]) * np.arange(shape[0])
-    return PointSamples(frames, pts.reshape(shape).astype(np.float64) * scale)
+    frames = float(header["start_frame"]) + float(header["sample_rate"]) * np.arange(len(pts))
+    return PointSamples(frames, pts.astype(np.float64) * scale)
 
 
 def read_usd_point_samples(path: Path, prim_path: str | None = None,
