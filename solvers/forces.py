@@ -133,9 +133,9 @@ class ForceTerm:
         nothing unless ``plastic``."""
 
     def get_state(self) -> dict[str, np.ndarray]:
-        """The state the term changes during a run (a plastic term's rest state), as copies
-        of numpy arrays by name, for a checkpoint; empty (the default) for a term whose
-        state is fixed when it is built."""
+        """The state the term changes during a run (a plastic term's rest state, the work
+        counters of a term that keeps any), as copies of numpy arrays by name, for a
+        checkpoint; empty (the default) for a term whose state is fixed when it is built."""
         return {}
 
     def set_state(self, saved: Mapping[str, np.ndarray]) -> None:

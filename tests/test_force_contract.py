@@ -498,15 +498,20 @@ def test_hooks(cls):
 
 @pytest.mark.parametrize("cls", CLASSES, ids=_ids)
 def test_state_hook(cls):
-    """``get_state``: empty unless ``plastic`` (the only state a term changes in a run);
-    otherwise numpy arrays, copies, which ``set_state`` puts into a term built the same way
-    so that it then gives the forces and energy of the term they were taken from."""
+    """``get_state``: unless ``plastic``, only the work counters (``counters()``, where the
+    term keeps any: self-contact's), which ``set_state`` restores; a plastic term's are numpy
+    arrays, copies, which ``set_state`` puts into a term built the same way so that it then
+    gives the forces and energy of the term they were taken from."""
     for case, fresh in zip(_cases(cls), _cases(cls), strict=True):
         term, x, v, t = case.term, case.x, case.v, case.t
         term.update_plasticity(x, 0.1)
         saved = term.get_state()
         if not term.plastic:
-            assert saved == {}, case.label
+            counters = term.counters() if hasattr(term, "counters") else {}
+            assert {k: int(a) for k, a in saved.items()} == counters, case.label
+            if counters:
+                fresh.term.set_state({k: np.int64(7) for k in counters})
+                assert fresh.term.counters() == dict.fromkeys(counters, 7), case.label
             continue
         assert saved and all(isinstance(a, np.ndarray) for a in saved.values()), case.label
         f = term.forces(x, v, t)
