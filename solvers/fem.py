@@ -161,6 +161,12 @@ class Membrane(ForceTerm):
         self.beta = float(damping)
         m = len(local)
         self._W = None
+        # the per-triangle factors as given (None for 1), for the methods that rebuild the
+        # energy from the moduli (projective's co-rotated membrane)
+        self.stretch_scale = None if stretch_scale is None else \
+            np.array(stretch_scale, np.float64).reshape(-1)
+        self.shear_scale = None if shear_scale is None else \
+            np.array(shear_scale, np.float64).reshape(-1)
         if stretch_scale is not None or shear_scale is not None:
             a = np.ones(m) if stretch_scale is None else np.asarray(stretch_scale, np.float64)
             b = np.ones(m) if shear_scale is None else np.asarray(shear_scale, np.float64)

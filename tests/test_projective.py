@@ -333,6 +333,37 @@ def test_membrane_energy_zero_under_rigid_motion():
         0.5 * km * 0.25 * 2 * 0.01**2, rel=1e-9)
 
 
+def test_membrane_stretch_map_scales_the_pd_membrane():
+    """A weight map on stretch (``Membrane.stretch_scale``) scales each triangle's k_m: a
+    uniform factor 2.5 is the membrane with warp and weft 2.5 times higher; PD ignored the
+    map before, so a mapped garment baked with projective had the unmapped stiffness."""
+    plain = continuum_sheet(5, warp=1000.0, weft=400.0, shear=30.0, bend=1e-3)
+    stiff = continuum_sheet(5, warp=2500.0, weft=1000.0, shear=30.0, bend=1e-3)
+    membrane = plain.terms[0]
+    m = len(membrane.tris)
+    args = dict(warp=1000.0, weft=400.0, shear=30.0)
+    rest = plain.mesh.rest
+
+    def with_scale(scale):
+        mapped = Membrane(membrane.tris, rest, **args, stretch_scale=scale)
+        return ClothModel(plain.mesh, plain.mass, (mapped,) + plain.terms[1:], plain.pins)
+
+    stretched = rest * np.array([1.02, 0.99, 1.0])
+    e_stiff = Projective(stiff).continuum_energy(stretched)
+    e_bend = Projective(plain).continuum_energy(stretched) - 0.5 * membrane_modulus(
+        membrane) * float(membrane.area.sum()) * (0.02**2 + 0.01**2)
+    mapped = Projective(with_scale(np.full(m, 2.5))).continuum_energy(stretched)
+    assert mapped == pytest.approx(e_stiff, rel=1e-9)
+    assert mapped - e_bend == pytest.approx(2.5 * (Projective(plain).continuum_energy(
+        stretched) - e_bend), rel=1e-9)
+    # a map that is 0 on half the triangles leaves only the other half's membrane energy
+    half = np.where(np.arange(m) < m // 2, 1.0, 0.0)
+    e_half = Projective(with_scale(half)).continuum_energy(stretched) - e_bend
+    assert e_half == pytest.approx(float(membrane.area[: m // 2].sum() / membrane.area.sum())
+                                   * (Projective(plain).continuum_energy(stretched) - e_bend),
+                                   rel=1e-9)
+
+
 def test_small_strain_membrane_matches_stvk_where_isotropic():
     """For warp = weft = k, shear = k/2, poisson = 0 the StVK small-strain energy is
     ½ k (ε₁₁² + ε₂₂² + 2 ε₁₂²) A, the co-rotated energy exactly; otherwise the approximation

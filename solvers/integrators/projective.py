@@ -171,6 +171,8 @@ class Projective(Integrator):
 
     - anisotropy: warp and weft both get ``k_m`` (each is off by ``±(warp - weft)/(warp +
       weft)``); the warp direction and UVs play no part;
+    - weight maps: a stretch map (``Membrane.stretch_scale``) scales each triangle's ``k_m``;
+      a shear map plays no part (there is no separate shear modulus);
     - the shear modulus: PD's in-plane shear stiffness is ``k_m / 2`` per radian, not ``shear``
       (cotton: 750 against 40 N/m), so PD cloth is far stiffer in shear and on the bias;
     - Poisson coupling ``C12`` (PD has none, like a λ = 0 isotropic material);
@@ -344,7 +346,10 @@ class Projective(Integrator):
         cols = np.broadcast_to(tris[:, :, None], (m, 3, 2))
         self._G = sp.csr_matrix((B.ravel(), (rows.ravel(), cols.ravel())), shape=(2 * m, n))
         self._GT = self._G.T.tocsr()
-        wm = np.concatenate([t.area * membrane_modulus(t) for t in membranes])
+        # the stretch map scales k_m (its warp and weft); PD has no separate shear modulus
+        wm = np.concatenate([t.area * membrane_modulus(t) * (1.0 if t.stretch_scale is None
+                                                             else t.stretch_scale)
+                             for t in membranes])
         bm = np.concatenate([np.full(len(t.tris), t.beta) for t in membranes])
         # per triangle, for the compiled local step
         self._tris_m = np.ascontiguousarray(tris, np.int64)
