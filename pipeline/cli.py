@@ -111,6 +111,9 @@ def _run(configs, out, overrides, resume, checkpoint_every, quiet):
                 click.echo(f"{shot.name}: no checkpoint, starting from frame "
                            f"{shot.config.frames.start}" if ck is None else
                            f"{shot.name}: resuming after frame {ck.frame}", err=True)
+    for shot in shots:   # what the scenes say, before hours of baking (the report has it too)
+        for warning in shot.scene.warnings:
+            click.echo(f"warning: {shot.name}: {warning}", err=True)
     progress = not quiet and sys.stderr.isatty()
     failed = False
     for shot, ck in zip(shots, checkpoints, strict=True):
@@ -121,7 +124,8 @@ def _run(configs, out, overrides, resume, checkpoint_every, quiet):
             click.echo(f"error: {exc}", err=True)
             sys.exit(EXIT_INVALID)
         for warning in rep["warnings"]:
-            click.echo(f"warning: {shot.name}: {warning}", err=True)
+            if warning not in shot.scene.warnings:
+                click.echo(f"warning: {shot.name}: {warning}", err=True)
         if rep["status"] != "ok":
             failed = True
             click.echo(f"error: {shot.name} {rep['status']}: {rep['message']}", err=True)
@@ -159,6 +163,8 @@ def validate(configs, overrides):
             sys.exit(EXIT_INVALID)
         click.echo(f"{path}: ok ({cfg.shot}: {scene.model.n} vertices, "
                    f"terms {', '.join(scene.term_names)}, {cfg.integrator.name})")
+        for warning in scene.warnings:
+            click.echo(f"warning: {cfg.shot}: {warning}", err=True)
 
 
 @main.command()

@@ -266,6 +266,29 @@ def test_substeps_auto_defaults_to_the_integrator_auto(tiny_shot):
                  ).integrator.tolerance_or_default == 0.01
 
 
+def test_an_implicit_method_under_substeps_auto_is_told_before_the_bake(tiny_shot):
+    """Backward Euler keeps a tolerance on swinging cloth only with hundreds to thousands of
+    halved steps a frame (20 s a frame on the hanging sheet, where leapfrog takes 13 ms): the
+    scene says so, and says what auto would take, as does `muslin validate`; a method it would
+    take itself, or fixed substeps, get no such warning."""
+    from click.testing import CliRunner
+
+    from pipeline.api import load_shot
+    from pipeline.cli import main
+
+    be = ["substeps=auto", "integrator={name: backward_euler}"]
+    (said,) = [w for w in load_shot(tiny_shot, be).scene.warnings if "substeps: auto" in w]
+    assert "backward_euler" in said and "auto would choose leapfrog" in said
+    for quiet in (["substeps=auto", "integrator={}"],
+                  ["substeps=auto", "integrator={name: leapfrog}"],
+                  ["integrator={name: backward_euler}"]):
+        warnings = load_shot(tiny_shot, quiet).scene.warnings
+        assert not any("substeps: auto" in w for w in warnings)
+    args = ["validate", str(tiny_shot), "--set", be[0], "--set", be[1]]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0 and "auto would choose leapfrog" in result.output
+
+
 @pytest.mark.parametrize("overrides,where,says", [
     (["integrator={name: backward_euler, error_tolerance: 0.01}"], "integrator.error_tolerance",
      "substeps: auto only"),

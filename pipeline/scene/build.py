@@ -32,7 +32,14 @@ from pipeline.scene.mesh_files import MeshFiles
 from pipeline.scene.selectors import GarmentSelectable, select_vertices, weight_map
 from solvers.fem import HingeBending
 from solvers.forces import AirDrag, ForceTerm, Gravity, SpringSet, Wind
-from solvers.integrators import AUTO, Integrator, choose_integrator, make_integrator
+from solvers.integrators import (
+    AUTO,
+    INTEGRATORS,
+    ImplicitIntegrator,
+    Integrator,
+    choose_integrator,
+    make_integrator,
+)
 from solvers.integrators.adaptive import SubstepController
 from solvers.mesh import TriMesh, interior_hinges, mesh_springs, seam_hinges, vertex_areas
 from solvers.model import ClothModel, PinGroup, Pins
@@ -498,8 +505,30 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
                                                             source, meshes, colliders)
         terms.extend(extra)
     model = ClothModel(merged, mass, tuple(terms), pin_set, projections)
+    advice = _implicit_auto_advice(cfg, model)
+    if advice:
+        warnings.append(advice)
     return Scene(cfg, model, tuple(parts), wind, collider_infos, str(source),
                  tuple(warnings), up_axis, mpu)
+
+
+def _implicit_auto_advice(cfg: ShotConfig, model: ClothModel) -> str | None:
+    """A warning for ``substeps: auto`` with an implicit method named where ``auto`` would
+    pick leapfrog: keeping a tolerance by halving implicit steps takes hundreds to thousands
+    of linear solves a frame on cloth that swings (measured: 72-1,424 a frame for 1 cm on the
+    33-square hanging sheet, about 20 s a frame, where leapfrog needs about 280 steps, 13 ms),
+    so the user should hear it before the bake, not after."""
+    if cfg.substeps != "auto" or cfg.integrator.name == AUTO:
+        return None
+    if not issubclass(INTEGRATORS[cfg.integrator.name], ImplicitIntegrator):
+        return None
+    tolerance = cfg.integrator.tolerance_or_default
+    best, why = choose_integrator(model, 1.0 / cfg.fps, tolerance)
+    if best == cfg.integrator.name:
+        return None
+    return (f"substeps: auto with {cfg.integrator.name}: keeping {tolerance:g} m by halving "
+            f"implicit steps can take hundreds to thousands of linear solves a frame on this "
+            f"cloth; integrator.name: auto would choose {why}")
 
 
 __all__ = ["Scene", "GarmentPart", "build_scene"]

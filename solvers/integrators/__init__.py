@@ -47,14 +47,15 @@ def choose_integrator(model: ClothModel, frame_dt: float, tolerance: float) -> t
 
     omega, _ = fastest_frequency(model, model.mesh.rest)
     explicit = frame_dt * omega / (0.9 * Leapfrog.stability_extent)
-    implicit = IMPLICIT_STEP_COST * IMPLICIT_STEPS_AT_1CM * (0.01 / tolerance)
+    implicit_steps = IMPLICIT_STEPS_AT_1CM * (0.01 / tolerance)
+    implicit = IMPLICIT_STEP_COST * implicit_steps
+    cost = (f"about {implicit_steps:.0f} implicit steps a frame for {tolerance:g} m, each "
+            f"costing about {IMPLICIT_STEP_COST} leapfrog steps")
     if explicit <= implicit:
         return "leapfrog", (f"leapfrog: its stability limit needs about {explicit:.0f} steps "
-                            f"a frame, cheaper than about {implicit:.0f} steps' worth of "
-                            f"implicit solves for {tolerance:g} m")
+                            f"a frame, cheaper than {cost}")
     return "backward_euler", (f"backward_euler: leapfrog would need about {explicit:.0f} "
-                              f"steps a frame (stiff cloth), more than about {implicit:.0f} "
-                              f"steps' worth of implicit solves for {tolerance:g} m")
+                              f"steps a frame (stiff cloth), more than {cost}")
 
 
 def _registered(name: str) -> type[Integrator]:
