@@ -62,8 +62,12 @@ def load_shot(path: str | Path, overrides: Sequence[str] = ()) -> Shot:
 
 def find_checkpoint(shot: Shot, out: str | Path = "outputs") -> Checkpoint | None:
     """The checkpoint an interrupted bake of ``shot`` left under ``<out>/<shot>/``, or None.
-    Raises ``pipeline.run.checkpoint.CheckpointError`` for one of another config."""
-    return checkpoint.load(Path(out) / shot.name, config_hash(shot.config), shot.source)
+    Raises ``pipeline.run.checkpoint.CheckpointError`` for one of another config, or one
+    whose saved parts do not match this scene's."""
+    ck = checkpoint.load(Path(out) / shot.name, config_hash(shot.config), shot.source)
+    if ck is not None:
+        checkpoint.check_parts(ck, shot.scene.model.stateful)
+    return ck
 
 
 def run_shot(shot: Shot | str | Path, out: str | Path = "outputs", *,

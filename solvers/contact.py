@@ -45,6 +45,15 @@ def _per_collider(value, m: int, what: str) -> np.ndarray:
     return out
 
 
+def _expect_keys(part, saved) -> None:
+    """A ValueError naming the keys when ``saved`` is not ``part.get_state()``'s set (a state
+    of another part, or of another version)."""
+    expected = set(part.get_state())
+    if set(saved) != expected:
+        raise ValueError(f"{type(part).__name__}: state keys {sorted(saved)}, expected "
+                         f"{sorted(expected)}")
+
+
 class Contact(ForceTerm):
     """Penalty contact with regularized Coulomb friction against rigid colliders.
 
@@ -236,6 +245,7 @@ class ContactProjection:
         return {"n_projected": np.int64(self.n_projected)}
 
     def set_state(self, saved) -> None:
+        _expect_keys(self, saved)
         self.n_projected = int(saved["n_projected"])
 
     def _trace(self, col, y0, d, length, barrier, psi0):
@@ -463,6 +473,7 @@ class SelfContact(ForceTerm):
         return {k: np.int64(getattr(self, k)) for k in self._COUNTERS}
 
     def set_state(self, saved) -> None:
+        _expect_keys(self, saved)
         for k in self._COUNTERS:
             setattr(self, k, int(saved[k]))
 

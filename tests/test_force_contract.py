@@ -512,6 +512,8 @@ def test_state_hook(cls):
             if counters:
                 fresh.term.set_state({k: np.int64(7) for k in counters})
                 assert fresh.term.counters() == dict.fromkeys(counters, 7), case.label
+                with pytest.raises(ValueError, match="state keys"):   # an older checkpoint's
+                    fresh.term.set_state({})
             continue
         assert saved and all(isinstance(a, np.ndarray) for a in saved.values()), case.label
         f = term.forces(x, v, t)

@@ -132,13 +132,16 @@ def test_sigterm_then_resume_gives_the_uninterrupted_bake(tmp_path, name, text):
     r = muslin("run", cfg, "--out", ref, "-q")
     assert r.returncode == 0, r.stderr
 
+    # the contact shots are stopped once contact has begun (the character's body meets the
+    # cloth after frame 12), so the counters they carry are not 0
+    every = {"contact": 12, "character": 24}.get(name, 3)
     code, err = interrupt_after_first_checkpoint(
-        ["run", cfg, "--out", out, "-q", "--checkpoint-every", 3], [out / shot])
+        ["run", cfg, "--out", out, "-q", "--checkpoint-every", every], [out / shot])
     assert code == 143, err
     assert sorted(f.name for f in (out / shot).iterdir()) == ["checkpoint"]
     state = saved_state(out / shot)
     end = int(text.split("end: ")[1].split("}")[0])
-    assert 3 <= int(state["frame"]) < end
+    assert every <= int(state["frame"]) < end
     if name == "bdf2":   # the history flag is saved (0: the runner rebuilds frame-end states)
         assert "integrator/history" in state and "integrator/prev_x" in state
     if name == "plastic":   # the creases had begun to set: rest angles moved off the flat 0
@@ -146,9 +149,10 @@ def test_sigterm_then_resume_gives_the_uninterrupted_bake(tmp_path, name, text):
         assert creep and np.abs(creep[0]).max() > 0
     if name == "contact":
         assert state["integrator/warm_start"].size > 0
-    if name in ("contact", "character"):   # the contact counters are carried too
-        assert any(k.endswith("/n_projected") for k in state)
-    if name == "character":
+    if name in ("contact", "character"):   # the contact counters are carried too, not 0
+        assert sum(int(v) for k, v in state.items() if k.endswith("/n_projected")) > 0
+    if name == "character":   # (its self-contact never needs an impulse in this shot; the
+        # counters' round trip is test_force_contract's)
         assert any(k.endswith("/n_impulses") for k in state)
 
     r = muslin("run", cfg, "--out", out, "--resume")
@@ -189,6 +193,33 @@ def test_checkpoint_of_an_edited_config_is_refused(tmp_path):
     other = r.stderr.split("has hash ")[1][:64]
     assert len(other) == 64 and other != saved_hash
     assert state.exists() and not (tmp_path / "sheet" / "sheet.npz").exists()
+
+
+def test_a_checkpoint_of_another_format_or_other_solver_parts_is_refused(tmp_path):
+    """A checkpoint from before the contact counters were saved (format 1), or one whose
+    saved parts are not the scene's, is exit 2 naming the file, not a traceback mid-bake;
+    batch reports it as invalid."""
+    from pipeline.run.batch import run_batch
+
+    cfg = tmp_path / "sheet.yaml"
+    cfg.write_text(sheet_shot("sheet", 15, 120, "backward_euler", "npz, pc2"))
+    code, _ = interrupt_after_first_checkpoint(
+        ["run", cfg, "--out", tmp_path, "-q", "--checkpoint-every", 3], [tmp_path / "sheet"])
+    assert code == 143
+    path = tmp_path / "sheet" / "checkpoint" / "state.npz"
+    good = saved_state(tmp_path / "sheet")
+    n = int(good["n_terms"])           # the sheet's springs and gravity: no saved keys
+    for edit, says in [({"format": np.int64(1)}, "checkpoint format 1, this muslin reads"),
+                       ({"n_terms": np.int64(n + 1), f"term{n}/n_projected": np.int64(4)},
+                        f"{n + 1} saved solver parts, this scene has {n}"),
+                       ({"term0/n_projected": np.int64(4)}, "term0 (SpringSet) saved"
+                        " ['n_projected'], expected []")]:
+        np.savez(path, **{**good, **edit})
+        r = muslin("run", cfg, "--out", tmp_path, "--resume")
+        assert r.returncode == 2 and str(path) in r.stderr and says in r.stderr, r.stderr
+        (res,) = run_batch([str(cfg)], tmp_path, jobs=1, resume=True)["shots"]
+        assert res["status"] == "invalid" and says in res["message"], res
+    assert not (tmp_path / "sheet" / "sheet.npz").exists()
 
 
 def test_resume_without_checkpoint_starts_from_the_first_frame(tmp_path):

@@ -160,7 +160,8 @@ def run_job(job: ShotJob) -> BatchResult:
         with interrupt.interruptible():
             res = run_shot(cfg, Path(job.out), source=job.config,
                            checkpoint_every=job.checkpoint_every, resume=resume)
-    except ConfigError as exc:      # e.g. a mesh the scene builder cannot use
+    except (ConfigError, checkpoint.CheckpointError) as exc:  # a mesh the scene builder
+        # cannot use; a checkpoint whose saved parts are not this scene's
         return BatchResult(shot=cfg.shot, status="invalid", message=str(exc),
                            wall_time=time.perf_counter() - t0, **base)
     except Exception as exc:        # recorded, not swallowed: status failed + the message

@@ -38,7 +38,8 @@ from pipeline.run.interrupt import CHECKPOINT_EVERY, deferred
 
 DIRNAME = "checkpoint"
 STATE = "state.npz"
-FORMAT = 1
+# 2: the model's projections (contact) keep state too, so term<k> counts them (8850467)
+FORMAT = 2
 DEFAULT_EVERY = CHECKPOINT_EVERY
 
 
@@ -146,6 +147,21 @@ def load(shot_dir: Path, config_hash: str, config: str = "the config") -> Checkp
     if missing:
         raise CheckpointError(f"{path}: frame files missing: {', '.join(missing)}")
     return ck
+
+
+def check_parts(ck: Checkpoint, stateful: Sequence) -> None:
+    """CheckpointError unless ``ck`` holds one state for each of the model's parts that keep
+    state (``ClothModel.stateful``), each with the keys that part saves."""
+    if len(ck.terms) != len(stateful):
+        raise CheckpointError(f"{ck.folder / STATE}: {len(ck.terms)} saved solver parts, this "
+                              f"scene has {len(stateful)}; remove {ck.folder} to bake from "
+                              "the start")
+    for k, (part, saved) in enumerate(zip(stateful, ck.terms, strict=True)):
+        expected = set(part.get_state())
+        if set(saved) != expected:
+            raise CheckpointError(f"{ck.folder / STATE}: term{k} ({type(part).__name__}) "
+                                  f"saved {sorted(saved)}, expected {sorted(expected)}; "
+                                  f"remove {ck.folder} to bake from the start")
 
 
 def remove(shot_dir: Path) -> None:

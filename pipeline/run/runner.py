@@ -210,6 +210,8 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
     if scene is None:
         scene = build_scene(cfg, source)
     integ = scene.make_integrator()   # a ConfigError here, before anything is written
+    if resume is not None:            # a CheckpointError here, likewise
+        checkpoint.check_parts(resume, scene.model.stateful)
     controller = scene.make_controller(integ)
     t_built = time.perf_counter()
     exporters = [make_exporter(kind, out_dir) for kind in cfg.outputs]
