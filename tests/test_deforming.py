@@ -87,6 +87,8 @@ def test_usd_time_samples_and_pc2_read_back_exactly(tmp_path):
     (lambda raw: raw[:20], "too short"),
     (lambda raw: b"POINTCACHE3" + raw[11:], "not a POINTCACHE2 version 1 file"),
     (lambda raw: raw[:-12], "fewer samples than its header says"),
+    # num_samples (bytes 28-31) set to -1
+    (lambda raw: raw[:28] + b"\xff\xff\xff\xff" + raw[32:], "a negative count in its header"),
 ])
 def test_a_damaged_point_cache_is_an_error_naming_the_file(tmp_path, damage, message):
     v, _ = ball(20)
@@ -135,6 +137,14 @@ def test_a_body_sweeping_through_a_vertex_in_one_step_carries_it_out():
     assert new.x[0, 0] > 0.3 + 0.1          # ahead of the ball's centre at 0.3 m
     q = col.query(new.x, h)
     assert (new.v - q.velocity)[0] @ q.normal[0] >= -1e-12
+    # its work counter goes into a checkpoint and back (a resumed bake reports the whole
+    # bake's); the state of another part, or an older checkpoint's, is refused by name
+    assert proj.n_projected == 1
+    fresh = ContactProjection([col], np.ones(1, bool), d)
+    fresh.set_state(proj.get_state())
+    assert fresh.n_projected == 1
+    with pytest.raises(ValueError, match="ContactProjection: state keys"):
+        fresh.set_state({})
 
 
 # --------------------------------------------------------------------------- shots

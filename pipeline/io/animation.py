@@ -59,7 +59,7 @@ def read_point_cache(path: Path, scale: float = 1.0) -> PointSamples:
     try:
         header, pts = read_pc2(path)
     except OSError as exc:
-        raise MeshError(f"cannot read point cache {path}: {exc}") from exc
+        raise MeshError(f"cannot read point cache {path}: {exc.strerror or exc}") from exc
     except ValueError as exc:
         raise MeshError(str(exc)) from None
     if pts.shape[0] < 1 or not float(header["sample_rate"]) > 0:

@@ -37,7 +37,10 @@ def read_pc2(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if header["magic"] != b"POINTCACHE2" or header["version"] != 1:
         raise ValueError(f"{path}: not a POINTCACHE2 version 1 file")
     shape = (int(header["num_samples"]), int(header["num_points"]), 3)
-    if min(shape) < 0 or len(raw) < PC2_HEADER.itemsize + 12 * shape[0] * shape[1]:
+    if min(shape) < 0:
+        raise ValueError(f"{path}: a negative count in its header ({shape[0]} samples of "
+                         f"{shape[1]} points)")
+    if len(raw) < PC2_HEADER.itemsize + 12 * shape[0] * shape[1]:
         raise ValueError(f"{path}: the file holds fewer samples than its header says")
     points = np.frombuffer(raw, "<f4", offset=PC2_HEADER.itemsize, count=int(np.prod(shape)))
     return header, points.reshape(shape)
