@@ -266,27 +266,40 @@ def test_substeps_auto_defaults_to_the_integrator_auto(tiny_shot):
                  ).integrator.tolerance_or_default == 0.01
 
 
-def test_an_implicit_method_under_substeps_auto_is_told_before_the_bake(tiny_shot):
+def test_an_implicit_method_under_substeps_auto_is_told_before_the_bake(tiny_shot, tmp_path):
     """Backward Euler keeps a tolerance on swinging cloth only with hundreds to thousands of
     halved steps a frame (20 s a frame on the hanging sheet, where leapfrog takes 13 ms): the
-    scene says so, and says what auto would take, as does `muslin validate`; a method it would
-    take itself, or fixed substeps, get no such warning."""
+    scene says so, and says what auto would take, as `muslin validate` does, and `muslin run`
+    says it once, before the bake. Where auto would take leapfrog only: not for fixed
+    substeps, a method auto could take itself, or cloth so stiff that the implicit steps are
+    the cheaper (auto's own backward Euler there)."""
     from click.testing import CliRunner
 
     from pipeline.api import load_shot
     from pipeline.cli import main
 
-    be = ["substeps=auto", "integrator={name: backward_euler}"]
-    (said,) = [w for w in load_shot(tiny_shot, be).scene.warnings if "substeps: auto" in w]
-    assert "backward_euler" in said and "auto would choose leapfrog" in said
+    def advice(*overrides):
+        return [w for w in load_shot(tiny_shot, overrides).scene.warnings
+                if "substeps: auto" in w]
+
+    for name in ("backward_euler", "implicit_euler_newton"):
+        (said,) = advice("substeps=auto", f"integrator={{name: {name}}}")
+        assert name in said and "auto would choose leapfrog" in said
+    stiff = "garments.0.material.springs.structural.stiffness=1e13"
+    assert choose_integrator(load_shot(tiny_shot, [stiff]).scene.model, 1 / FPS,
+                             0.01)[0] == "backward_euler"
     for quiet in (["substeps=auto", "integrator={}"],
                   ["substeps=auto", "integrator={name: leapfrog}"],
-                  ["integrator={name: backward_euler}"]):
-        warnings = load_shot(tiny_shot, quiet).scene.warnings
-        assert not any("substeps: auto" in w for w in warnings)
-    args = ["validate", str(tiny_shot), "--set", be[0], "--set", be[1]]
-    result = CliRunner().invoke(main, args)
+                  ["integrator={name: backward_euler}"],
+                  ["substeps=auto", "integrator={name: implicit_euler_newton}", stiff]):
+        assert advice(*quiet) == []
+    be = ["--set", "substeps=auto", "--set", "integrator={name: backward_euler}"]
+    result = CliRunner().invoke(main, ["validate", str(tiny_shot), *be])
     assert result.exit_code == 0 and "auto would choose leapfrog" in result.output
+    result = CliRunner().invoke(main, ["run", str(tiny_shot), *be, "--set", "frames.end=2",
+                                       "--out", str(tmp_path / "out"), "--quiet"])
+    assert result.exit_code == 0
+    assert result.output.count("auto would choose leapfrog") == 1
 
 
 @pytest.mark.parametrize("overrides,where,says", [

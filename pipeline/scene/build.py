@@ -524,7 +524,7 @@ def _implicit_auto_advice(cfg: ShotConfig, model: ClothModel) -> str | None:
         return None
     tolerance = cfg.integrator.tolerance_or_default
     best, why = choose_integrator(model, 1.0 / cfg.fps, tolerance)
-    if best == cfg.integrator.name:
+    if best != "leapfrog":     # stiff cloth: the implicit steps are the cheaper
         return None
     return (f"substeps: auto with {cfg.integrator.name}: keeping {tolerance:g} m by halving "
             f"implicit steps can take hundreds to thousands of linear solves a frame on this "
