@@ -93,6 +93,25 @@ def test_potential_decreases_monotonically(kind, acceleration):
         s = s_new
 
 
+@pytest.mark.parametrize("acceleration", ["none", "chebyshev", "lbfgs"])
+def test_steps_that_miss_the_early_stop_are_counted_unconverged(acceleration):
+    """With ``min_relative_decrease`` asked for, a step whose iterations run out before an
+    iteration lowers Φ by less than that fraction counts in ``n_unconverged`` (the runner
+    then warns); one that stops early does not; a fixed iteration count (0) never does."""
+    model = sheet(9)
+    s = swinging_state(model)
+    counts = {}
+    for tol, iterations in [(1e-12, 3), (0.5, 40), (0.0, 3)]:
+        integ = Projective(model, iterations=iterations, min_relative_decrease=tol,
+                           acceleration=acceleration)
+        for _ in range(4):
+            integ.step(s, H)
+        counts[tol] = (integ.n_unconverged, integ.last_iterations)
+    assert counts[1e-12] == (4, 3)                    # the cap, every step
+    assert counts[0.5][0] == 0 and counts[0.5][1] < 40   # stopped early, every step
+    assert counts[0.0] == (0, 3)
+
+
 def test_approaches_implicit_euler_newton():
     # pinned along a whole edge the hanging sheet is in tension and Φ has one minimum near
     # the start (with two corners pinned, the sagging edge buckles and PD may settle in the

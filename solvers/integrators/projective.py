@@ -237,7 +237,8 @@ class Projective(Integrator):
         full step does not lower Φ).
     min_relative_decrease : the early stop (dimensionless, default 0 = run all iterations):
         stop once an iteration lowers Φ by less than this fraction of the step's total
-        decrease so far.
+        decrease so far; a step that reaches ``iterations`` first counts in
+        ``n_unconverged`` (with 0, a fixed iteration count, none does).
     acceleration : "lbfgs" (quasi-Newton, the default), "chebyshev" (Wang 2015, spectral
         radius estimated from the contraction of the first plain iterations, restarted where
         Φ rises) or "none" (plain local/global alternation, Φ decreases at every iteration).
@@ -593,6 +594,10 @@ class Projective(Integrator):
         method = {"lbfgs": self._lbfgs, "chebyshev": self._chebyshev, "none": self._plain}[
             self.opts["acceleration"]]
         phis, rel, done = method(x, x0, y, base)
+        tol = float(self.opts["min_relative_decrease"])
+        if tol > 0 and rel > tol:
+            # an early stop was asked for and the iteration cap came first
+            self.n_unconverged += 1
         self.n_iterations += done
         self.last_iterations = done
         self.last_residual = float(rel)
