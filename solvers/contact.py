@@ -31,7 +31,7 @@ from scipy.spatial.transform import Rotation
 
 from . import proximity as prox
 from .colliders import closest_points_on_triangles
-from .forces import BlockPattern, ForceTerm
+from .forces import BlockPattern, ForceTerm, check_state_keys
 from .model import State
 
 _EYE = np.eye(3)
@@ -43,15 +43,6 @@ def _per_collider(value, m: int, what: str) -> np.ndarray:
     if np.any(out < 0):
         raise ValueError(f"contact {what} must be non-negative")
     return out
-
-
-def _expect_keys(part, saved) -> None:
-    """A ValueError naming the keys when ``saved`` is not ``part.get_state()``'s set (a state
-    of another part, or of another version)."""
-    expected = set(part.get_state())
-    if set(saved) != expected:
-        raise ValueError(f"{type(part).__name__}: state keys {sorted(saved)}, expected "
-                         f"{sorted(expected)}")
 
 
 class Contact(ForceTerm):
@@ -245,7 +236,7 @@ class ContactProjection:
         return {"n_projected": np.int64(self.n_projected)}
 
     def set_state(self, saved) -> None:
-        _expect_keys(self, saved)
+        check_state_keys(self, saved)
         self.n_projected = int(saved["n_projected"])
 
     def _trace(self, col, y0, d, length, barrier, psi0):
@@ -473,7 +464,7 @@ class SelfContact(ForceTerm):
         return {k: np.int64(getattr(self, k)) for k in self._COUNTERS}
 
     def set_state(self, saved) -> None:
-        _expect_keys(self, saved)
+        check_state_keys(self, saved)
         for k in self._COUNTERS:
             setattr(self, k, int(saved[k]))
 

@@ -145,6 +145,16 @@ class ForceTerm:
             raise ValueError(f"{self.name}: keeps no state, got {sorted(saved)}")
 
 
+def check_state_keys(part, saved: Mapping) -> None:
+    """A ValueError naming both key sets when ``saved`` does not hold exactly the keys of
+    ``part.get_state()`` (the state of another part, or of another version): for parts that
+    restore their state by key (contact's counters; a checkpoint's check of each saved part)."""
+    expected = set(part.get_state())
+    if set(saved) != expected:
+        raise ValueError(f"{type(part).__name__}: state keys {sorted(saved)}, expected "
+                         f"{sorted(expected)}")
+
+
 def _pair_pattern(edges: np.ndarray) -> BlockPattern:
     """The four blocks of a two-vertex element sharing one raw block J: (i,i) +J, (i,j) -J,
     (j,i) -J, (j,j) +J."""

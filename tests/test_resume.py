@@ -212,7 +212,7 @@ def test_a_checkpoint_of_another_format_or_other_solver_parts_is_refused(tmp_pat
     for edit, says in [({"format": np.int64(1)}, "checkpoint format 1, this muslin reads"),
                        ({"n_terms": np.int64(n + 1), f"term{n}/n_projected": np.int64(4)},
                         f"{n + 1} saved solver parts, this scene has {n}"),
-                       ({"term0/n_projected": np.int64(4)}, "term0 (SpringSet) saved"
+                       ({"term0/n_projected": np.int64(4)}, "term0: SpringSet: state keys"
                         " ['n_projected'], expected []")]:
         np.savez(path, **{**good, **edit})
         r = muslin("run", cfg, "--out", tmp_path, "--resume")

@@ -35,6 +35,7 @@ import numpy as np
 
 from pipeline.io.atomic import atomic_path
 from pipeline.run.interrupt import CHECKPOINT_EVERY, deferred
+from solvers.forces import check_state_keys
 
 DIRNAME = "checkpoint"
 STATE = "state.npz"
@@ -157,11 +158,11 @@ def check_parts(ck: Checkpoint, stateful: Sequence) -> None:
                               f"scene has {len(stateful)}; remove {ck.folder} to bake from "
                               "the start")
     for k, (part, saved) in enumerate(zip(stateful, ck.terms, strict=True)):
-        expected = set(part.get_state())
-        if set(saved) != expected:
-            raise CheckpointError(f"{ck.folder / STATE}: term{k} ({type(part).__name__}) "
-                                  f"saved {sorted(saved)}, expected {sorted(expected)}; "
-                                  f"remove {ck.folder} to bake from the start")
+        try:
+            check_state_keys(part, saved)
+        except ValueError as exc:
+            raise CheckpointError(f"{ck.folder / STATE}: term{k}: {exc}; remove {ck.folder} "
+                                  "to bake from the start") from None
 
 
 def remove(shot_dir: Path) -> None:
