@@ -327,6 +327,8 @@ def _batch(paths, jobs, scheduler, out, overrides, resume, checkpoint_every, qui
         if not quiet:
             click.echo(f"{res.shot}: {res.status} ({res.frames} frames, {res.wall_time:.1f} s)",
                        err=True)
+        for warning in res.warnings:   # as each shot ends (the workers build the scenes)
+            click.echo(f"warning: {res.shot}: {warning}", err=True)
 
     report = run_batch(configs, Path(out), jobs=jobs, scheduler=scheduler,
                        overrides=overrides, on_done=on_done, resume=resume,

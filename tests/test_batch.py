@@ -22,7 +22,7 @@ substeps: 1
 integrator: {{name: {integrator}}}
 garments:
   - name: sheet
-    grid: {{size: [1.0, 1.0], resolution: [6, 6], origin: [0, 0, 1]}}
+    grid: {{size: [{size}, {size}], resolution: [6, 6], origin: [0, 0, 1]}}
     material:
       mass: {mass}
       springs:
@@ -37,10 +37,10 @@ outputs: [npz]
 
 
 def write_shot(folder: Path, shot: str, integrator="backward_euler", mass=0.1,
-               stiffness=1000.0) -> Path:
+               stiffness=1000.0, size=1.0) -> Path:
     path = folder / f"{shot}.yaml"
     path.write_text(SHOT.format(shot=shot, integrator=integrator, mass=mass,
-                                stiffness=stiffness))
+                                stiffness=stiffness, size=size))
     return path
 
 
@@ -105,6 +105,20 @@ def test_all_ok_exits_zero(shots, tmp_path):
                                   "--out", str(tmp_path)])
     assert r.exit_code == 0, r.output
     assert json.loads((tmp_path / "batch_report.json").read_text())["ok"]
+
+
+def test_batch_prints_each_shots_warnings(tmp_path):
+    """A scene's warnings (here a 20 m sheet: a unit mistake?) reach the shell as the shot
+    ends, and the batch report, not only the shot's own report.json."""
+    write_shot(tmp_path, "huge", size=20.0)
+    out = tmp_path / "out"
+    r = CliRunner().invoke(main, ["batch", str(tmp_path / "huge.yaml"), "--jobs", "1",
+                                  "--quiet", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    [shot] = json.loads((out / "batch_report.json").read_text())["shots"]
+    own = json.loads((out / "huge" / "report.json").read_text())["warnings"]
+    assert shot["warnings"] == own and any("20 m across" in w for w in own), own
+    assert f"warning: huge: {own[0]}" in r.output
 
 
 def test_dask_cluster_matches_local_pool(shots, tmp_path):

@@ -74,6 +74,7 @@ class BatchResult:
     report: str = ""
     worker: str = ""
     thread_env: dict = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)   # the shot's report's
 
     @property
     def frames_per_second(self) -> float:
@@ -151,7 +152,8 @@ def run_job(job: ShotJob) -> BatchResult:
             return BatchResult(shot=cfg.shot, status="ok", frames=done["frames_simulated"],
                                max_strain=done["max_strain"], message="finished already",
                                outputs=list(done["written"]),
-                               report=str(shot_dir / "report.json"), **base)
+                               report=str(shot_dir / "report.json"),
+                               warnings=list(done.get("warnings", [])), **base)
         try:
             resume = checkpoint.load(shot_dir, config_hash(cfg), job.config)
         except checkpoint.CheckpointError as exc:
@@ -172,7 +174,8 @@ def run_job(job: ShotJob) -> BatchResult:
                            report=str(report) if report.is_file() else "", **base)
     return BatchResult(shot=res.shot, status=res.status, frames=res.frames, steps=res.steps,
                        wall_time=res.wall_time, max_strain=res.max_strain, message=res.message,
-                       outputs=list(res.outputs), report=res.report, **base)
+                       outputs=list(res.outputs), report=res.report,
+                       warnings=list(res.warnings), **base)
 
 
 def _shot_name(config: str) -> str:
