@@ -230,9 +230,17 @@ def _floats(text):
     return values
 
 
+def _grid_sizes(ctx, param, text):
+    """Grid resolutions: comma-separated integers of at least 2 (vertices a side)."""
+    values = _counts(ctx, param, text)
+    if min(values) < 2:
+        raise click.BadParameter(f"a grid needs at least 2 vertices a side, got {text!r}")
+    return values
+
+
 @main.command()
-@click.option("--sizes", default="33,65,129", show_default=True, callback=_counts,
-              help="Grid resolutions, comma separated.")
+@click.option("--sizes", default="33,65,129", show_default=True, callback=_grid_sizes,
+              help="Grid resolutions (vertices a side, at least 2), comma separated.")
 @click.option("--frames", default=120, show_default=True, type=click.IntRange(1),
               help="Frames (--solver-error).")
 @click.option("--integrators", default=None,

@@ -96,3 +96,15 @@ def test_cli_bad_counts(tmp_path, bad):
     r = CliRunner().invoke(main, ["bench", "--newton-iterations", bad, "--out", str(tmp_path)])
     assert r.exit_code == 2
     assert "--newton-iterations" in r.output and "positive integers" in r.output
+
+
+@pytest.mark.parametrize("bad", ["1", "33,1"])
+def test_cli_sizes_need_a_grid(tmp_path, bad):
+    """A 1-vertex grid is refused before any run (it crashed after the warm-up)."""
+    from click.testing import CliRunner
+
+    from pipeline.cli import main
+
+    r = CliRunner().invoke(main, ["bench", "--sizes", bad, "--out", str(tmp_path)])
+    assert r.exit_code == 2
+    assert "--sizes" in r.output and "at least 2 vertices a side" in r.output

@@ -10,11 +10,14 @@ start grows 10⁵-fold), so the truth is only *predictable* over the first frame
 repeated from a start moved by ``PERTURBATION`` at every free vertex, and the window ends
 before the first frame where the two runs are more than ``WINDOW_DRIFT`` apart (RMS over the
 vertices). Errors are measured over that window; the last frame counts too where the shot
-comes to rest (its motion no longer depends on small differences).
+comes to rest (its motion no longer depends on small differences). The truth's own error is
+about a third of its halving distance (``Truth.resolution``, Richardson's estimate for a
+second-order method): a smaller error against it says only "at least this close".
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 import time
 from dataclasses import dataclass
@@ -52,7 +55,8 @@ class Truth:
         same (coarser) substeps.
     window : the last frame index of the predictable window (frames 1..window).
     at_rest : whether the last frame is at rest (then it is compared too).
-    seconds : s, the time it took.
+    seconds : s, the time it took (when it was computed, for a cached truth).
+    cached : whether it was read back from a cache file.
     """
 
     positions: np.ndarray
@@ -62,10 +66,18 @@ class Truth:
     window: int
     at_rest: bool
     seconds: float
+    cached: bool = False
 
     @property
     def frames(self) -> int:
         return len(self.positions) - 1
+
+    @property
+    def resolution(self) -> float:
+        """The truth's own error over the window, m: a third of the halving distance (for a
+        second-order method the finer run's error is ``(coarse - fine) / (2² - 1)``). Errors
+        below it are not resolved."""
+        return float(self.halving[:self.window + 1].max()) / 3.0
 
     def errors(self, positions) -> dict:
         """The error of a bake's frames 0..k (k + 1, n, 3) against the truth: the RMS error
@@ -116,16 +128,20 @@ def true_motion(model: ClothModel, fps: float, frames: int, substeps: int | None
     ``substeps``: the finer run's (default ``STEPS_OVER_LIMIT`` times the stability limit);
     the coarser and the perturbed runs take half as many. ``to_end``: run every frame (for a
     shot that may come to rest); otherwise the runs stop one frame after the window.
-    ``cache``: an .npz file that keeps the result (written atomically; read back when it
-    exists).
+    ``cache``: an .npz file that keeps the result (written atomically; read back only when
+    it was computed for the same model, frames, step and constants, else computed afresh).
     """
-    if cache is not None and Path(cache).is_file():
-        with np.load(cache) as z:
-            return Truth(z["positions"], int(z["substeps"]), z["halving"], z["drift"],
-                         int(z["window"]), bool(z["at_rest"]), float(z["seconds"]))
-    t0 = time.perf_counter()
     fine = int(substeps or STEPS_OVER_LIMIT * stability_substeps(model, fps))
     fine += fine % 2
+    key = _cache_key(model, fps, frames, fine, to_end)
+    if cache is not None and Path(cache).is_file():
+        with np.load(cache) as z:
+            if "key" in z.files and str(z["key"]) == key:
+                return Truth(z["positions"], int(z["substeps"]), z["halving"], z["drift"],
+                             int(z["window"]), bool(z["at_rest"]), float(z["seconds"]),
+                             cached=True)
+        # another model, other frames or constants, or an older file: computed afresh
+    t0 = time.perf_counter()
     direction = np.random.default_rng(0).standard_normal((model.n, 3))
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
     x0 = model.initial_state().x + PERTURBATION * direction * model.free[:, None]
@@ -151,8 +167,24 @@ def true_motion(model: ClothModel, fps: float, frames: int, substeps: int | None
         with atomic_path(Path(cache)) as tmp, open(tmp, "wb") as fh:
             np.savez(fh, positions=out.positions, substeps=out.substeps, halving=out.halving,
                      drift=out.drift, window=out.window, at_rest=out.at_rest,
-                     seconds=out.seconds)
+                     seconds=out.seconds, key=key)
     return out
+
+
+def _cache_key(model: ClothModel, fps: float, frames: int, substeps: int, to_end: bool) -> str:
+    """What a cached truth must have been computed for: the model (its rest shape, start,
+    masses, pins and its forces at a fixed moving state, so any change of a stiffness, damping,
+    gravity or drag shows), the frames, rate and step, and this module's constants."""
+    rng = np.random.default_rng(1)
+    x = model.mesh.rest + 1e-2 * rng.standard_normal(model.mesh.rest.shape)
+    v = rng.standard_normal(x.shape)
+    digest = hashlib.sha256()
+    for a in (model.mesh.rest, model.initial_state().x, model.mass, model.free,
+              model.forces(x, v, 0.5)):
+        digest.update(np.ascontiguousarray(a).tobytes())
+    digest.update(repr((float(fps), int(frames), int(substeps), bool(to_end), CONVERGED,
+                        WINDOW_DRIFT, PERTURBATION, REST_SPEED, STABILITY_MARGIN)).encode())
+    return digest.hexdigest()
 
 
 __all__ = ["CONVERGED", "PERTURBATION", "Truth", "WINDOW_DRIFT", "rms", "stability_substeps",

@@ -2,8 +2,11 @@
 motion, on the reference sheet, with Blender side by side where it is installed.
 
 Error is the worst-frame RMS distance (m, over the vertices) from ``pipeline.checks.truth``
-over the predictable window (and the last frame where the shot comes to rest); cost is the
-wall time in the steps per frame, in this process's threads (``muslin --threads N bench``).
+over the predictable window; an error below the truth's own (``Truth.resolution``) is noted
+as unresolved, and the comparisons count it at that resolution ("at least" so much lower).
+The bench's truths stop one frame after their window, so ``final_error_m`` (the last frame's
+error where a truth runs to the end and comes to rest) stays empty here. Cost is the wall time
+in the steps per frame, in this process's threads (``muslin --threads N bench``).
 For each size the ladders are: the implicit methods at 1…16 substeps, projective at 10 and 40
 iterations, the explicit ones at multiples of their stability limit, ``substeps: auto`` at a
 ladder of tolerances (the integrator ``auto`` picks), and Blender's qualities 1…200 against
@@ -54,7 +57,8 @@ BLENDER_ENV = "MUSLIN_BLENDER_PYTHON"
 BLENDER_BENDING = 0.00217
 
 COLUMNS = ("size", "stiffness_n_m", "method", "integrator", "substeps", "options", "tolerance_m",
-           "status", "ms_per_frame", "error_m", "worst_frame", "final_error_m", "window", "note")
+           "status", "ms_per_frame", "error_m", "worst_frame", "final_error_m", "window",
+           "resolution_m", "note")
 
 
 def _runs(size: int, stiffness: float = STIFFNESS["structural"]):
@@ -118,7 +122,7 @@ def muslin_rows(size: int, truth: Truth, progress=None,
         positions, run, integ, used = _bake(model, name, substeps, options, tol, frames)
         row = dict.fromkeys(COLUMNS, "")
         row.update(size=size, stiffness_n_m=stiffness, method=label, integrator=integ.name,
-                   window=frames,
+                   window=frames, resolution_m=truth.resolution,
                    substeps=substeps if substeps != "auto" else
                    f"auto {min(used, default=0)}-{max(used, default=0)}",
                    options=" ".join(f"{k}={v}" for k, v in options.items()),
@@ -133,18 +137,34 @@ def muslin_rows(size: int, truth: Truth, progress=None,
             err = truth.errors(positions)
             row.update(status="ok", error_m=err["worst"], worst_frame=err["worst_frame"],
                        final_error_m="" if err["final"] is None else err["final"])
+            notes = []
+            if err["worst"] < truth.resolution:
+                notes.append(f"below the truth's resolution ({1e3 * truth.resolution:.3g} mm)")
             if tol is not None and err["worst"] > tol:
-                row["note"] = "tolerance not met"
+                notes.append("tolerance not met")
+            row["note"] = "; ".join(notes)
         rows.append(row)
         if progress is not None:
             progress(row)
     return rows
 
 
-def blender_python() -> str | None:
-    """The Python with Blender's ``bpy`` that ``MUSLIN_BLENDER_PYTHON`` names, or None."""
+def blender_python() -> tuple[str | None, str]:
+    """The Python with Blender's ``bpy`` that ``MUSLIN_BLENDER_PYTHON`` names and a word on
+    it, or (None, why not): it is run once (``import bpy``) before any bake, so a wrong
+    path does not surface after the first size's runs."""
     path = os.environ.get(BLENDER_ENV, "").strip()
-    return path or None
+    if not path:
+        return None, f"{BLENDER_ENV} is not set"
+    try:
+        done = subprocess.run([path, "-c", "import bpy; print(bpy.app.version_string)"],
+                              capture_output=True, text=True, timeout=300)
+    except (OSError, subprocess.SubprocessError) as exc:
+        return None, f"{BLENDER_ENV}={path} cannot be run: {exc}"
+    if done.returncode != 0:
+        last = (done.stderr.strip().splitlines() or ["no output"])[-1]
+        return None, f"{BLENDER_ENV}={path} cannot import bpy: {last}"
+    return path, f"bpy {done.stdout.strip()}"
 
 
 def blender_bake(python: str, size: int, frames: int, qualities,
@@ -204,14 +224,15 @@ def _front(rows):
 
 def time_at_error(rows, target: float) -> float | None:
     """ms per frame at which a method's rows (by increasing cost) first reach ``target`` m,
-    interpolated in log-log between the two rows around it; None if none reaches it."""
+    interpolated in log-log from the row before (which does not); None if none reaches it."""
     pts = _front(rows)
-    for (t0, e0), (t1, e1) in zip(pts, pts[1:]):
-        if e0 > target >= e1:
+    for k, (t1, e1) in enumerate(pts):
+        if e1 <= target:
+            if k == 0:
+                return t1
+            t0, e0 = pts[k - 1]
             w = math.log(e0 / target) / math.log(e0 / e1)
             return math.exp(math.log(t0) + w * math.log(t1 / t0))
-    if pts and pts[0][1] <= target:
-        return pts[0][0]
     return None
 
 
@@ -227,7 +248,7 @@ def ratios(rows) -> list[str]:
         b10 = time_at_error(blender, 0.01)
         q5 = next((r for r in blender if r["substeps"] == 5), None)
         lines.append(f"{size}², {k:g} N/m: Blender reaches 10 mm at "
-                     + (f"{b10:.0f} ms/frame" if b10 else "no quality tried"))
+                     + (f"{b10:.0f} ms/frame" if b10 else "no quality reached 10 mm"))
         for tol in (0.01, 0.001):
             auto = next((r for r in mine if r["method"] == "auto" and r["tolerance_m"] == tol
                          and r["status"] == "ok"), None)
@@ -240,10 +261,18 @@ def ratios(rows) -> list[str]:
             cheap = [r for r in measured if r["ms_per_frame"] <= q5["ms_per_frame"]]
             if cheap:
                 best = min(cheap, key=lambda r: r["error_m"])
+                # an error under the truth's resolution counts at that resolution
+                floor = max(best["error_m"], best["resolution_m"] or 0.0)
+                if floor > 0:
+                    times = (f"at least {q5['error_m'] / floor:.1f} x lower error (below the "
+                             f"truth's resolution, {floor * 1e3:.2g} mm)"
+                             if floor > best["error_m"] else
+                             f"{q5['error_m'] / floor:.1f} x lower error")
+                else:
+                    times = "no error measurable against the truth"
                 lines.append(f"  at Blender q5's cost ({q5['ms_per_frame']:.0f} ms): "
-                             f"{best['method']} x{best['substeps']} {best['error_m'] * 1e3:.2f}"
-                             f" mm, {q5['error_m'] / best['error_m']:.1f} x lower error than "
-                             f"q5's {q5['error_m'] * 1e3:.0f} mm")
+                             f"{best['method']} x{best['substeps']} {best['error_m'] * 1e3:.2g}"
+                             f" mm, {times} than q5's {q5['error_m'] * 1e3:.0f} mm")
             good = [r for r in measured if r["error_m"] <= q5["error_m"]]
             if good:
                 fast = min(good, key=lambda r: r["ms_per_frame"])
@@ -308,10 +337,10 @@ def main(sizes=(33, 65, 129), out_dir: Path = Path("outputs/bench"), blender: bo
     there)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    python = blender_python() if blender else None
-    if python is None:
-        echo(f"Blender: not run ({BLENDER_ENV} does not name a Python with bpy==5.0.1)"
-             if blender else "Blender: not run (--no-blender)")
+    python, why = blender_python() if blender else (None, "--no-blender")
+    echo(f"Blender: {why}" if python else
+         f"Blender: not run ({why}; set {BLENDER_ENV} to a Python with bpy==5.0.1)"
+         if blender else "Blender: not run (--no-blender)")
     t0 = time.perf_counter()
     _warm_up()
     echo(f"warm-up {time.perf_counter() - t0:.1f} s (untimed)")
@@ -319,18 +348,23 @@ def main(sizes=(33, 65, 129), out_dir: Path = Path("outputs/bench"), blender: bo
     for k in stiffnesses:
         k = float(k)
         for size in sizes:
-            tag = "" if k == STIFFNESS["structural"] else f"_k{k:g}"
+            tag = "" if k == STIFFNESS["structural"] else f"_k{k!r}"
             truth = true_motion(reference_sheet(size, k), FPS, 120,
                                 cache=out_dir / f"truth_{size}{tag}.npz")
             echo(f"{size}², {k:g} N/m: truth = verlet at {truth.substeps} substeps a frame "
                  f"(halving changes a window frame by at most "
                  f"{1e3 * truth.halving[:truth.window + 1].max():.3f} mm); predictable window "
-                 f"frames 1-{truth.window} ({truth.seconds:.0f} s)")
+                 f"frames 1-{truth.window}, its resolution {1e3 * truth.resolution:.3g} mm "
+                 f"({'cached, ' if truth.cached else ''}{truth.seconds:.0f} s)")
             rows += muslin_rows(size, truth, progress=lambda r: print(
                 f"  {r['method']} x{r['substeps']}: {r['status']}", file=sys.stderr),
                 stiffness=k)
             if python is not None:
-                rows += blender_rows(python, size, truth, k)
+                try:
+                    rows += blender_rows(python, size, truth, k)
+                except (RuntimeError, OSError, KeyError, ValueError) as exc:
+                    # the Muslin rows of this and the other sizes still count
+                    echo(f"{size}², {k:g} N/m: Blender's bake failed, no Blender rows: {exc}")
     echo(format_table(rows))
     for line in ratios(rows):
         echo(line)
