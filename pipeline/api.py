@@ -66,7 +66,7 @@ def find_checkpoint(shot: Shot, out: str | Path = "outputs") -> Checkpoint | Non
     whose saved parts do not match this scene's."""
     ck = checkpoint.load(Path(out) / shot.name, config_hash(shot.config), shot.source)
     if ck is not None:
-        checkpoint.check_parts(ck, shot.scene.model.stateful)
+        checkpoint.check_parts(ck, shot.scene.model.stateful, shot.config.substeps == "auto")
     return ck
 
 

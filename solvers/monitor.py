@@ -139,3 +139,29 @@ def fastest_frequency(model: ClothModel, x: np.ndarray, t: float = 0.0,
         if done:
             break
     return float(np.sqrt(max(w2, 0.0))), u
+
+
+def mode_damping(model: ClothModel, x: np.ndarray, v: np.ndarray, t: float, mode: np.ndarray,
+                 omega: float) -> float:
+    """The damping ratio ζ of a mode (n, 3) of angular frequency ``omega`` at positions
+    ``x`` and velocities ``v``: ``ζ = uᵀ C u / 2ω`` with ``u`` the mode M-normalised and
+    ``C u ≈ -(f(x, v + εu) - f(x, v - εu)) / 2ε`` (every velocity-dependent force: the
+    springs' dampers, air drag), pinned rows held; 0 for an undamped mode."""
+    u = np.array(mode, np.float64)
+    u[~model.free] = 0.0
+    norm = float(np.sqrt(np.sum(model.mass[:, None] * u * u)))
+    if norm == 0.0 or not omega > 0:
+        return 0.0
+    u /= norm
+    speed = max(float(np.max(np.abs(v))), 1.0)
+    eps = 1e-6 * speed / max(float(np.max(np.abs(u))), 1e-300)
+    cu = -(model.forces(x, v + eps * u, t) - model.forces(x, v - eps * u, t)) / (2 * eps)
+    cu[~model.free] = 0.0
+    return max(float(np.sum(u * cu)) / (2.0 * omega), 0.0)
+
+
+def damped_extent(zeta: float) -> float:
+    """The stable ``h ω`` of leapfrog (the dampers half a step behind) and central
+    differences on ``ẍ = -ω² x - 2ζω ẋ``, as a fraction of the undamped 2:
+    ``√(1 + ζ²) - ζ`` (Schur–Cohn on ``z² - (2 - 2ζhω - h²ω²) z + 1 - 2ζhω``)."""
+    return float(np.sqrt(1.0 + zeta * zeta) - zeta)

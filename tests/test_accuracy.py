@@ -14,7 +14,7 @@ from pipeline.checks.truth import CONVERGED, WINDOW_DRIFT, rms, stability_subste
 from pipeline.run.stepping import step_frames
 from solvers.forces import SpringSet
 from solvers.integrators import choose_integrator, make_integrator
-from solvers.integrators.adaptive import SubstepController
+from solvers.integrators.adaptive import SAFETY, SubstepController
 from solvers.mesh import TriMesh
 from solvers.model import ClothModel, PinGroup, Pins
 from solvers.monitor import fastest_frequency
@@ -31,9 +31,13 @@ def hanging(res=9, k=1000.0, kd=0.001, drag=0.0):
     return model
 
 
-def bake(model, name, frames, tolerance=None, substeps=None, **options):
-    """Positions (frames + 1, n, 3), the Stepped run, the per-frame work and the controller."""
-    integ = make_integrator(name, model, **options)
+def bake(model, name, frames, tolerance=None, substeps=None, monitor=False, **options):
+    """Positions (frames + 1, n, 3), the Stepped run, the per-frame work and the controller
+    (``monitor``: with the runner's divergence checks)."""
+    from solvers.monitor import StabilityMonitor
+
+    integ = make_integrator(name, model, StabilityMonitor(model) if monitor else None,
+                            **options)
     controller = None if tolerance is None else SubstepController(integ, 1 / FPS, tolerance)
     record, works = [model.initial_state().x.copy()], []
 
@@ -125,6 +129,28 @@ def test_a_tolerance_the_substep_cap_cannot_meet_is_a_warning_naming_the_frame()
     frames = [f for f, _ in controller.warnings]
     assert frames == [1, 2, 3]
     assert "frame 2:" in controller.warnings[1][1] and "not met" in controller.warnings[1][1]
+
+
+@pytest.mark.parametrize("name", ["leapfrog", "verlet"])
+def test_the_controller_exponent_is_how_a_frames_estimate_scales(name):
+    """A frame's summed estimate at n and 2n substeps (damped sheet, dampers included): it
+    falls 4-fold for leapfrog too, whose declared order is 1 (the dampers' lag), so the
+    controller's exponent is 2 for both; with 1 a rejection asked n·ratio substeps."""
+    model = hanging(9, kd=0.05, drag=0.1)
+    start = bake(model, name, 3, substeps=400)[1].state
+    est = []
+    for n in (400, 800, 1600):
+        integ = make_integrator(name, model)
+        work = []
+        step_frames(integ, start, 1 / (FPS * n), [4], n,
+                    on_frame=lambda f, s, w: work.append(w.error_estimate))
+        est.append(work[0])
+    falls = np.log2(np.array(est[:-1]) / np.array(est[1:]))
+    assert np.all(np.abs(falls - 2.0) < 0.15), falls
+    controller = SubstepController(make_integrator(name, model), 1 / FPS, 0.01)
+    assert controller.order == 2
+    controller.judge(1, 100, 4.0 * controller.budget)   # rejected: 4x its budget
+    assert controller.n == math.ceil(100 * 2.0 * SAFETY)
 
 
 def test_auto_picks_leapfrog_for_cloth_and_backward_euler_where_its_limit_is_too_costly():
@@ -252,6 +278,58 @@ def test_fastest_frequency_of_a_chain_is_the_closed_form():
     assert exact * (1 - 1e-3) < omega <= exact * (1 + 1e-9)
 
 
+@pytest.mark.parametrize("c", [0.0, 2.0, 10.0, 40.0])
+def test_dampers_shrink_leapfrogs_stable_step_as_the_closed_form_says(c):
+    """m u'' = -k u - c u' (ζ = c / 2√(km)): ``mode_damping`` gives ζ, and leapfrog is
+    stable just under ``h ω = 2 (√(1 + ζ²) - ζ)`` and grows just over it (ζ = 0.5: 1.24,
+    where the undamped limit 2 diverged)."""
+    from models import spring_mass
+
+    from solvers.monitor import damped_extent, mode_damping
+
+    m, k = 1.0, 100.0
+    model = spring_mass(m, k, c)
+    x = model.mesh.rest.copy()
+    x[1, 0] += 0.01
+    omega, mode = fastest_frequency(model, x)
+    assert omega == pytest.approx(10.0, rel=1e-6)
+    zeta = mode_damping(model, x, np.zeros_like(x), 0.0, mode, omega)
+    assert zeta == pytest.approx(c / (2 * math.sqrt(k * m)), rel=1e-6, abs=1e-12)
+    limit = 2.0 * damped_extent(zeta) / omega
+
+    def amplitude(h, steps=4000):
+        integ = make_integrator("leapfrog", model)
+        s = model.initial_state(x=x)
+        for _ in range(steps):
+            s = integ.step(s, h)
+        return abs(s.x[1, 0] - 1.0) + abs(s.v[1, 0]) / omega
+
+    assert amplitude(0.98 * limit) < 0.011
+    assert amplitude(1.02 * limit, 400) > 0.1   # ten times its start
+
+
+def test_substeps_auto_on_damped_cloth_needs_no_redone_frames(monkeypatch):
+    """At 10 % of the springs' critical damping the floor without the dampers diverged every
+    frame (each then redone at twice the substeps). A floor that is still wrong (here: the
+    dampers ignored) diverges once: later frames start at the count that worked."""
+    from solvers.integrators import adaptive
+
+    model = hanging(9, kd=0.2)
+    _, run, works, controller = bake(model, "leapfrog", 12, tolerance=0.01, monitor=True)
+    assert run.divergence is None and controller.rejected == 0 and not controller.warnings
+    assert all(w.attempts == 1 for w in works)
+    floor = works[0].substeps
+    monkeypatch.setattr(adaptive, "damped_extent", lambda zeta: 1.0)
+    _, run, works, controller = bake(model, "leapfrog", 12, tolerance=0.01, monitor=True)
+    assert run.divergence is None and controller.rejected == 1 and controller.floor_scale > 1
+    assert works[0].attempts == 2 and all(w.attempts == 1 for w in works[1:])
+    assert all(w.substeps > floor for w in works)
+    # without the monitor the unstable frame is judged on its (huge, finite) estimate: the
+    # redone frame takes at most MAX_GROWTH times the substeps (it asked for the cap, 2²⁰)
+    _, run, works, controller = bake(model, "leapfrog", 3, tolerance=0.01)
+    assert works[0].substeps <= adaptive.MAX_GROWTH * 0.8 * floor
+
+
 # --------------------------------------------------------------- config, report, bench
 def _load(tiny_shot, *overrides):
     from pipeline.config import load_config
@@ -336,13 +414,119 @@ def test_report_has_the_error_control_and_each_frames_estimate(tiny_shot, tmp_pa
     assert on_disk["error_control"] == ec
 
 
+PLASTIC_SHOT = """\
+shot: plastic
+fps: 24
+frames: {start: 1, end: 4}
+substeps: auto
+integrator: {name: backward_euler}
+garments:
+  - name: sheet
+    grid: {size: [1.0, 1.0], resolution: [9, 9], origin: [0.0, 0.0, 1.0]}
+    material:
+      preset: wool
+      model: continuum
+      continuum: {damping: 0.002, plasticity: {yield_angle: 0.05, rate: 5.0}}
+    pins: [{corner: [x_min, y_max]}, {corner: [x_max, y_max]}]
+outputs: [npz]
+"""
+
+
+def test_frames_taken_twice_leave_the_plastic_creep_of_the_kept_steps_only(tmp_path):
+    """Step doubling takes each frame twice and a rejected frame is redone: each pass starts
+    from the rest angles of the frame's start, so the creep is that of the kept substeps
+    replayed alone (it set 0.129 rad where those give 0.075)."""
+    from pipeline.api import load_shot
+
+    path = tmp_path / "plastic.yaml"
+    path.write_text(PLASTIC_SHOT)
+
+    def rest_angles(scene):
+        return np.concatenate([t.rest_angle for t in scene.model.terms if t.plastic])
+
+    scene = load_shot(path).scene
+    integ = scene.make_integrator()
+    controller = scene.make_controller(integ)
+    kept = []
+    run = step_frames(integ, scene.model.initial_state(t=0.0), 1 / FPS, range(2, 5), 1,
+                      scene.time_of, lambda f, s, w: kept.append(w.substeps), controller)
+    assert controller.doubling and integ.n_steps > sum(kept)   # frames were taken twice
+    replay = load_shot(path).scene
+    again = replay.make_integrator()
+    state = replay.model.initial_state(t=0.0)
+    for frame, n in zip(range(2, 5), kept, strict=True):
+        state = step_frames(again, state, 1 / (FPS * n), [frame], n, replay.time_of).state
+    assert np.abs(rest_angles(scene)).max() > 0.05 + 1e-3   # it did creep
+    assert np.array_equal(rest_angles(scene), rest_angles(replay))
+    assert np.array_equal(run.state.x, state.x)
+
+
+def test_truth_cache_is_reused_only_for_the_same_model_and_frames(tmp_path):
+    cache = tmp_path / "truth.npz"
+    first = true_motion(hanging(5), FPS, 6, cache=cache)
+    again = true_motion(hanging(5), FPS, 6, cache=cache)
+    assert not first.cached and again.cached
+    assert np.array_equal(again.positions, first.positions) and again.window == first.window
+    # another damping, another frame count: computed afresh (and the file replaced)
+    other = true_motion(hanging(5, kd=0.01), FPS, 6, cache=cache)
+    assert not other.cached and not np.array_equal(other.positions, first.positions)
+    longer = true_motion(hanging(5, kd=0.01), FPS, 8, cache=cache)
+    assert not longer.cached and true_motion(hanging(5, kd=0.01), FPS, 8, cache=cache).cached
+
+
+def test_truth_resolution_is_a_third_of_its_halving():
+    """The finer run's error, by Richardson for a second-order method, against the truth
+    of a run at four times its substeps."""
+    model = hanging(5)
+    truth = true_motion(model, FPS, 6)
+    w = truth.window
+    assert truth.resolution == pytest.approx(truth.halving[:w + 1].max() / 3)
+    finer = true_motion(model, FPS, 6, substeps=4 * truth.substeps)
+    own = rms(truth.positions[1:w + 1] - finer.positions[1:w + 1]).max()
+    assert 0.5 * truth.resolution < own < 1.5 * truth.resolution
+
+
+def test_time_at_error_takes_the_first_row_that_reaches_it():
+    from pipeline.checks.work_precision import time_at_error
+
+    def rows(*pts):
+        return [{"ms_per_frame": t, "error_m": e} for t, e in pts]
+
+    assert time_at_error(rows((1.0, 0.005), (2.0, 0.02), (3.0, 0.008)), 0.01) == 1.0
+    # between a row above the target and the next one under it: log-log interpolation
+    t = time_at_error(rows((1.0, 0.1), (10.0, 0.001)), 0.01)
+    assert t == pytest.approx(10 ** 0.5)
+    assert time_at_error(rows((1.0, 0.1), (2.0, 0.05)), 0.01) is None
+
+
+def test_ratios_count_an_unresolved_error_at_the_truths_resolution():
+    """A run as fine as the truth (error 0, or under its resolution) gives "at least" the
+    ratio at the resolution, not a division by zero or a 1e5-fold claim."""
+    from pipeline.checks.work_precision import COLUMNS, ratios
+
+    def row(method, ms, err, **kw):
+        r = dict.fromkeys(COLUMNS, "")
+        r.update(size=9, stiffness_n_m=1000.0, method=method, status="ok", ms_per_frame=ms,
+                 error_m=err, resolution_m=1e-5, **kw)
+        return r
+
+    rows = [row("verlet", 5.0, 0.0, substeps=96), row("leapfrog", 4.0, 2e-6, substeps=48),
+            row("blender", 6.0, 0.1, substeps=5), row("blender", 20.0, 0.005, substeps=20)]
+    text = "\n".join(ratios(rows))
+    assert "at least 10000.0 x lower error (below the truth's resolution, 0.01 mm)" in text
+    assert "Blender reaches 10 mm at" in text
+
+
 def test_work_precision_bench_without_blender(tmp_path, monkeypatch):
+    import sys
+
     from pipeline.checks import work_precision
 
-    monkeypatch.delenv(work_precision.BLENDER_ENV, raising=False)
+    # a Python without bpy is found out before any bake, and the bench runs without Blender
+    monkeypatch.setenv(work_precision.BLENDER_ENV, sys.executable)
     lines = []
     rows = work_precision.main(sizes=(5,), out_dir=tmp_path, echo=lines.append)
-    assert any("Blender: not run" in line for line in lines)
+    assert any("Blender: not run" in line and "cannot import bpy" in line for line in lines)
     assert (tmp_path / "work_precision.csv").is_file()
     assert (tmp_path / "work_precision.png").stat().st_size > 0
     methods = {r["method"] for r in rows}
@@ -350,4 +534,7 @@ def test_work_precision_bench_without_blender(tmp_path, monkeypatch):
     assert "blender" not in methods
     # every run that finished has an error against the truth, and auto keeps its tolerances
     assert all(r["error_m"] != "" for r in rows if r["status"] == "ok")
+    # Verlet at the truth's own step is the truth: noted as unresolved, not as exact
+    same = [r for r in rows if r["method"] == "verlet" and r["error_m"] < r["resolution_m"]]
+    assert same and all("below the truth's resolution" in r["note"] for r in same)
     assert all(r["error_m"] <= r["tolerance_m"] for r in rows if r["method"] == "auto")

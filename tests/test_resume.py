@@ -121,6 +121,10 @@ def assert_same_bake(ref: Path, new: Path, shot: str):
     ("backward_euler", sheet_shot("sheet", 15, 120, "backward_euler", "npz, pc2")),
     ("bdf2", sheet_shot("sheet", 15, 120, "bdf2", "npz, pc2")),
     ("plastic", PLASTIC),
+    # substeps: auto: the controller's next substeps, floor, rejections and warnings carry
+    # over (a fresh controller took other substeps after the resume, 1.5 mm off)
+    ("auto", sheet_shot("sheet", 9, 30, "backward_euler", "npz, pc2").replace(
+        "integrator:", "substeps: auto\nintegrator:")),
     ("contact", CONTACT),
     ("character", CHARACTER),
 ])
@@ -149,6 +153,8 @@ def test_sigterm_then_resume_gives_the_uninterrupted_bake(tmp_path, name, text):
         assert creep and np.abs(creep[0]).max() > 0
     if name == "contact":
         assert state["integrator/warm_start"].size > 0
+    if name == "auto":
+        assert int(state["controller/n"]) > 0 and "controller/warning_texts" in state
     if name in ("contact", "character"):   # the contact counters are carried too, not 0
         assert sum(int(v) for k, v in state.items() if k.endswith("/n_projected")) > 0
     if name == "character":   # (its self-contact never needs an impulse in this shot; the
@@ -213,13 +219,32 @@ def test_a_checkpoint_of_another_format_or_other_solver_parts_is_refused(tmp_pat
                        ({"n_terms": np.int64(n + 1), f"term{n}/n_projected": np.int64(4)},
                         f"{n + 1} saved solver parts, this scene has {n}"),
                        ({"term0/n_projected": np.int64(4)}, "term0: SpringSet: state keys"
-                        " ['n_projected'], expected []")]:
+                        " ['n_projected'], expected []"),
+                       ({"controller/n": np.int64(40)}, "written for substeps: auto, this "
+                        "shot has fixed substeps")]:
         np.savez(path, **{**good, **edit})
         r = muslin("run", cfg, "--out", tmp_path, "--resume")
         assert r.returncode == 2 and str(path) in r.stderr and says in r.stderr, r.stderr
         (res,) = run_batch([str(cfg)], tmp_path, jobs=1, resume=True)["shots"]
         assert res["status"] == "invalid" and says in res["message"], res
     assert not (tmp_path / "sheet" / "sheet.npz").exists()
+
+
+def test_a_substeps_auto_shot_refuses_a_checkpoint_without_its_controller(tmp_path):
+    """A format-2 checkpoint (no controller state) resumes a fixed-substeps shot only."""
+    from pipeline.run.checkpoint import Checkpoint, CheckpointError, check_parts
+    from solvers.integrators.adaptive import SubstepController
+
+    x = np.zeros((4, 3))
+    old = Checkpoint(3, 0.125, x, x, {}, (), {}, tmp_path, "hash", ())
+    check_parts(old, ())
+    with pytest.raises(CheckpointError, match="no substep controller state"):
+        check_parts(old, (), auto=True)
+    wrong = Checkpoint(3, 0.125, x, x, {}, (), {"n": 4}, tmp_path, "hash", ())
+    with pytest.raises(CheckpointError, match="controller state keys"):
+        check_parts(wrong, (), auto=True)
+    keys = dict.fromkeys(SubstepController.STATE_KEYS, 0)
+    check_parts(Checkpoint(3, 0.125, x, x, {}, (), keys, tmp_path, "hash", ()), (), auto=True)
 
 
 def test_resume_without_checkpoint_starts_from_the_first_frame(tmp_path):

@@ -40,7 +40,10 @@ from solvers.forces import check_state_keys
 DIRNAME = "checkpoint"
 STATE = "state.npz"
 # 2: the model's projections (contact) keep state too, so term<k> counts them (8850467)
-FORMAT = 2
+# 3: the substep controller's state (``controller/...``; a format-2 checkpoint has none, and
+#    resumes only a shot without ``substeps: auto``)
+FORMAT = 3
+READS = (2, 3)
 DEFAULT_EVERY = CHECKPOINT_EVERY
 
 
@@ -62,8 +65,8 @@ class FrameRecord:
 @dataclass(frozen=True)
 class FrameState:
     """Everything a bake carries out of a finished frame: ``frame``, time ``t`` (s),
-    positions ``x`` and velocities ``v`` (n, 3), the integrator's ``get_state`` and each force
-    term's."""
+    positions ``x`` and velocities ``v`` (n, 3), the integrator's ``get_state``, each force
+    term's, and the substep controller's (empty without one)."""
 
     frame: int
     t: float
@@ -71,6 +74,7 @@ class FrameState:
     v: np.ndarray
     integrator: dict
     terms: tuple[dict, ...]
+    controller: dict
 
 
 @dataclass(frozen=True)
@@ -126,9 +130,9 @@ def load(shot_dir: Path, config_hash: str, config: str = "the config") -> Checkp
     try:
         with np.load(path, allow_pickle=False) as z:
             saved_hash = str(z["config_hash"])
-            if int(z["format"]) != FORMAT:
+            if int(z["format"]) not in READS:
                 raise CheckpointError(f"{path}: checkpoint format {int(z['format'])}, this "
-                                      f"muslin reads format {FORMAT}")
+                                      f"muslin reads formats {', '.join(map(str, READS))}")
             if saved_hash != config_hash:
                 raise CheckpointError(
                     f"{path} was written for config hash {saved_hash}, but {config} has hash "
@@ -138,7 +142,8 @@ def load(shot_dir: Path, config_hash: str, config: str = "the config") -> Checkp
             ck = Checkpoint(int(z["frame"]), float(z["t"]), z["x"], z["v"],
                             _group(z, "integrator"),
                             tuple(_group(z, f"term{k}") for k in range(n_terms)),
-                            path.parent, saved_hash, tuple(str(c) for c in z["chunks"]))
+                            _group(z, "controller"), path.parent, saved_hash,
+                            tuple(str(c) for c in z["chunks"]))
     except (OSError, KeyError, ValueError) as exc:
         if isinstance(exc, CheckpointError):
             raise
@@ -150,9 +155,26 @@ def load(shot_dir: Path, config_hash: str, config: str = "the config") -> Checkp
     return ck
 
 
-def check_parts(ck: Checkpoint, stateful: Sequence) -> None:
+def check_parts(ck: Checkpoint, stateful: Sequence, auto: bool = False) -> None:
     """CheckpointError unless ``ck`` holds one state for each of the model's parts that keep
-    state (``ClothModel.stateful``), each with the keys that part saves."""
+    state (``ClothModel.stateful``), each with the keys that part saves, and the substep
+    controller's state where the shot has one (``auto``: ``substeps: auto``), none where it
+    has not."""
+    from solvers.integrators.adaptive import SubstepController
+
+    if auto and not ck.controller:
+        raise CheckpointError(f"{ck.folder / STATE}: no substep controller state (written by "
+                              "an older muslin, or for fixed substeps), so a resumed "
+                              "substeps: auto bake would not take the uninterrupted one's "
+                              f"steps; remove {ck.folder} to bake from the start")
+    if auto and set(ck.controller) != set(SubstepController.STATE_KEYS):
+        raise CheckpointError(f"{ck.folder / STATE}: controller state keys "
+                              f"{sorted(ck.controller)}, expected "
+                              f"{sorted(SubstepController.STATE_KEYS)}; remove {ck.folder} "
+                              "to bake from the start")
+    if not auto and ck.controller:
+        raise CheckpointError(f"{ck.folder / STATE}: written for substeps: auto, this shot "
+                              f"has fixed substeps; remove {ck.folder} to bake from the start")
     if len(ck.terms) != len(stateful):
         raise CheckpointError(f"{ck.folder / STATE}: {len(ck.terms)} saved solver parts, this "
                               f"scene has {len(stateful)}; remove {ck.folder} to bake from "
@@ -191,14 +213,17 @@ class Recorder:
         ``get_state`` likewise).
     every : frames between periodic checkpoints, 0 for none.
     resumed : the checkpoint this run continues, whose frame files stay listed.
+    controller : the substep controller of a ``substeps: auto`` shot (``get_state``
+        likewise), or None.
     """
 
     def __init__(self, shot_dir: Path, config_hash: str, integ, terms: Sequence, every: int,
-                 resumed: Checkpoint | None = None):
+                 resumed: Checkpoint | None = None, controller=None):
         self.folder = folder(shot_dir)
         self.config_hash = config_hash
         self.integ = integ
         self.terms = tuple(terms)
+        self.controller = controller
         self.every = int(every)
         self._token = secrets.token_hex(4)
         self._chunks: list[str] = list(resumed.chunks) if resumed is not None else []
@@ -214,7 +239,9 @@ class Recorder:
         # one assignment: an interrupt sees either the previous frame or this one, complete
         self._last = _Snapshot(int(frame), float(state.t), x, state.v.copy(),
                                self.integ.get_state(state),
-                               tuple(t.get_state() for t in self.terms), len(self._pending))
+                               tuple(t.get_state() for t in self.terms),
+                               {} if self.controller is None else self.controller.get_state(),
+                               len(self._pending))
         if self.every and len(self._pending) >= self.every:
             self.write()
 
@@ -245,6 +272,8 @@ class Recorder:
             arrays.update({f"integrator/{k}": np.asarray(v) for k, v in snap.integrator.items()})
             for k, saved in enumerate(snap.terms):
                 arrays.update({f"term{k}/{key}": np.asarray(v) for key, v in saved.items()})
+            arrays.update({f"controller/{k}": np.asarray(v)
+                           for k, v in snap.controller.items()})
             with atomic_path(path) as tmp:
                 np.savez(tmp, **arrays)
             self._chunks = chunks

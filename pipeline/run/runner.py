@@ -210,9 +210,9 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
     if scene is None:
         scene = build_scene(cfg, source)
     integ = scene.make_integrator()   # a ConfigError here, before anything is written
-    if resume is not None:            # a CheckpointError here, likewise
-        checkpoint.check_parts(resume, scene.model.stateful)
     controller = scene.make_controller(integ)
+    if resume is not None:            # a CheckpointError here, likewise
+        checkpoint.check_parts(resume, scene.model.stateful, controller is not None)
     t_built = time.perf_counter()
     exporters = [make_exporter(kind, out_dir) for kind in cfg.outputs]
     spent = dict.fromkeys(cfg.outputs, 0.0)   # s in each exporter: begin, frames, close
@@ -233,7 +233,7 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
     info = scene.shot_info()
     wind = scene.wind
     recorder = Recorder(out_dir, report["config_hash"], integ, scene.model.stateful,
-                        checkpoint_every, resume) if checkpoint_every else None
+                        checkpoint_every, resume, controller) if checkpoint_every else None
 
     def export(frame, x, t, stats):
         per_frame.append({"frame": frame, **stats})
@@ -269,6 +269,8 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
             integ.set_state(resume.integrator, start[1])
             for term, saved in zip(scene.model.stateful, resume.terms, strict=True):
                 term.set_state(saved)
+            if controller is not None:
+                controller.set_state(resume.controller)
         integ = simulate(scene, on_frame, progress, integ, start, controller)
         t_sim = time.perf_counter()
         for kind, e in zip(cfg.outputs, exporters):

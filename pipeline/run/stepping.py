@@ -133,16 +133,29 @@ def step_frames(integ: Integrator, state: State, h: float, frames: Iterable[int]
     seconds = 0.0
     done = 0
     frame_dt = h * substeps
+    # the terms whose state the steps change (plastic rest shapes): a frame the controller
+    # takes more than once (a rejected attempt, step doubling's coarse pass) starts each time
+    # from the state they had at the frame's start, so only the kept steps creep
+    plastic = [t for t in integ.model.terms if t.plastic] if controller is not None else []
     for frame in frames:
         work = FrameWork()
         attempts = 0
+        start = [t.get_state() for t in plastic]
+
+        def rewind():
+            for term, saved in zip(plastic, start, strict=True):
+                term.set_state(saved)
+
         while True:
             attempts += 1
+            if attempts > 1:
+                rewind()
             n = controller.propose(state) if controller is not None else substeps
             step = frame_dt / n if controller is not None else h
             try:
                 if controller is not None and controller.doubling:
                     coarse = _frame(integ, state, 2.0 * step, n // 2, work)
+                    rewind()
                     new = _frame(integ, state, step, n, work)
                     d = new.x - coarse.x
                     work.error_estimate = float(np.sqrt(np.mean(np.einsum("ij,ij->i", d, d)))

@@ -43,10 +43,17 @@ def choose_integrator(model: ClothModel, frame_dt: float, tolerance: float) -> t
     ``frame_dt`` s at the least cost, and why: ``leapfrog`` (one compiled pass a step) while
     the substeps its stability limit needs at the fastest mode cost less than the implicit
     steps the tolerance needs, else ``backward_euler`` (unconditionally stable)."""
-    from solvers.monitor import fastest_frequency
+    import numpy as np
 
-    omega, _ = fastest_frequency(model, model.mesh.rest)
-    explicit = frame_dt * omega / (0.9 * Leapfrog.stability_extent)
+    from solvers.monitor import damped_extent, fastest_frequency, mode_damping
+
+    from .adaptive import STABILITY_MARGIN
+
+    x = model.mesh.rest
+    omega, mode = fastest_frequency(model, x)
+    zeta = mode_damping(model, x, np.zeros_like(x), 0.0, mode, omega)
+    explicit = frame_dt * omega / (STABILITY_MARGIN * Leapfrog.stability_extent
+                                   * damped_extent(zeta))
     implicit_steps = IMPLICIT_STEPS_AT_1CM * (0.01 / tolerance)
     implicit = IMPLICIT_STEP_COST * implicit_steps
     cost = (f"about {implicit_steps:.0f} implicit steps a frame for {tolerance:g} m, each "

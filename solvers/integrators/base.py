@@ -44,6 +44,9 @@ class Integrator:
     # ``error_estimate``, the local error of its positions, RMS over the vertices, m),
     # "doubling" (each frame is taken twice, at n/2 and n substeps, and compared), or None
     error_control: str | None = None
+    # the power of the substep to which a frame's summed error estimate scales, where it is
+    # not ``order`` (the controller's exponent); None: ``order``
+    estimate_order: int | None = None
     options: dict[str, Option] = {}
 
     def __init__(self, model: ClothModel, monitor: StabilityMonitor | None = None, **options):

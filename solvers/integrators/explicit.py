@@ -221,6 +221,9 @@ class Leapfrog(Integrator):
     name, order = "leapfrog", 1
     # its order on models without velocity-dependent forces (velocity Verlet's)
     undamped_order = 2
+    # both terms of its estimate are local (h³ a step), so a frame's sum scales as h²: the
+    # controller asked for n·ratio substeps with the declared order 1 (176,898 where 160 did)
+    estimate_order = 2
     stability_extent = 2.0
     error_control = "embedded"
 
