@@ -271,7 +271,7 @@ def ratios(rows) -> list[str]:
                 else:
                     times = "no error measurable against the truth"
                 lines.append(f"  at Blender q5's cost ({q5['ms_per_frame']:.0f} ms): "
-                             f"{best['method']} x{best['substeps']} {best['error_m'] * 1e3:.2g}"
+                             f"{best['method']} x{best['substeps']} {best['error_m'] * 1e3:.3g}"
                              f" mm, {times} than q5's {q5['error_m'] * 1e3:.0f} mm")
             good = [r for r in measured if r["error_m"] <= q5["error_m"]]
             if good:
