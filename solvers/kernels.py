@@ -564,3 +564,94 @@ def _leapfrog_steps(x, v, a, ad, steps, h, nb, kl, ks, kd, with_d, inv_m, base, 
 
 leapfrog_steps = numba.njit(cache=True, fastmath=_LEAPFROG_MATH, nogil=True, parallel=True)(
     _leapfrog_steps) if HAVE_NUMBA else None
+
+
+def _xpbd_project(x, xp, ei, ej, l0, ka, kb, kc, w, lam, passes, limited, lmax):
+    """``passes`` Gauss–Seidel passes over the springs as compliant distance constraints
+    (XPBD): each spring's multiplier ``lam`` (zeroed here, accumulated over the passes) grows
+    by ``Δλ = -(ka C + kb ∇C·(x - xp) + kc λ)`` with ``C = |x_a - x_b| - l0``, and each end
+    moves by its inverse mass ``w`` times ``Δλ`` along the spring (``ka``, ``kb``, ``kc``:
+    ``solvers.integrators.xpbd``; all 0 for a spring between two pinned vertices, which is
+    skipped). After the springs, each pass moves the springs ``limited`` (indices) longer
+    than ``lmax`` back to it, as hard constraints (the strain limit)."""
+    for s in range(ei.shape[0]):
+        lam[s] = 0.0
+    for _ in range(passes):
+        for s in range(ei.shape[0]):
+            cc = kc[s]
+            if cc == 0.0:
+                continue
+            a = ei[s]
+            b = ej[s]
+            e0 = x[a, 0] - x[b, 0]
+            e1 = x[a, 1] - x[b, 1]
+            e2 = x[a, 2] - x[b, 2]
+            length = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+            if length <= 0.0:
+                continue
+            inv = 1.0 / length
+            n0 = e0 * inv
+            n1 = e1 * inv
+            n2 = e2 * inv
+            rate = (((x[a, 0] - xp[a, 0]) - (x[b, 0] - xp[b, 0])) * n0
+                    + ((x[a, 1] - xp[a, 1]) - (x[b, 1] - xp[b, 1])) * n1
+                    + ((x[a, 2] - xp[a, 2]) - (x[b, 2] - xp[b, 2])) * n2)
+            dl = -(ka[s] * (length - l0[s]) + kb[s] * rate + cc * lam[s])
+            lam[s] += dl
+            wa = w[a] * dl
+            wb = w[b] * dl
+            x[a, 0] += wa * n0
+            x[a, 1] += wa * n1
+            x[a, 2] += wa * n2
+            x[b, 0] -= wb * n0
+            x[b, 1] -= wb * n1
+            x[b, 2] -= wb * n2
+        for q in range(limited.shape[0]):
+            s = limited[q]
+            a = ei[s]
+            b = ej[s]
+            ws = w[a] + w[b]
+            if ws == 0.0:
+                continue
+            e0 = x[a, 0] - x[b, 0]
+            e1 = x[a, 1] - x[b, 1]
+            e2 = x[a, 2] - x[b, 2]
+            length = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+            if length <= lmax[q]:
+                continue
+            dl = (lmax[q] - length) / (ws * length)
+            wa = w[a] * dl
+            wb = w[b] * dl
+            x[a, 0] += wa * e0
+            x[a, 1] += wa * e1
+            x[a, 2] += wa * e2
+            x[b, 0] -= wb * e0
+            x[b, 1] -= wb * e1
+            x[b, 2] -= wb * e2
+
+
+xpbd_project = _jit(_xpbd_project) or _xpbd_project
+
+
+def _xpbd_steps(x, v, xp, steps, h, ei, ej, l0, ka, kb, kc, w, lam, base, drag, passes,
+                limited, lmax):
+    """``steps`` XPBD steps of ``h`` s on ``(x, v)`` in place (``xp``, ``lam``: scratch): each
+    kicks the free vertices (``w > 0``) by the explicit acceleration ``base - drag v``,
+    predicts ``x + h v``, projects the springs (``xpbd_project``) and sets ``v = (x - xp) /
+    h``. Pinned vertices (``w = 0``, zero velocity) stay where they are."""
+    n = x.shape[0]
+    for _ in range(steps):
+        for i in range(n):
+            if w[i] > 0.0:
+                for c in range(3):
+                    v[i, c] += h * (base[i, c] - drag[i] * v[i, c])
+            for c in range(3):
+                xp[i, c] = x[i, c]
+                x[i, c] += h * v[i, c]
+        xpbd_project(x, xp, ei, ej, l0, ka, kb, kc, w, lam, passes, limited, lmax)
+        for i in range(n):
+            for c in range(3):
+                v[i, c] = (x[i, c] - xp[i, c]) / h
+
+
+xpbd_steps = _jit(_xpbd_steps) or _xpbd_steps

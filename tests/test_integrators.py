@@ -48,6 +48,9 @@ def _free_fall_error(name, h, n):
         # without springs its minimizer is the inertial target y = x + h v + h² M⁻¹ f_ext and
         # v' = (x' - x)/h: the same recursion again
         "projective": +0.5 * G3 * h * t,
+        # kick by the explicit forces, drift, project the (absent) springs, v = Δx/h: the
+        # same recursion
+        "xpbd": +0.5 * G3 * h * t,
         # exact on quadratics: the Taylor series of x ends at h², and rk4's stages are exact
         "verlet": 0.0 * G3,
         "leapfrog": 0.0 * G3,
@@ -391,7 +394,7 @@ PROJECTIVE_COUNTERS = BASE_COUNTERS | {"n_iterations", "n_linear_solves", "n_fac
 # force evaluations a step of the methods that take a fixed number (RK4: its four stages;
 # the linearized implicit methods and projective: one at the linearization point)
 FORCE_EVALS_PER_STEP = {"explicit_euler": 1, "symplectic_euler": 1, "verlet": 2, "rk4": 4,
-                        "backward_euler": 1, "projective": 1}
+                        "backward_euler": 1, "projective": 1, "xpbd": 1}
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -434,6 +437,10 @@ def test_counters_after_a_few_steps(name):
         # each with at least one solve on the one factorization (one step size)
         assert c["n_iterations"] == steps * integ.opts["iterations"]
         assert c["n_linear_solves"] >= c["n_iterations"] and c["n_factorizations"] == 1
+    elif name == "xpbd":
+        # one explicit-force evaluation and ``iterations`` constraint passes a step, no system
+        assert set(c) == BASE_COUNTERS | {"n_iterations"} and c["n_assemblies"] == 0
+        assert c["n_iterations"] == steps * integ.opts["iterations"]
     else:
         assert set(c) == BASE_COUNTERS and c["n_assemblies"] == 0
     c["n_steps"] = -1        # a snapshot, not a view of the integrator

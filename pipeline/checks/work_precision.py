@@ -46,6 +46,8 @@ FPS = 24.0
 TOLERANCES = (0.03, 0.01, 0.005, 0.001)          # m, the substeps: auto runs
 IMPLICIT_SUBSTEPS = (1, 2, 4, 8, 16)
 PROJECTIVE = ((10, 1), (10, 2), (10, 4), (10, 8), (40, 1), (40, 4))   # (iterations, substeps)
+# xpbd's ladder (substeps a frame): its springs never limit the step
+XPBD_SUBSTEPS = (5, 10, 20, 40, 80, 160, 320)
 EXPLICIT_MULTIPLES = (1, 2)                     # of the stability limit's substeps
 # the explicit methods without a compiled path (numpy steps) only up to this size
 NUMPY_EXPLICIT_MAX_SIZE = 65
@@ -71,6 +73,8 @@ def _runs(size: int, stiffness: float = STIFFNESS["structural"]):
             yield name, name, n, {}, None
     for iterations, n in PROJECTIVE:
         yield f"projective {iterations} it.", "projective", n, {"iterations": iterations}, None
+    for n in XPBD_SUBSTEPS:   # one constraint pass a step: its cost is the steps'
+        yield "xpbd", "xpbd", n, {}, None
     for name in ("leapfrog", "verlet", "rk4", "symplectic_euler"):
         if name not in COMPILED_EXPLICIT and size > NUMPY_EXPLICIT_MAX_SIZE:
             continue
@@ -338,9 +342,11 @@ def main(sizes=(33, 65, 129), out_dir: Path = Path("outputs/bench"), blender: bo
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     python, why = blender_python() if blender else (None, "--no-blender")
-    echo(f"Blender: {why}" if python else
-         f"Blender: not run ({why}; set {BLENDER_ENV} to a Python with bpy==5.0.1)"
-         if blender else "Blender: not run (--no-blender)")
+    if python is not None:
+        echo(f"Blender: {why}")
+    else:
+        hint = f"; set {BLENDER_ENV} to a Python with bpy==5.0.1" if blender else ""
+        echo(f"Blender: not run ({why}{hint})")
     t0 = time.perf_counter()
     _warm_up()
     echo(f"warm-up {time.perf_counter() - t0:.1f} s (untimed)")

@@ -19,10 +19,11 @@ from .explicit import RK4, ExplicitEuler, Leapfrog, SymplecticEuler, Verlet
 from .implicit import BDF2, BackwardEuler, ImplicitEulerNewton, ImplicitIntegrator
 from .options import Option
 from .projective import Projective
+from .xpbd import XPBD
 
 INTEGRATORS: dict[str, type[Integrator]] = {
     cls.name: cls for cls in (ExplicitEuler, SymplecticEuler, Verlet, Leapfrog, RK4,
-                              BackwardEuler, ImplicitEulerNewton, BDF2, Projective)
+                              BackwardEuler, ImplicitEulerNewton, BDF2, Projective, XPBD)
 }
 
 

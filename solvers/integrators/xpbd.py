@@ -1,0 +1,166 @@
+"""Extended position-based dynamics (XPBD) with small steps: the springs as compliant distance
+constraints, everything else explicit.
+
+Macklin, Müller, Chentanez (2016), "XPBD: Position-Based Simulation of Compliant Constrained
+Dynamics"; Macklin, Storey, Lu, Terdiman, Chentanez, Jeschke, Müller (2019), "Small Steps in
+Physics Simulation" (one constraint pass a substep, many substeps).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from solvers import kernels
+from solvers.fem import Membrane
+from solvers.forces import AirDrag, Gravity, SpringSet
+from solvers.model import State
+
+from .base import Integrator
+from .options import STRAIN_LIMIT, Option, declare
+
+
+class XPBD(Integrator):
+    """XPBD: each step kicks the velocities by the explicit forces (every term but the spring
+    sets: gravity, drag, wind, contact, bending hinges), predicts ``x̃ = x + h v``, makes
+    ``iterations`` Gauss–Seidel passes over the springs as distance constraints of compliance
+    ``1/k_s`` with the damping of ``k_d`` (Macklin et al. 2016, eq. 26, with β = k_d), and sets
+    ``v = (x - x_prev) / h``.
+
+    A spring's multiplier starts at zero each step and each pass adds
+
+        Δλ = -(k_s h² C + k_d h Ċh + λ) / ((k_s h² + k_d h)(w_a + w_b) + 1),
+
+    ``C = |x_a - x_b| - l0``, ``Ċh = (Δx_a - Δx_b)·n`` and ``w`` the inverse masses (0 at the
+    pins: they are out of the solve), moving the ends by ``±w Δλ n``. One spring alone is
+    solved exactly in one pass (backward Euler on it); on a sheet a pass is a nonlinear
+    Gauss–Seidel sweep of backward Euler's equations for the springs (many passes converge to
+    them), so the springs never limit the step, and the method is first order: it converges
+    to the spring-damper equations as the step shrinks (``tests/test_integrators.py``). Its error
+    against the true motion at a given cost is the bench's (README, Accuracy): it falls at
+    the right speed with far fewer steps than the explicit stability limit, where large
+    implicit steps fall in slow motion.
+
+    Membranes (the continuum model) would be explicit here and are refused; bending hinges,
+    wind and contact are explicit (their own step limits apply). A frame of many steps is
+    one compiled call on sheets of spring sets, gravity and air drag with fixed pins (the
+    sweep is serial: one thread); otherwise each step evaluates the explicit forces in numpy.
+
+    ``iterations`` (count, default 1): constraint passes a step. Counter ``n_iterations``.
+    """
+
+    name, order = "xpbd", 1
+    options = declare(
+        Option("iterations", int, "count", 1,
+               "Gauss-Seidel passes over the spring constraints a step (small steps with one "
+               "pass are what XPBD is fast at).", minimum=1),
+        STRAIN_LIMIT.with_default(0.1, (
+            "Each pass ends by moving the structural springs longer than (1 + this) times "
+            "their rest length back to it, as hard constraints (so the limit holds as far as "
+            "the passes converge); 0 = off.")))
+
+    def __init__(self, model, monitor=None, **options):
+        super().__init__(model, monitor, **options)
+        refused = [t.name for t in model.terms if isinstance(t, Membrane)]
+        if refused:
+            raise ValueError(f"xpbd: builds its constraints from spring sets; the membrane "
+                             f"term(s) {', '.join(refused)} would be explicit (use a spring "
+                             f"garment, or backward_euler / projective for the continuum "
+                             f"model)")
+        springs = model.springs
+        self._ei = np.ascontiguousarray(np.concatenate(
+            [s.edges[:, 0] for s in springs] or [np.zeros(0, np.int64)]))
+        self._ej = np.ascontiguousarray(np.concatenate(
+            [s.edges[:, 1] for s in springs] or [np.zeros(0, np.int64)]))
+        self._l0, self._ks, self._kd = (np.ascontiguousarray(np.concatenate(
+            [getattr(s, k) for s in springs] or [np.zeros(0)])) for k in ("l0", "ks", "kd"))
+        self._w = np.where(model.free, 1.0 / model.mass, 0.0)
+        self._others = tuple(t for t in model.terms if not isinstance(t, SpringSet))
+        self._coefficients = (None, None, None, None)
+        self._lam = np.zeros(len(self._ei))
+        # the strain limit's springs (model.strain_terms' spring sets) and their longest
+        limit = float(self.opts["strain_limit"])
+        flagged = {id(t) for t in model.strain_terms if isinstance(t, SpringSet)}
+        starts = np.cumsum([0] + [len(t.l0) for t in springs])
+        self._limited = np.concatenate(
+            [np.arange(starts[k], starts[k + 1]) for k, t in enumerate(springs)
+             if id(t) in flagged and limit > 0] or [np.zeros(0, np.int64)]).astype(np.int64)
+        self._lmax = (1.0 + limit) * self._l0[self._limited]
+        self.n_iterations = 0
+        # the whole-frame kernel: spring sets, gravity and air drag, fixed pins, nothing else
+        self._frame = (kernels.HAVE_NUMBA and not model.projections and not model.pins.moving
+                       and not self._plastic
+                       and all(type(t) in (SpringSet, Gravity, AirDrag) for t in model.terms))
+
+    def _spring_coefficients(self, h):
+        """``(ka, kb, kc)`` of every spring at step ``h``: ``k_s h² / D``, ``k_d h / D`` and ``1 /
+        D``, ``D = (k_s h² + k_d h)(w_a + w_b) + 1`` (all 0 between two pinned vertices)."""
+        if self._coefficients[0] != h:
+            ws = self._w[self._ei] + self._w[self._ej]
+            a, b = self._ks * h * h, self._kd * h
+            moving = ws > 0
+            inv_d = np.where(moving, 1.0 / ((a + b) * ws + 1.0), 0.0)
+            self._coefficients = (h, a * inv_d, b * inv_d, inv_d)
+        return self._coefficients[1:]
+
+    def _explicit_acceleration(self, x, v, t):
+        self.n_force_evals += 1
+        f = np.zeros_like(x)
+        for term in self._others:
+            f += term.forces(x, v, t)
+        a = f / self.model.mass[:, None]
+        a[~self.model.free] = 0.0
+        return a
+
+    def _step_impl(self, s, h):
+        v = s.v + h * self._explicit_acceleration(s.x, s.v, s.t)
+        x = s.x + h * v
+        t = s.t + h
+        self.model.pins.apply(x, v, t)   # pinned rows: where the pins are at t + h
+        iterations = int(self.opts["iterations"])
+        kernels.xpbd_project(x, s.x, self._ei, self._ej, self._l0,
+                             *self._spring_coefficients(h), self._w, self._lam, iterations,
+                             self._limited, self._lmax)
+        self.n_iterations += iterations
+        return State(x, (x - s.x) / h, t)
+
+    def advance(self, state, h, n):
+        """``n`` steps in one compiled call on the models the class names; None otherwise."""
+        if not self._frame or n < 1:
+            return None
+        base = np.zeros_like(state.x)
+        drag = np.zeros(self.model.n)
+        for term in self._others:
+            if isinstance(term, Gravity):
+                base += term.g
+            else:
+                drag += term.c / self.model.mass
+        base[~self.model.free] = 0.0
+        drag[~self.model.free] = 0.0
+        x, v = state.x.copy(), state.v.copy()
+        v[~self.model.free] = 0.0
+        iterations = int(self.opts["iterations"])
+        kernels.xpbd_steps(x, v, np.empty_like(x), int(n), float(h), self._ei, self._ej,
+                           self._l0, *self._spring_coefficients(float(h)), self._w, self._lam,
+                           base, drag, iterations, self._limited, self._lmax)
+        new = State(x, v, state.t + n * h)
+        self.model.pins.apply(new.x, new.v, new.t)
+        self.n_steps += n
+        self.n_force_evals += n
+        self.n_iterations += n * iterations
+        if self.monitor is not None:
+            self.monitor.check(new, self.n_steps - 1, h, self)
+        return new
+
+    def suggest_step(self, h):
+        return h / 4.0, ("raise substeps: the springs are unconditionally stable under xpbd, "
+                         "its explicit terms (contact, wind, bending hinges) are not")
+
+    def counters(self):
+        return {**super().counters(), "n_iterations": int(self.n_iterations)}
+
+    def get_state(self, state):
+        return {**super().get_state(state), "n_iterations": int(self.n_iterations)}
+
+    def set_state(self, saved, state):
+        super().set_state(saved, state)
+        self.n_iterations = int(saved["n_iterations"])

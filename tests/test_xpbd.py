@@ -1,0 +1,157 @@
+"""XPBD (``solvers.integrators.xpbd``) against what it must solve: backward Euler's
+equations when its passes converge, the static stretch of a hanging spring, its own
+interpreted kernel, and its whole-frame path against step-by-step. (Free fall, the damped
+oscillator's order, momentum and pins: ``tests/test_integrators.py`` and
+``tests/test_pins.py``, parametrized over every integrator.)"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from models import perturbed, run, sheet, tight
+
+from solvers import kernels
+from solvers.forces import Gravity, SpringSet
+from solvers.integrators import make_integrator
+from solvers.mesh import TriMesh
+from solvers.model import ClothModel, PinGroup, Pins, State
+
+G = np.array([0.0, 0.0, -9.81])
+
+
+def test_converged_passes_are_backward_euler_on_a_line():
+    """Many passes solve backward Euler's equations for the springs, M (v' - v) = h f(x', v')
+    with x' = x + h v' (stiffness and dampers at the new state), where the springs keep
+    their directions: a chain moving along its own line, with skip-one springs and
+    dampers, agrees with Newton's converged backward Euler step to round-off; a wrong
+    compliance (1/k_s) or damping mapping (β = k_d) would not. (Where springs turn during
+    the step, XPBD's fixed point moves each end along the directions of its updates, not the
+    final one: close to backward Euler, not equal.)"""
+    n = 6
+    rest = np.zeros((n, 3))
+    rest[:, 0] = np.arange(n) * 0.2
+    near = [[i, i + 1] for i in range(n - 1)]
+    skip = [[i, i + 2] for i in range(n - 2)]
+    mass = np.linspace(0.05, 0.1, n)
+    terms = (SpringSet.at_rest("near", near, rest, 700.0, 0.8),
+             SpringSet.at_rest("skip", skip, rest, 90.0, 0.2))
+    model = ClothModel(TriMesh(rest, np.array([[0, 1, 2]])), mass, terms,
+                       Pins(rest, [PinGroup([0])]))
+    rng = np.random.default_rng(4)
+    x0, v0 = rest.copy(), np.zeros((n, 3))
+    x0[1:, 0] += rng.uniform(-0.02, 0.02, n - 1)
+    v0[1:, 0] = rng.uniform(-0.5, 0.5, n - 1)
+    s0 = model.initial_state(x=x0, v=v0)
+    h = 0.01
+    want = make_integrator("implicit_euler_newton", model, **tight("implicit_euler_newton"),
+                           strain_limit=0.0).step(s0, h)
+    got = make_integrator("xpbd", model, iterations=3000, strain_limit=0.0).step(s0, h)
+    np.testing.assert_allclose(got.x, want.x, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got.v, want.v, rtol=0, atol=1e-10)
+    # one pass is a single Gauss–Seidel sweep: not converged
+    one = make_integrator("xpbd", model, strain_limit=0.0).step(s0, h)
+    assert np.max(np.abs(one.x - want.x)) > 1e-5
+
+
+def test_hanging_spring_settles_at_its_static_stretch():
+    """A mass on a vertical spring under gravity, damped, comes to rest at l0 + m g / k
+    (the compliance 1/k, not a rigid rod), at any step."""
+    m, k, c, l0 = 0.2, 50.0, 1.5, 0.3
+    rest = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -l0]])
+    model = ClothModel(TriMesh(rest, np.array([[0, 1, 1]])), np.array([1.0, m]),
+                       (SpringSet("s", [[0, 1]], l0, k, c, 2), Gravity(np.array([1.0, m]), G)),
+                       Pins(rest, [PinGroup([0])]))
+    for h in (1e-3, 0.02, 0.2):
+        s = run(make_integrator("xpbd", model, strain_limit=0.0), model.initial_state(), h,
+                round(40.0 / h))
+        assert -s.x[1, 2] == pytest.approx(l0 + m * 9.81 / k, rel=1e-9), h
+        assert abs(s.v[1, 2]) < 1e-9
+
+
+def test_stiff_springs_do_not_limit_the_step():
+    """1e7 N/m at 240 steps a second, a hundred times leapfrog's stability limit: the sheet
+    stays finite and follows the true motion (leapfrog at half its limit, 86,000 steps) to
+    within 0.1 m after 0.2 s, while its far edge falls 0.28 m (the whip of a hanging cloth:
+    1.4x free fall); more passes a step bring it closer (one pass leaves the sweep's
+    residual, which reads as softer cloth and slower motion)."""
+    t = 0.2
+    model = sheet(res=6, k=1e7, kd=0.0, gravity=G, pins=[PinGroup([0, 5])])
+    truth = make_integrator("leapfrog", model)
+    n = int(np.ceil(t / (0.5 * truth.suggest_step(1.0)[0])))
+    ref = truth.advance(model.initial_state(), t / n, n) if kernels.HAVE_NUMBA else \
+        run(truth, model.initial_state(), t / n, n)
+    assert np.all(model.mesh.rest[30:, 2] - ref.x[30:, 2] > 0.27)
+    errors = []
+    for iterations in (1, 64):
+        s = run(make_integrator("xpbd", model, iterations=iterations), model.initial_state(),
+                t / 48, 48)
+        assert np.all(np.isfinite(s.x))
+        errors.append(float(np.sqrt(np.mean(np.sum((s.x - ref.x) ** 2, 1)))))
+    assert errors[0] < 0.1 and errors[1] < 0.6 * errors[0], errors
+
+
+@pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="needs numba")
+def test_compiled_kernel_is_the_interpreted_one():
+    model = sheet(res=5, k=600.0, kd=0.4, gravity=G, drag=0.05, pins=[PinGroup([0, 4])])
+    s0 = perturbed(model)
+    integ = make_integrator("xpbd", model, iterations=3)
+    h = 1e-3
+    args = (integ._ei, integ._ej, integ._l0, *integ._spring_coefficients(h), integ._w)
+    base = np.where(model.free[:, None], G, 0.0)
+    drag = np.where(model.free, model.terms[-1].c / model.mass, 0.0)   # the AirDrag term's
+    out = []
+    for fn, project in ((kernels.xpbd_steps, None), (kernels._xpbd_steps, kernels._xpbd_project)):
+        x, v = s0.x.copy(), s0.v.copy()
+        v[~model.free] = 0.0
+        if project is not None:   # the interpreted steps calling the interpreted projection
+            saved, kernels.xpbd_project = kernels.xpbd_project, project
+        try:
+            fn(x, v, np.empty_like(x), 7, h, *args, np.zeros(len(integ._ei)), base, drag, 3,
+               integ._limited, 0.9 * integ._lmax)   # a tighter limit: some springs at it
+        finally:
+            if project is not None:
+                kernels.xpbd_project = saved
+        out.append((x, v))
+    np.testing.assert_allclose(out[0][0], out[1][0], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(out[0][1], out[1][1], rtol=0, atol=1e-12)
+
+
+def test_a_frame_in_one_call_is_the_steps_one_by_one():
+    model = sheet(res=6, k=900.0, kd=0.3, gravity=G, drag=0.02, pins=[PinGroup([0, 5])])
+    s0 = perturbed(model)
+    n, h = 30, 1.0 / (24 * 30)
+    fast = make_integrator("xpbd", model)
+    framed = fast.advance(s0, h, n)
+    if not kernels.HAVE_NUMBA:
+        assert framed is None
+        return
+    slow = make_integrator("xpbd", model)
+    stepped = run(slow, State(s0.x.copy(), s0.v.copy(), s0.t), h, n)
+    np.testing.assert_allclose(framed.x, stepped.x, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(framed.v, stepped.v, rtol=0, atol=1e-9)
+    assert framed.t == pytest.approx(stepped.t, abs=1e-15)
+    assert fast.counters() == slow.counters()
+
+
+def test_membranes_are_refused():
+    from solvers.fem import Membrane
+
+    model = sheet(res=3, gravity=G)
+    membrane = Membrane(model.mesh.triangles, model.mesh.rest, 500.0, 500.0, 100.0)
+    bad = ClothModel(model.mesh, model.mass, (*model.terms, membrane), model.pins)
+    with pytest.raises(ValueError, match="xpbd: .*membrane term.*spring garment"):
+        make_integrator("xpbd", bad)
+
+
+def test_strain_limit_holds_where_the_passes_converge():
+    """Soft springs (0.5 N/m) stretch a hanging sheet by far more than 10 %; with
+    ``strain_limit: 0.1`` the structural springs end at most 10 % long once the passes
+    converge (here 60 a step), and without it they do not."""
+    strains = {}
+    for limit in (0.0, 0.1):
+        model = sheet(res=6, k=0.5, kd=0.01, gravity=G, pins=[PinGroup([0, 5])])
+        s = run(make_integrator("xpbd", model, iterations=60, strain_limit=limit),
+                model.initial_state(), 1.0 / 240, 240)
+        strains[limit] = model.max_strain(s.x)
+    assert strains[0.0] > 1.0
+    assert strains[0.1] <= 0.1 + 1e-5, strains
