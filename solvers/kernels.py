@@ -566,6 +566,20 @@ leapfrog_steps = numba.njit(cache=True, fastmath=_LEAPFROG_MATH, nogil=True, par
     _leapfrog_steps) if HAVE_NUMBA else None
 
 
+def _move_ends(x, a, b, wa, wb, d0, d1, d2):
+    """``x_a += wa d``, ``x_b -= wb d``: a constraint's correction of its two ends."""
+    x[a, 0] += wa * d0
+    x[a, 1] += wa * d1
+    x[a, 2] += wa * d2
+    x[b, 0] -= wb * d0
+    x[b, 1] -= wb * d1
+    x[b, 2] -= wb * d2
+
+
+_move = numba.njit(cache=True, fastmath=False, nogil=True, inline="always")(_move_ends) \
+    if HAVE_NUMBA else _move_ends
+
+
 def _xpbd_project(x, xp, ei, ej, l0, ka, kb, kc, w, lam, passes, limited, lmax):
     """``passes`` Gauss–Seidel passes over the springs as compliant distance constraints
     (XPBD): each spring's multiplier ``lam`` (zeroed here, accumulated over the passes) grows
@@ -583,10 +597,7 @@ def _xpbd_project(x, xp, ei, ej, l0, ka, kb, kc, w, lam, passes, limited, lmax):
                 continue
             a = ei[s]
             b = ej[s]
-            e0 = x[a, 0] - x[b, 0]
-            e1 = x[a, 1] - x[b, 1]
-            e2 = x[a, 2] - x[b, 2]
-            length = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+            e0, e1, e2, length = _edge(x, a, b)
             if length <= 0.0:
                 continue
             inv = 1.0 / length
@@ -598,14 +609,7 @@ def _xpbd_project(x, xp, ei, ej, l0, ka, kb, kc, w, lam, passes, limited, lmax):
                     + ((x[a, 2] - xp[a, 2]) - (x[b, 2] - xp[b, 2])) * n2)
             dl = -(ka[s] * (length - l0[s]) + kb[s] * rate + cc * lam[s])
             lam[s] += dl
-            wa = w[a] * dl
-            wb = w[b] * dl
-            x[a, 0] += wa * n0
-            x[a, 1] += wa * n1
-            x[a, 2] += wa * n2
-            x[b, 0] -= wb * n0
-            x[b, 1] -= wb * n1
-            x[b, 2] -= wb * n2
+            _move(x, a, b, w[a] * dl, w[b] * dl, n0, n1, n2)
         for q in range(limited.shape[0]):
             s = limited[q]
             a = ei[s]
@@ -613,21 +617,11 @@ def _xpbd_project(x, xp, ei, ej, l0, ka, kb, kc, w, lam, passes, limited, lmax):
             ws = w[a] + w[b]
             if ws == 0.0:
                 continue
-            e0 = x[a, 0] - x[b, 0]
-            e1 = x[a, 1] - x[b, 1]
-            e2 = x[a, 2] - x[b, 2]
-            length = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+            e0, e1, e2, length = _edge(x, a, b)
             if length <= lmax[q]:
                 continue
             dl = (lmax[q] - length) / (ws * length)
-            wa = w[a] * dl
-            wb = w[b] * dl
-            x[a, 0] += wa * e0
-            x[a, 1] += wa * e1
-            x[a, 2] += wa * e2
-            x[b, 0] -= wb * e0
-            x[b, 1] -= wb * e1
-            x[b, 2] -= wb * e2
+            _move(x, a, b, w[a] * dl, w[b] * dl, e0, e1, e2)
 
 
 xpbd_project = _jit(_xpbd_project) or _xpbd_project

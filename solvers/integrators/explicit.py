@@ -33,6 +33,33 @@ class SymplecticEuler(Integrator):
         return State(s.x + h * v, v, s.t + h)
 
 
+def spring_arrays(model):
+    """Every spring set of ``model`` in one list, the sets in model order: ``(ei, ej, l0, ks,
+    kd)``, contiguous (empty without springs)."""
+    springs = model.springs
+    edges = np.concatenate([s.edges for s in springs]) if springs \
+        else np.zeros((0, 2), np.int64)
+    ei, ej = (np.ascontiguousarray(edges[:, c]) for c in (0, 1))
+    l0, ks, kd = (np.ascontiguousarray(np.concatenate([getattr(s, a) for s in springs]))
+                  if springs else np.zeros(0) for a in ("l0", "ks", "kd"))
+    return ei, ej, l0, ks, kd
+
+
+def constant_accelerations(model):
+    """The compiled paths' explicit terms: gravity's acceleration ``base`` (n, 3) and air
+    drag's ``drag`` (n,) such that ``a = base - drag v``, both zero at the pins."""
+    base = np.zeros((model.n, 3))
+    drag = np.zeros(model.n)
+    for term in model.terms:
+        if isinstance(term, Gravity):
+            base += term.g
+        elif isinstance(term, AirDrag):
+            drag += term.c * (1.0 / model.mass)   # c · m⁻¹, as the kernels take it
+    base[~model.free] = 0.0
+    drag[~model.free] = 0.0
+    return base, drag
+
+
 class _SpringGather:
     """The arrays of the compiled velocity-Verlet path (``kernels.verlet_steps``): the springs
     of every spring set (``ei``, ``ej``, rest length, stiffness, damping), a vertex → neighbour
@@ -45,13 +72,8 @@ class _SpringGather:
 
     def __init__(self, model):
         n = model.n
-        springs = model.springs
-        edges = np.concatenate([s.edges for s in springs]) if springs \
-            else np.zeros((0, 2), np.int64)
-        self.ei, self.ej = (np.ascontiguousarray(edges[:, c]) for c in (0, 1))
-        self.l0, self.ks, self.kd = (
-            np.concatenate([getattr(s, a) for s in springs]) if springs else np.zeros(0)
-            for a in ("l0", "ks", "kd"))
+        self.ei, self.ej, self.l0, self.ks, self.kd = spring_arrays(model)
+        edges = np.stack([self.ei, self.ej], axis=1)
         ends = np.concatenate([edges, edges[:, ::-1]])
         spring = np.tile(np.arange(len(edges)), 2)
         order = np.lexsort((ends[:, 1], ends[:, 0]))   # by vertex, then neighbour
@@ -61,15 +83,7 @@ class _SpringGather:
         self.with_d = bool(np.any(self.kd > 0))
         self.inv_m = 1.0 / model.mass
         self.free = np.ascontiguousarray(model.free)
-        self.base = np.zeros((n, 3))
-        self.drag = np.zeros(n)
-        for term in model.terms:
-            if isinstance(term, Gravity):
-                self.base += term.g
-            elif isinstance(term, AirDrag):
-                self.drag += term.c * self.inv_m
-        self.base[~self.free] = 0.0
-        self.drag[~self.free] = 0.0
+        self.base, self.drag = constant_accelerations(model)
         self._coef = np.empty(len(edges))
         self._inv_l = np.empty(len(edges))
         self._slots = None

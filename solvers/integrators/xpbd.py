@@ -16,6 +16,7 @@ from solvers.forces import AirDrag, Gravity, SpringSet
 from solvers.model import State
 
 from .base import Integrator
+from .explicit import constant_accelerations, spring_arrays
 from .options import STRAIN_LIMIT, Option, declare
 
 
@@ -67,12 +68,7 @@ class XPBD(Integrator):
                              f"garment, or backward_euler / projective for the continuum "
                              f"model)")
         springs = model.springs
-        self._ei = np.ascontiguousarray(np.concatenate(
-            [s.edges[:, 0] for s in springs] or [np.zeros(0, np.int64)]))
-        self._ej = np.ascontiguousarray(np.concatenate(
-            [s.edges[:, 1] for s in springs] or [np.zeros(0, np.int64)]))
-        self._l0, self._ks, self._kd = (np.ascontiguousarray(np.concatenate(
-            [getattr(s, k) for s in springs] or [np.zeros(0)])) for k in ("l0", "ks", "kd"))
+        self._ei, self._ej, self._l0, self._ks, self._kd = spring_arrays(model)
         self._w = np.where(model.free, 1.0 / model.mass, 0.0)
         self._others = tuple(t for t in model.terms if not isinstance(t, SpringSet))
         self._coefficients = (None, None, None, None)
@@ -90,6 +86,8 @@ class XPBD(Integrator):
         self._frame = (kernels.HAVE_NUMBA and not model.projections and not model.pins.moving
                        and not self._plastic
                        and all(type(t) in (SpringSet, Gravity, AirDrag) for t in model.terms))
+        # its explicit accelerations, the same every frame
+        self._constant = constant_accelerations(model) if self._frame else None
 
     def _spring_coefficients(self, h):
         """``(ka, kb, kc)`` of every spring at step ``h``: ``k_s h² / D``, ``k_d h / D`` and ``1 /
@@ -127,15 +125,7 @@ class XPBD(Integrator):
         """``n`` steps in one compiled call on the models the class names; None otherwise."""
         if not self._frame or n < 1:
             return None
-        base = np.zeros_like(state.x)
-        drag = np.zeros(self.model.n)
-        for term in self._others:
-            if isinstance(term, Gravity):
-                base += term.g
-            else:
-                drag += term.c / self.model.mass
-        base[~self.model.free] = 0.0
-        drag[~self.model.free] = 0.0
+        base, drag = self._constant
         x, v = state.x.copy(), state.v.copy()
         v[~self.model.free] = 0.0
         iterations = int(self.opts["iterations"])
