@@ -580,14 +580,16 @@ _move = numba.njit(cache=True, fastmath=False, nogil=True, inline="always")(_mov
     if HAVE_NUMBA else _move_ends
 
 
-def _xpbd_project(x, xp, ei, ej, l0, ka, kb, kc, w, lam, passes, limited, lmax):
+def _xpbd_project(x, xp, ei, ej, l0, ka, kb, kc, w, lam, passes, limited, lmax, tv, tp, tmax):
     """``passes`` Gauss–Seidel passes over the springs as compliant distance constraints
     (XPBD): each spring's multiplier ``lam`` (zeroed here, accumulated over the passes) grows
     by ``Δλ = -(ka C + kb ∇C·(x - xp) + kc λ)`` with ``C = |x_a - x_b| - l0``, and each end
     moves by its inverse mass ``w`` times ``Δλ`` along the spring (``ka``, ``kb``, ``kc``:
     ``solvers.integrators.xpbd``; all 0 for a spring between two pinned vertices, which is
     skipped). After the springs, each pass moves the springs ``limited`` (indices) longer
-    than ``lmax`` back to it, as hard constraints (the strain limit)."""
+    than ``lmax`` back to it, as hard constraints (the strain limit), and then each tethered
+    vertex ``tv`` farther than ``tmax`` from its pin ``tp`` back onto that sphere (long-range
+    attachments; the pin does not move)."""
     for s in range(ei.shape[0]):
         lam[s] = 0.0
     for _ in range(passes):
@@ -622,13 +624,22 @@ def _xpbd_project(x, xp, ei, ej, l0, ka, kb, kc, w, lam, passes, limited, lmax):
                 continue
             dl = (lmax[q] - length) / (ws * length)
             _move(x, a, b, w[a] * dl, w[b] * dl, e0, e1, e2)
+        for q in range(tv.shape[0]):
+            a = tv[q]
+            e0, e1, e2, length = _edge(x, a, tp[q])
+            if length <= tmax[q]:
+                continue
+            f = tmax[q] / length
+            x[a, 0] = x[tp[q], 0] + f * e0
+            x[a, 1] = x[tp[q], 1] + f * e1
+            x[a, 2] = x[tp[q], 2] + f * e2
 
 
 xpbd_project = _jit(_xpbd_project) or _xpbd_project
 
 
 def _xpbd_steps(x, v, xp, steps, h, ei, ej, l0, ka, kb, kc, w, lam, base, drag, passes,
-                limited, lmax):
+                limited, lmax, tv, tp, tmax):
     """``steps`` XPBD steps of ``h`` s on ``(x, v)`` in place (``xp``, ``lam``: scratch): each
     kicks the free vertices (``w > 0``) by the explicit acceleration ``base - drag v``,
     predicts ``x + h v``, projects the springs (``xpbd_project``) and sets ``v = (x - xp) /
@@ -642,7 +653,8 @@ def _xpbd_steps(x, v, xp, steps, h, ei, ej, l0, ka, kb, kc, w, lam, base, drag, 
             for c in range(3):
                 xp[i, c] = x[i, c]
                 x[i, c] += h * v[i, c]
-        xpbd_project(x, xp, ei, ej, l0, ka, kb, kc, w, lam, passes, limited, lmax)
+        xpbd_project(x, xp, ei, ej, l0, ka, kb, kc, w, lam, passes, limited, lmax, tv, tp,
+                     tmax)
         for i in range(n):
             for c in range(3):
                 v[i, c] = (x[i, c] - xp[i, c]) / h

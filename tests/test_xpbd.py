@@ -107,7 +107,8 @@ def test_compiled_kernel_is_the_interpreted_one():
             saved, kernels.xpbd_project = kernels.xpbd_project, project
         try:
             fn(x, v, np.empty_like(x), 7, h, *args, np.zeros(len(integ._ei)), base, drag, 3,
-               integ._limited, 0.9 * integ._lmax)   # a tighter limit: some springs at it
+               integ._limited, 0.9 * integ._lmax,   # tighter limits: some springs at them
+               integ._tethers[0], integ._tethers[1], 0.9 * integ._tethers[2])
         finally:
             if project is not None:
                 kernels.xpbd_project = saved
@@ -155,3 +156,62 @@ def test_strain_limit_holds_where_the_passes_converge():
         strains[limit] = model.max_strain(s.x)
     assert strains[0.0] > 1.0
     assert strains[0.1] <= 0.1 + 1e-5, strains
+
+
+def test_tethers_are_the_shortest_rest_paths_to_the_nearest_pin():
+    """On a 5² grid of 0.25 m cells (structural, shear and skip-one bend springs) pinned at
+    the two ends of its first row, a vertex's shortest rest path to a corner is the octile
+    distance (diagonal cells at 0.25√2, straight ones at 0.25), to the nearer corner; the
+    tether is 10 % longer (the default strain limit)."""
+    from solvers.integrators.xpbd import pin_tethers
+
+    model = sheet(res=5, gravity=G, pins=[PinGroup([0, 4])])
+    vertex, pin, longest = pin_tethers(model, 0.1)
+    assert set(vertex) == set(np.flatnonzero(model.free))
+    row, col = np.divmod(vertex, 5)
+    paths = []
+    for corner in (0, 4):
+        a, b = np.abs(col - corner), row
+        paths.append(0.25 * (np.maximum(a, b) - np.minimum(a, b))
+                     + 0.25 * np.sqrt(2.0) * np.minimum(a, b))
+    near = np.where(paths[0] <= paths[1], 0, 4)
+    tied = paths[0] != paths[1]            # a vertex midway may go to either
+    np.testing.assert_array_equal(pin[tied], near[tied])
+    np.testing.assert_allclose(longest, 1.1 * np.minimum(*paths), rtol=1e-12)
+
+
+def test_tethers_hold_the_cloth_at_the_pins():
+    """A soft sheet (2 N/m) at one pass a step of a frame stretches far from its pins: with
+    the tethers no vertex ends a step farther from its pin than its tether (1.1 times the
+    rest path), without them the far corner hangs well past it."""
+    model = sheet(res=9, k=2.0, gravity=G, pins=[PinGroup([0, 8])])
+    stretch = {}
+    for tethers in (False, True):
+        integ = make_integrator("xpbd", model, tethers=tethers)
+        vertex, pin, longest = make_integrator("xpbd", model)._tethers
+        s, worst = model.initial_state(), 0.0
+        for _ in range(48):
+            s = integ.step(s, 1.0 / 24)
+            reach = np.linalg.norm(s.x[vertex] - s.x[pin], axis=1)
+            worst = max(worst, float(np.max(reach / longest)))
+        stretch[tethers] = worst
+    assert stretch[True] <= 1.0 + 1e-12, stretch
+    assert stretch[False] > 1.3, stretch
+
+
+def test_tethers_leave_a_motion_within_them_alone():
+    """Where no vertex reaches its tether (a stiff sheet swinging from rest), the tethers do
+    nothing: the steps are the same bits with and without them."""
+    model = sheet(res=6, k=1000.0, kd=0.2, gravity=G, pins=[PinGroup([0, 5])])
+    s0 = perturbed(model, dx=0.005, dv=0.05)
+    ends = {}
+    for tethers in (False, True):
+        integ = make_integrator("xpbd", model, tethers=tethers)
+        vertex, pin, longest = make_integrator("xpbd", model)._tethers
+        s = s0
+        for _ in range(24):
+            s = integ.step(s, 1.0 / 480)
+            reach = np.linalg.norm(s.x[vertex] - s.x[pin], axis=1)
+            assert np.all(reach < longest)
+        ends[tethers] = s.x
+    np.testing.assert_array_equal(ends[True], ends[False])

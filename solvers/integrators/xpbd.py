@@ -3,12 +3,16 @@ constraints, everything else explicit.
 
 Macklin, Müller, Chentanez (2016), "XPBD: Position-Based Simulation of Compliant Constrained
 Dynamics"; Macklin, Storey, Lu, Terdiman, Chentanez, Jeschke, Müller (2019), "Small Steps in
-Physics Simulation" (one constraint pass a substep, many substeps).
+Physics Simulation" (one constraint pass a substep, many substeps); Kim, Chentanez, Müller
+(2012), "Long Range Attachments - A Method to Simulate Inextensible Clothing in Computer
+Games" (the tethers).
 """
 
 from __future__ import annotations
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
 
 from solvers import kernels
 from solvers.fem import Membrane
@@ -18,6 +22,26 @@ from solvers.model import State
 from .base import Integrator
 from .explicit import constant_accelerations, spring_arrays
 from .options import STRAIN_LIMIT, Option, declare
+
+_NO_TETHERS = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
+
+
+def pin_tethers(model, slack: float):
+    """``(vertex, pin, longest)``: each free vertex that a path of springs joins to a pin, the
+    nearest pin along the springs' rest lengths (Dijkstra from the pins), and ``(1 + slack)``
+    times that path's rest length. Empty without pins or springs."""
+    pins = model.pins.indices
+    if not len(pins) or not model.springs:
+        return _NO_TETHERS
+    ei, ej, l0, _, _ = spring_arrays(model)
+    n = model.n
+    graph = coo_matrix((np.concatenate([l0, l0]), (np.concatenate([ei, ej]),
+                                                    np.concatenate([ej, ei]))),
+                       shape=(n, n)).tocsr()
+    dist, _, source = dijkstra(graph, indices=pins, min_only=True, return_predecessors=True)
+    keep = np.flatnonzero(model.free & np.isfinite(dist) & (source >= 0))
+    return (keep.astype(np.int64), source[keep].astype(np.int64),
+            (1.0 + slack) * dist[keep])
 
 
 class XPBD(Integrator):
@@ -41,6 +65,11 @@ class XPBD(Integrator):
     the right speed with far fewer steps than the explicit stability limit, where large
     implicit steps fall in slow motion.
 
+    One pass leaves the sweep's residual, which reads as softer cloth where the weight hangs
+    (at the pins); two hard limits end each pass: the strain limit on the structural springs
+    and the tethers (``pin_tethers``: each free vertex at most ``1 + strain_limit`` times its
+    rest path from its nearest pin), which do nothing to a motion that stays within them.
+
     Membranes (the continuum model) would be explicit here and are refused; bending hinges,
     wind and contact are explicit (their own step limits apply). A frame of many steps is
     one compiled call on sheets of spring sets, gravity and air drag with fixed pins (the
@@ -57,7 +86,13 @@ class XPBD(Integrator):
         STRAIN_LIMIT.with_default(0.1, (
             "Each pass ends by moving the structural springs longer than (1 + this) times "
             "their rest length back to it, as hard constraints (so the limit holds as far as "
-            "the passes converge); 0 = off.")))
+            "the passes converge); 0 = off.")),
+        Option("tethers", bool, "", True,
+               "Long-range attachments (Kim et al. 2012): each pass ends by moving every free "
+               "vertex farther from its nearest pin than (1 + strain_limit) times its shortest "
+               "rest path along the springs back to that distance, so that a few passes "
+               "cannot let the cloth overstretch at the pins; off with false or strain_limit "
+               "0."))
 
     def __init__(self, model, monitor=None, **options):
         super().__init__(model, monitor, **options)
@@ -81,6 +116,8 @@ class XPBD(Integrator):
             [np.arange(starts[k], starts[k + 1]) for k, t in enumerate(springs)
              if id(t) in flagged and limit > 0] or [np.zeros(0, np.int64)]).astype(np.int64)
         self._lmax = (1.0 + limit) * self._l0[self._limited]
+        tethered = limit > 0 and bool(self.opts["tethers"])
+        self._tethers = pin_tethers(model, limit) if tethered else _NO_TETHERS
         self.n_iterations = 0
         # the whole-frame kernel: spring sets, gravity and air drag, fixed pins, nothing else
         self._frame = (kernels.HAVE_NUMBA and not model.projections and not model.pins.moving
@@ -117,7 +154,7 @@ class XPBD(Integrator):
         iterations = int(self.opts["iterations"])
         kernels.xpbd_project(x, s.x, self._ei, self._ej, self._l0,
                              *self._spring_coefficients(h), self._w, self._lam, iterations,
-                             self._limited, self._lmax)
+                             self._limited, self._lmax, *self._tethers)
         self.n_iterations += iterations
         return State(x, (x - s.x) / h, t)
 
@@ -131,7 +168,8 @@ class XPBD(Integrator):
         iterations = int(self.opts["iterations"])
         kernels.xpbd_steps(x, v, np.empty_like(x), int(n), float(h), self._ei, self._ej,
                            self._l0, *self._spring_coefficients(float(h)), self._w, self._lam,
-                           base, drag, iterations, self._limited, self._lmax)
+                           base, drag, iterations, self._limited, self._lmax,
+                           *self._tethers)
         new = State(x, v, state.t + n * h)
         self.model.pins.apply(new.x, new.v, new.t)
         self.n_steps += n
