@@ -580,7 +580,53 @@ _move = numba.njit(cache=True, fastmath=False, nogil=True, inline="always")(_mov
     if HAVE_NUMBA else _move_ends
 
 
-def _xpbd_project(x, xp, ei, ej, l0, ka, kb, kc, w, lam, passes, limited, lmax, tv, tp, tmax):
+def _xpbd_springs(x, xp, ei, ej, l0, ka, kb, kc, w, lam, lo, hi):
+    """One Gauss–Seidel sweep over the springs ``lo`` to ``hi`` (see ``_xpbd_project``)."""
+    for s in range(lo, hi):
+        cc = kc[s]
+        if cc == 0.0:
+            continue
+        a = ei[s]
+        b = ej[s]
+        e0, e1, e2, length = _edge(x, a, b)
+        if length <= 0.0:
+            continue
+        inv = 1.0 / length
+        n0 = e0 * inv
+        n1 = e1 * inv
+        n2 = e2 * inv
+        rate = (((x[a, 0] - xp[a, 0]) - (x[b, 0] - xp[b, 0])) * n0
+                + ((x[a, 1] - xp[a, 1]) - (x[b, 1] - xp[b, 1])) * n1
+                + ((x[a, 2] - xp[a, 2]) - (x[b, 2] - xp[b, 2])) * n2)
+        dl = -(ka[s] * (length - l0[s]) + kb[s] * rate + cc * lam[s])
+        lam[s] += dl
+        _move(x, a, b, w[a] * dl, w[b] * dl, n0, n1, n2)
+
+
+def _xpbd_limits(x, ei, ej, w, limited, lmax, lo, hi):
+    """The strain limit's hard constraints ``lo`` to ``hi`` (see ``_xpbd_project``)."""
+    for q in range(lo, hi):
+        s = limited[q]
+        a = ei[s]
+        b = ej[s]
+        ws = w[a] + w[b]
+        if ws == 0.0:
+            continue
+        e0, e1, e2, length = _edge(x, a, b)
+        if length <= lmax[q]:
+            continue
+        dl = (lmax[q] - length) / (ws * length)
+        _move(x, a, b, w[a] * dl, w[b] * dl, e0, e1, e2)
+
+
+_springs_sweep = numba.njit(cache=True, fastmath=False, nogil=True, inline="always")(
+    _xpbd_springs) if HAVE_NUMBA else _xpbd_springs
+_limits_sweep = numba.njit(cache=True, fastmath=False, nogil=True, inline="always")(
+    _xpbd_limits) if HAVE_NUMBA else _xpbd_limits
+
+
+def _xpbd_project(x, xp, ei, ej, l0, ka, kb, kc, w, lam, passes, limited, lmax, tv, tp, tmax,
+                  cuts, lcuts):
     """``passes`` Gauss–Seidel passes over the springs as compliant distance constraints
     (XPBD): each spring's multiplier ``lam`` (zeroed here, accumulated over the passes) grows
     by ``Δλ = -(ka C + kb ∇C·(x - xp) + kc λ)`` with ``C = |x_a - x_b| - l0``, and each end
@@ -589,42 +635,22 @@ def _xpbd_project(x, xp, ei, ej, l0, ka, kb, kc, w, lam, passes, limited, lmax, 
     skipped). After the springs, each pass moves the springs ``limited`` (indices) longer
     than ``lmax`` back to it, as hard constraints (the strain limit), and then each tethered
     vertex ``tv`` farther than ``tmax`` from its pin ``tp`` back onto that sphere (long-range
-    attachments; the pin does not move)."""
+    attachments; the pin does not move).
+
+    The springs come in three runs, ``cuts = (0, c1, c2, m)``: those of two vertex-disjoint
+    parts of the mesh, swept side by side (two threads), then those between the parts; the
+    limited springs likewise at ``lcuts``. The parts are fixed by the model, not the thread
+    count, so a result is the same bits on one thread or two."""
     for s in range(ei.shape[0]):
         lam[s] = 0.0
     for _ in range(passes):
-        for s in range(ei.shape[0]):
-            cc = kc[s]
-            if cc == 0.0:
-                continue
-            a = ei[s]
-            b = ej[s]
-            e0, e1, e2, length = _edge(x, a, b)
-            if length <= 0.0:
-                continue
-            inv = 1.0 / length
-            n0 = e0 * inv
-            n1 = e1 * inv
-            n2 = e2 * inv
-            rate = (((x[a, 0] - xp[a, 0]) - (x[b, 0] - xp[b, 0])) * n0
-                    + ((x[a, 1] - xp[a, 1]) - (x[b, 1] - xp[b, 1])) * n1
-                    + ((x[a, 2] - xp[a, 2]) - (x[b, 2] - xp[b, 2])) * n2)
-            dl = -(ka[s] * (length - l0[s]) + kb[s] * rate + cc * lam[s])
-            lam[s] += dl
-            _move(x, a, b, w[a] * dl, w[b] * dl, n0, n1, n2)
-        for q in range(limited.shape[0]):
-            s = limited[q]
-            a = ei[s]
-            b = ej[s]
-            ws = w[a] + w[b]
-            if ws == 0.0:
-                continue
-            e0, e1, e2, length = _edge(x, a, b)
-            if length <= lmax[q]:
-                continue
-            dl = (lmax[q] - length) / (ws * length)
-            _move(x, a, b, w[a] * dl, w[b] * dl, e0, e1, e2)
-        for q in range(tv.shape[0]):
+        for part in prange(2):
+            _springs_sweep(x, xp, ei, ej, l0, ka, kb, kc, w, lam, cuts[part], cuts[part + 1])
+        _springs_sweep(x, xp, ei, ej, l0, ka, kb, kc, w, lam, cuts[2], cuts[3])
+        for part in prange(2):
+            _limits_sweep(x, ei, ej, w, limited, lmax, lcuts[part], lcuts[part + 1])
+        _limits_sweep(x, ei, ej, w, limited, lmax, lcuts[2], lcuts[3])
+        for q in prange(tv.shape[0]):
             a = tv[q]
             e0, e1, e2, length = _edge(x, a, tp[q])
             if length <= tmax[q]:
@@ -635,18 +661,18 @@ def _xpbd_project(x, xp, ei, ej, l0, ka, kb, kc, w, lam, passes, limited, lmax, 
             x[a, 2] = x[tp[q], 2] + f * e2
 
 
-xpbd_project = _jit(_xpbd_project) or _xpbd_project
+xpbd_project = _pjit(_xpbd_project)
 
 
 def _xpbd_steps(x, v, xp, steps, h, ei, ej, l0, ka, kb, kc, w, lam, base, drag, passes,
-                limited, lmax, tv, tp, tmax):
+                limited, lmax, tv, tp, tmax, cuts, lcuts):
     """``steps`` XPBD steps of ``h`` s on ``(x, v)`` in place (``xp``, ``lam``: scratch): each
     kicks the free vertices (``w > 0``) by the explicit acceleration ``base - drag v``,
     predicts ``x + h v``, projects the springs (``xpbd_project``) and sets ``v = (x - xp) /
     h``. Pinned vertices (``w = 0``, zero velocity) stay where they are."""
     n = x.shape[0]
     for _ in range(steps):
-        for i in range(n):
+        for i in prange(n):
             if w[i] > 0.0:
                 for c in range(3):
                     v[i, c] += h * (base[i, c] - drag[i] * v[i, c])
@@ -654,10 +680,10 @@ def _xpbd_steps(x, v, xp, steps, h, ei, ej, l0, ka, kb, kc, w, lam, base, drag, 
                 xp[i, c] = x[i, c]
                 x[i, c] += h * v[i, c]
         xpbd_project(x, xp, ei, ej, l0, ka, kb, kc, w, lam, passes, limited, lmax, tv, tp,
-                     tmax)
-        for i in range(n):
+                     tmax, cuts, lcuts)
+        for i in prange(n):
             for c in range(3):
                 v[i, c] = (x[i, c] - xp[i, c]) / h
 
 
-xpbd_steps = _jit(_xpbd_steps) or _xpbd_steps
+xpbd_steps = _pjit(_xpbd_steps)

@@ -108,7 +108,8 @@ def test_compiled_kernel_is_the_interpreted_one():
         try:
             fn(x, v, np.empty_like(x), 7, h, *args, np.zeros(len(integ._ei)), base, drag, 3,
                integ._limited, 0.9 * integ._lmax,   # tighter limits: some springs at them
-               integ._tethers[0], integ._tethers[1], 0.9 * integ._tethers[2])
+               integ._tethers[0], integ._tethers[1], 0.9 * integ._tethers[2],
+               integ._cuts, integ._lcuts)
         finally:
             if project is not None:
                 kernels.xpbd_project = saved
@@ -215,3 +216,29 @@ def test_tethers_leave_a_motion_within_them_alone():
             assert np.all(reach < longest)
         ends[tethers] = s.x
     np.testing.assert_array_equal(ends[True], ends[False])
+
+
+def test_the_sweep_is_the_same_bits_on_one_thread_or_two():
+    """The parallel sweep's two halves are fixed by the mesh, not the thread count: a frame
+    on one thread is the same bits as on two, and the halves share no vertex."""
+    from solvers.integrators.xpbd import two_halves
+
+    model = sheet(res=12, k=800.0, kd=0.2, gravity=G, drag=0.02, pins=[PinGroup([0, 11])])
+    integ = make_integrator("xpbd", model)
+    part = two_halves(model.mesh.rest, integ._ei, integ._ej)
+    sides = [set(integ._ei[part == p]) | set(integ._ej[part == p]) for p in (0, 1)]
+    assert sides[0] and sides[1] and not sides[0] & sides[1]
+    assert np.count_nonzero(part == 2) < len(part) / 4
+    if not kernels.HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    import numba
+
+    threads = numba.get_num_threads()
+    s0, out = perturbed(model), []
+    try:
+        for k in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
+            numba.set_num_threads(k)
+            out.append(make_integrator("xpbd", model).advance(s0, 1.0 / 480, 20).x)
+    finally:
+        numba.set_num_threads(threads)
+    np.testing.assert_array_equal(out[0], out[1])

@@ -44,6 +44,22 @@ def pin_tethers(model, slack: float):
             (1.0 + slack) * dist[keep])
 
 
+def two_halves(rest: np.ndarray, ei: np.ndarray, ej: np.ndarray) -> np.ndarray:
+    """Each spring's part of the parallel sweep: 0 or 1 where both its ends lie in that half
+    of the rest mesh (split at the median along its longest extent), 2 between the halves."""
+    n = len(rest)
+    side = np.zeros(n, np.int64)
+    if n:
+        axis = int(np.argmax(np.ptp(rest, axis=0)))
+        side[np.argsort(rest[:, axis], kind="stable")[n // 2:]] = 1
+    return np.where(side[ei] == side[ej], side[ei], 2)
+
+
+def _cuts(parts: np.ndarray) -> np.ndarray:
+    """``(0, c1, c2, m)``: where each part's run starts and ends in ``parts`` (sorted)."""
+    return np.concatenate([[0], np.cumsum(np.bincount(parts, minlength=3))]).astype(np.int64)
+
+
 class XPBD(Integrator):
     """XPBD: each step kicks the velocities by the explicit forces (every term but the spring
     sets: gravity, drag, wind, contact, bending hinges), predicts ``x̃ = x + h v``, makes
@@ -72,8 +88,9 @@ class XPBD(Integrator):
 
     Membranes (the continuum model) would be explicit here and are refused; bending hinges,
     wind and contact are explicit (their own step limits apply). A frame of many steps is
-    one compiled call on sheets of spring sets, gravity and air drag with fixed pins (the
-    sweep is serial: one thread); otherwise each step evaluates the explicit forces in numpy.
+    one compiled call on sheets of spring sets, gravity and air drag with fixed pins;
+    otherwise each step evaluates the explicit forces in numpy. The sweep takes the springs
+    of two halves of the mesh (``two_halves``) on two threads, then those between them.
 
     ``iterations`` (count, default 1): constraint passes a step. Counter ``n_iterations``.
     """
@@ -103,7 +120,14 @@ class XPBD(Integrator):
                              f"garment, or backward_euler / projective for the continuum "
                              f"model)")
         springs = model.springs
-        self._ei, self._ej, self._l0, self._ks, self._kd = spring_arrays(model)
+        arrays = spring_arrays(model)
+        # the sweep's order: the springs of two vertex-disjoint halves of the mesh (swept
+        # side by side), then those between them
+        part = two_halves(model.mesh.rest, arrays[0], arrays[1])
+        order = np.argsort(part, kind="stable")
+        self._cuts = _cuts(part[order])
+        self._ei, self._ej, self._l0, self._ks, self._kd = (np.ascontiguousarray(a[order])
+                                                            for a in arrays)
         self._w = np.where(model.free, 1.0 / model.mass, 0.0)
         self._others = tuple(t for t in model.terms if not isinstance(t, SpringSet))
         self._coefficients = (None, None, None, None)
@@ -112,9 +136,14 @@ class XPBD(Integrator):
         limit = float(self.opts["strain_limit"])
         flagged = {id(t) for t in model.strain_terms if isinstance(t, SpringSet)}
         starts = np.cumsum([0] + [len(t.l0) for t in springs])
-        self._limited = np.concatenate(
+        limited = np.concatenate(
             [np.arange(starts[k], starts[k + 1]) for k, t in enumerate(springs)
              if id(t) in flagged and limit > 0] or [np.zeros(0, np.int64)]).astype(np.int64)
+        position = np.empty_like(order)
+        position[order] = np.arange(len(order))
+        limited = np.sort(position[limited])    # in the sweep's order, so by part
+        self._limited = limited
+        self._lcuts = _cuts(part[order][limited])
         self._lmax = (1.0 + limit) * self._l0[self._limited]
         tethered = limit > 0 and bool(self.opts["tethers"])
         self._tethers = pin_tethers(model, limit) if tethered else _NO_TETHERS
@@ -154,7 +183,8 @@ class XPBD(Integrator):
         iterations = int(self.opts["iterations"])
         kernels.xpbd_project(x, s.x, self._ei, self._ej, self._l0,
                              *self._spring_coefficients(h), self._w, self._lam, iterations,
-                             self._limited, self._lmax, *self._tethers)
+                             self._limited, self._lmax, *self._tethers, self._cuts,
+                             self._lcuts)
         self.n_iterations += iterations
         return State(x, (x - s.x) / h, t)
 
@@ -169,7 +199,7 @@ class XPBD(Integrator):
         kernels.xpbd_steps(x, v, np.empty_like(x), int(n), float(h), self._ei, self._ej,
                            self._l0, *self._spring_coefficients(float(h)), self._w, self._lam,
                            base, drag, iterations, self._limited, self._lmax,
-                           *self._tethers)
+                           *self._tethers, self._cuts, self._lcuts)
         new = State(x, v, state.t + n * h)
         self.model.pins.apply(new.x, new.v, new.t)
         self.n_steps += n
