@@ -242,3 +242,19 @@ def test_the_sweep_is_the_same_bits_on_one_thread_or_two():
     finally:
         numba.set_num_threads(threads)
     np.testing.assert_array_equal(out[0], out[1])
+
+
+def test_no_tethers_where_pin_groups_may_move_apart():
+    """Two pin groups that move could pull apart, and tethers would then tear the cloth
+    between them (the stability study's pins pulled to 3x: strain 11.6): they are built only
+    where no pin moves or all pins are one group (which keeps their distances)."""
+    def away(sign):
+        return lambda t: np.array([sign * 0.5 * t, 0.0, 0.0])
+
+    two = sheet(res=5, gravity=G, pins=[PinGroup([0], motion=away(-1.0)),
+                                        PinGroup([4], motion=away(1.0))])
+    one = sheet(res=5, gravity=G, pins=[PinGroup([0, 4], motion=away(1.0))])
+    still = sheet(res=5, gravity=G, pins=[PinGroup([0]), PinGroup([4])])
+    assert len(make_integrator("xpbd", two)._tethers[0]) == 0
+    assert len(make_integrator("xpbd", one)._tethers[0]) == 23
+    assert len(make_integrator("xpbd", still)._tethers[0]) == 23

@@ -109,7 +109,8 @@ class XPBD(Integrator):
                "vertex farther from its nearest pin than (1 + strain_limit) times its shortest "
                "rest path along the springs back to that distance, so that a few passes "
                "cannot let the cloth overstretch at the pins; off with false or strain_limit "
-               "0."))
+               "0, and in shots whose pins move in more than one pin group (groups that move "
+               "apart would fight them)."))
 
     def __init__(self, model, monitor=None, **options):
         super().__init__(model, monitor, **options)
@@ -145,7 +146,11 @@ class XPBD(Integrator):
         self._limited = limited
         self._lcuts = _cuts(part[order][limited])
         self._lmax = (1.0 + limit) * self._l0[self._limited]
-        tethered = limit > 0 and bool(self.opts["tethers"])
+        # pin groups that move apart would fight the tethers (the cloth between them has to
+        # stretch; measured: pins pulled to 3x tore the sheet, strain 11.6): tethers only
+        # where every pin keeps its rest distance to the others (none moves, or one group)
+        rigid = not model.pins.moving or len(model.pins.groups) == 1
+        tethered = limit > 0 and bool(self.opts["tethers"]) and rigid
         self._tethers = pin_tethers(model, limit) if tethered else _NO_TETHERS
         self.n_iterations = 0
         # the whole-frame kernel: spring sets, gravity and air drag, fixed pins, nothing else
