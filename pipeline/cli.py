@@ -137,11 +137,15 @@ def _run(configs, out, overrides, resume, checkpoint_every, quiet):
 def _summary(shot, rep: dict, folder: Path) -> str:
     """``flag: 96 frames (95 simulated, 380 solver steps) in 4.20 s (22.6 frames/s), max strain
     0.1 -> outputs/flag`` (frames as users count them; frames simulated by this run; the
-    integrator's steps, substeps included, over the whole bake)."""
-    resumed = "" if rep["resumed_from"] is None else \
-        f", resumed after frame {rep['resumed_from']}"
-    return (f"{shot.name}: {rep['frames_baked']} frames ({rep['frames_stepped']} simulated"
-            f"{resumed}, {rep['work']['n_steps']:,} solver steps) in "
+    integrator's steps, substeps included). After a resume the run simulated only the frames
+    after its checkpoint, while the solver's counters cover the whole bake, and the line says
+    so: ``(3 simulated by this run, resumed after frame 4; 24 solver steps in the bake)``."""
+    if rep["resumed_from"] is None:
+        counts = f"{rep['frames_stepped']} simulated, {rep['work']['n_steps']:,} solver steps"
+    else:
+        counts = (f"{rep['frames_stepped']} simulated by this run, resumed after frame "
+                  f"{rep['resumed_from']}; {rep['work']['n_steps']:,} solver steps in the bake")
+    return (f"{shot.name}: {rep['frames_baked']} frames ({counts}) in "
             f"{rep['timings']['total']:.2f} s ({rep['frames_per_second']:.1f} frames/s), max "
             f"strain {rep['max_strain']:.3g} -> {folder}")
 

@@ -26,15 +26,19 @@ class State:
 
 @dataclass(frozen=True)
 class PinGroup:
-    """Vertices that follow their rest positions plus an optional translation ``motion(t)``.
+    """Vertices that follow their rest positions plus an optional displacement ``motion(t)``:
+    a translation (3,) m, or one (k, 3) per vertex.
 
     ``velocity(t)`` (m/s) may be given; otherwise it is taken by a central difference of the
     motion with a 1e-6 s step (exact for piecewise-linear motion away from its keys).
+    ``rigid``: the motion keeps the distances between the group's vertices (a translation, or
+    points bound to a rigid body); False where they may spread (points on a deforming body).
     """
 
     indices: np.ndarray
     motion: Motion | None = None
     velocity: Motion | None = None
+    rigid: bool = True
 
 
 class Projection(Protocol):
@@ -60,6 +64,9 @@ class Pins:
         self.rest = rest[self.indices].copy()
         self._slices = np.cumsum([0] + [len(i) for i in idx])
         self.moving = any(g.motion is not None for g in self.groups)
+        # the pins keep their distances to one another: none moves, or all move as one
+        # rigid group
+        self.rigid = not self.moving or (len(self.groups) == 1 and self.groups[0].rigid)
 
     def __len__(self):
         return len(self.indices)

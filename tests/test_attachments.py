@@ -93,6 +93,18 @@ def test_hard_attachments_follow_the_deforming_surface(tmp_path, lift):
     assert np.abs(frames[-1][free] - frames[0][free]).max() > 0.05   # the rest moved too
 
 
+def test_points_bound_to_a_deforming_body_are_not_a_rigid_pin_group(tmp_path):
+    """The body stretches, so its attached rows spread: the pins are not rigid, and XPBD
+    builds no tethers from them (they would hold the cloth to the rows' rest distances)."""
+    from solvers.integrators import make_integrator
+
+    path, _ = _shot(tmp_path, z=0.5)
+    scene = build_scene(load_config(path), str(path))
+    assert len(scene.model.pins.groups) == 1 and scene.model.pins.moving
+    assert not scene.model.pins.rigid
+    assert len(make_integrator("xpbd", scene.model)._tethers[0]) == 0
+
+
 def test_binding_on_a_rigid_collider_follows_its_transform():
     """On a rigid collider a point keeps its coordinates in the collider's frame."""
     def motion(t):

@@ -176,8 +176,8 @@ def test_tethers_are_the_shortest_rest_paths_to_the_nearest_pin():
         paths.append(0.25 * (np.maximum(a, b) - np.minimum(a, b))
                      + 0.25 * np.sqrt(2.0) * np.minimum(a, b))
     near = np.where(paths[0] <= paths[1], 0, 4)
-    tied = paths[0] != paths[1]            # a vertex midway may go to either
-    np.testing.assert_array_equal(pin[tied], near[tied])
+    clear = paths[0] != paths[1]           # a vertex midway may go to either
+    np.testing.assert_array_equal(pin[clear], near[clear])
     np.testing.assert_allclose(longest, 1.1 * np.minimum(*paths), rtol=1e-12)
 
 
@@ -229,14 +229,21 @@ def test_the_sweep_is_the_same_bits_on_one_thread_or_two():
     sides = [set(integ._ei[part == p]) | set(integ._ej[part == p]) for p in (0, 1)]
     assert sides[0] and sides[1] and not sides[0] & sides[1]
     assert np.count_nonzero(part == 2) < len(part) / 4
+    # the sweep runs the springs half by half, interface last, where its cuts say
+    assert np.all(np.diff(part) >= 0)
+    np.testing.assert_array_equal(integ._cuts, np.concatenate([[0], np.cumsum(
+        np.bincount(part, minlength=3))]))
     if not kernels.HAVE_NUMBA:
         pytest.skip("numba not installed")
     import numba
 
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("numba has one thread here")
+
     threads = numba.get_num_threads()
     s0, out = perturbed(model), []
     try:
-        for k in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
+        for k in (1, 2):
             numba.set_num_threads(k)
             out.append(make_integrator("xpbd", model).advance(s0, 1.0 / 480, 20).x)
     finally:
@@ -247,7 +254,7 @@ def test_the_sweep_is_the_same_bits_on_one_thread_or_two():
 def test_no_tethers_where_pin_groups_may_move_apart():
     """Two pin groups that move could pull apart, and tethers would then tear the cloth
     between them (the stability study's pins pulled to 3x: strain 11.6): they are built only
-    where no pin moves or all pins are one group (which keeps their distances)."""
+    where no pin moves or all pins are one rigid group (which keeps their distances)."""
     def away(sign):
         return lambda t: np.array([sign * 0.5 * t, 0.0, 0.0])
 
@@ -258,3 +265,28 @@ def test_no_tethers_where_pin_groups_may_move_apart():
     assert len(make_integrator("xpbd", two)._tethers[0]) == 0
     assert len(make_integrator("xpbd", one)._tethers[0]) == 23
     assert len(make_integrator("xpbd", still)._tethers[0]) == 23
+    # one group whose vertices move apart (points bound to a deforming body) gets none
+    spread = sheet(res=5, gravity=G, pins=[PinGroup(
+        [0, 4], motion=lambda t: np.array([[-0.5 * t, 0, 0], [0.5 * t, 0, 0]]), rigid=False)])
+    assert len(make_integrator("xpbd", spread)._tethers[0]) == 0
+
+
+def test_a_pair_joined_by_two_springs_is_one_edge_of_its_shortest_rest_length():
+    """Where two spring sets join the same pair of vertices (a bend spring over a structural
+    edge), the tether's path takes the shorter spring once: along a chain of 0.2 m links,
+    with a second set over the same links at 0.3 m, the path to vertex i is 0.2 i m (the
+    links' lengths summed pair by pair would give 0.5 i)."""
+    from solvers.integrators.xpbd import pin_tethers
+
+    n = 5
+    rest = np.zeros((n, 3))
+    rest[:, 0] = np.arange(n) * 0.2
+    links = np.array([[i, i + 1] for i in range(n - 1)])
+    terms = (SpringSet.at_rest("near", links, rest, 100.0, 0.0),
+             SpringSet("long", links[:, ::-1], np.full(n - 1, 0.3), 100.0, 0.0, n))
+    model = ClothModel(TriMesh(rest, np.array([[0, 1, 2]])), np.full(n, 0.01), terms,
+                       Pins(rest, [PinGroup([0])]))
+    vertex, pin, longest = pin_tethers(model, 0.1)
+    np.testing.assert_array_equal(vertex, np.arange(1, n))
+    np.testing.assert_array_equal(pin, 0)
+    np.testing.assert_allclose(longest, 1.1 * 0.2 * np.arange(1, n), rtol=1e-12)

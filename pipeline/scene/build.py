@@ -212,7 +212,7 @@ def _attachments(cfg: ShotConfig, requests, rest: np.ndarray, n: int, meshes: Me
         if att.stiffness is None:
             start = rest[idx]
             groups.append(PinGroup(idx, lambda t, b=binding, p=start: b.positions(t) - p,
-                                   binding.velocities))
+                                   binding.velocities, rigid=not binding.deforming))
         else:
             terms.append(AttachmentSpring(idx, att.stiffness, binding.positions,
                                           binding.velocities, n))

@@ -35,6 +35,13 @@ def pin_tethers(model, slack: float):
         return _NO_TETHERS
     ei, ej, l0, _, _ = spring_arrays(model)
     n = model.n
+    # one edge per vertex pair, the shortest of its springs (a bend spring can join the same
+    # pair as a structural one; a sparse matrix would add their lengths)
+    lo, hi = np.minimum(ei, ej), np.maximum(ei, ej)
+    order = np.lexsort((l0, hi, lo))
+    key = lo[order] * n + hi[order]
+    first = order[np.concatenate([[True], key[1:] != key[:-1]])] if len(key) else order
+    ei, ej, l0 = lo[first], hi[first], l0[first]
     graph = coo_matrix((np.concatenate([l0, l0]), (np.concatenate([ei, ej]),
                                                     np.concatenate([ej, ei]))),
                        shape=(n, n)).tocsr()
@@ -109,8 +116,8 @@ class XPBD(Integrator):
                "vertex farther from its nearest pin than (1 + strain_limit) times its shortest "
                "rest path along the springs back to that distance, so that a few passes "
                "cannot let the cloth overstretch at the pins; off with false or strain_limit "
-               "0, and in shots whose pins move in more than one pin group (groups that move "
-               "apart would fight them)."))
+               "0, and in shots whose pins may move apart (moving pins in more than one pin "
+               "group, or bound to a deforming body): the tethers would fight them."))
 
     def __init__(self, model, monitor=None, **options):
         super().__init__(model, monitor, **options)
@@ -148,9 +155,8 @@ class XPBD(Integrator):
         self._lmax = (1.0 + limit) * self._l0[self._limited]
         # pin groups that move apart would fight the tethers (the cloth between them has to
         # stretch; measured: pins pulled to 3x tore the sheet, strain 11.6): tethers only
-        # where every pin keeps its rest distance to the others (none moves, or one group)
-        rigid = not model.pins.moving or len(model.pins.groups) == 1
-        tethered = limit > 0 and bool(self.opts["tethers"]) and rigid
+        # where every pin keeps its rest distance to the others (none moves, or one rigid group)
+        tethered = limit > 0 and bool(self.opts["tethers"]) and model.pins.rigid
         self._tethers = pin_tethers(model, limit) if tethered else _NO_TETHERS
         self.n_iterations = 0
         # the whole-frame kernel: spring sets, gravity and air drag, fixed pins, nothing else
