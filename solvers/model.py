@@ -64,9 +64,11 @@ class Pins:
         self.rest = rest[self.indices].copy()
         self._slices = np.cumsum([0] + [len(i) for i in idx])
         self.moving = any(g.motion is not None for g in self.groups)
-        # the pins keep their distances to one another: none moves, or all move as one
-        # rigid group
-        self.rigid = not self.moving or (len(self.groups) == 1 and self.groups[0].rigid)
+        # the pins keep their distances to one another: none moves, or every group moves by
+        # one and the same rigid motion (one group, or groups given the same motion object)
+        self.rigid = not self.moving or (
+            all(g.rigid and g.motion is not None for g in self.groups)
+            and len({id(g.motion) for g in self.groups}) == 1)
 
     def __len__(self):
         return len(self.indices)

@@ -271,6 +271,30 @@ def test_no_tethers_where_pin_groups_may_move_apart():
     assert len(make_integrator("xpbd", spread)._tethers[0]) == 0
 
 
+@pytest.mark.parametrize("second, tethered", [("[0.2, 0, 0]", True), ("[0, 0.2, 0]", False)])
+def test_pin_entries_with_one_motion_move_as_one(tmp_path, second, tethered):
+    """Two pin entries of a shot given the same keyframes share one motion, so the pins keep
+    their distances and XPBD ties the cloth to them; with different keyframes they may pull
+    apart, and it does not."""
+    from models import sheet_shot
+
+    from pipeline.config import load_config
+    from pipeline.scene.build import build_scene
+
+    def moved(to):
+        return f"motion: {{translate: {{keys: [[1, [0, 0, 0]], [6, {to}]]}}}}"
+
+    text = sheet_shot("moved", 5, integrator="xpbd").replace(
+        "- corner: [x_min, y_min]", "- {corner: [x_min, y_min], " + moved("[0.2, 0, 0]") + "}"
+    ).replace("- corner: [x_max, y_min]", "- {corner: [x_max, y_min], " + moved(second) + "}")
+    path = tmp_path / "moved.yaml"
+    path.write_text(text)
+    model = build_scene(load_config(path), str(path)).model
+    assert len(model.pins.groups) == 2 and model.pins.moving
+    assert model.pins.rigid is tethered
+    assert len(make_integrator("xpbd", model)._tethers[0]) == (23 if tethered else 0)
+
+
 def test_a_pair_joined_by_two_springs_is_one_edge_of_its_shortest_rest_length():
     """Where two spring sets join the same pair of vertices (a bend spring over a structural
     edge), the tether's path takes the shorter spring once: along a chain of 0.2 m links,

@@ -240,9 +240,13 @@ def _map_factor(g: GarmentConfig, src: GarmentSource, prop: str, elements: np.nd
     return weight_map(name, src.selectable)[elements].mean(axis=1)
 
 
-def _pins(g: GarmentConfig, src: GarmentSource, offset: int, cfg: ShotConfig):
+def _pins(g: GarmentConfig, src: GarmentSource, offset: int, cfg: ShotConfig,
+          motions: list):
     """(hard PinGroups, soft-pin terms, hard local indices) of one garment. A vertex named
-    by two pin entries follows the first that pins it exactly, else the first soft one."""
+    by two pin entries follows the first that pins it exactly, else the first soft one.
+    ``motions``: (motion config, Translation) pairs of the shot so far; entries with equal
+    motions share one Translation, so that the solver sees the pins move as one (XPBD's
+    tethers need that)."""
     hard_groups, soft_terms, hard_all, soft_seen = [], [], [], []
     for pin in g.pins:
         idx = select_vertices(pin, src.selectable)   # not empty, in range: checked
@@ -256,8 +260,12 @@ def _pins(g: GarmentConfig, src: GarmentSource, offset: int, cfg: ShotConfig):
         idx = np.setdiff1d(idx, taken)
         keep = ~np.isin(soft, np.concatenate([taken, idx] + soft_seen))
         soft, k = soft[keep], k[keep]
-        tr = (make_translation(pin.motion, cfg.frames.start, cfg.fps)
-              if pin.motion is not None else None)
+        tr = None
+        if pin.motion is not None:
+            tr = next((t for m, t in motions if m == pin.motion), None)
+            if tr is None:
+                tr = make_translation(pin.motion, cfg.frames.start, cfg.fps)
+                motions.append((pin.motion, tr))
         if len(idx):
             hard_all.append(idx)
             hard_groups.append(PinGroup(idx + offset, tr, None if tr is None else tr.velocity))
@@ -430,6 +438,7 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
     up_axis, mpu, warnings = _cache_frame(cfg, sources)
     parts, rests, tris, quads, uvs, masses, pins = [], [], [], [], [], [], []
     attach: list = []
+    motions: list = []
     springs: dict[str, list] = {name: [] for name in SPRING_SETS}
     continuum: list[ForceTerm] = []
     tethers: list[ForceTerm] = []
@@ -440,7 +449,7 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
         if warning:
             warnings.append(warning)
         mass = _vertex_masses(g, src)
-        hard, soft, pinned = _pins(g, src, offset, cfg)
+        hard, soft, pinned = _pins(g, src, offset, cfg, motions)
         pins += hard
         tethers += soft
         for att in g.attachments:
