@@ -275,7 +275,7 @@ def test_no_tethers_where_pin_groups_may_move_apart():
 def test_pin_entries_with_one_motion_move_as_one(tmp_path, second, tethered):
     """Two pin entries of a shot given the same keyframes share one motion, so the pins keep
     their distances and XPBD ties the cloth to them; with different keyframes they may pull
-    apart, and it does not."""
+    apart, and it does not (and the shot's warnings say so)."""
     from models import sheet_shot
 
     from pipeline.config import load_config
@@ -289,10 +289,13 @@ def test_pin_entries_with_one_motion_move_as_one(tmp_path, second, tethered):
     ).replace("- corner: [x_max, y_min]", "- {corner: [x_max, y_min], " + moved(second) + "}")
     path = tmp_path / "moved.yaml"
     path.write_text(text)
-    model = build_scene(load_config(path), str(path)).model
+    scene = build_scene(load_config(path), str(path))
+    model = scene.model
     assert len(model.pins.groups) == 2 and model.pins.moving
     assert model.pins.rigid is tethered
     assert len(make_integrator("xpbd", model)._tethers[0]) == (23 if tethered else 0)
+    # and the shot warns where it gets none
+    assert any("no tethers" in w for w in scene.warnings) is not tethered
 
 
 def test_a_pair_joined_by_two_springs_is_one_edge_of_its_shortest_rest_length():

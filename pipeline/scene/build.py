@@ -514,9 +514,9 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
                                                             source, meshes, colliders)
         terms.extend(extra)
     model = ClothModel(merged, mass, tuple(terms), pin_set, projections)
-    advice = _implicit_auto_advice(cfg, model)
-    if advice:
-        warnings.append(advice)
+    for advice in (_implicit_auto_advice(cfg, model), _tether_advice(cfg, model)):
+        if advice:
+            warnings.append(advice)
     return Scene(cfg, model, tuple(parts), wind, collider_infos, str(source),
                  tuple(warnings), up_axis, mpu)
 
@@ -538,6 +538,21 @@ def _implicit_auto_advice(cfg: ShotConfig, model: ClothModel) -> str | None:
     return (f"substeps: auto with {cfg.integrator.name}: keeping {tolerance:g} m by halving "
             f"implicit steps can take hundreds to thousands of linear solves a frame on this "
             f"cloth; integrator.name: auto would choose {why}")
+
+
+def _tether_advice(cfg: ShotConfig, model: ClothModel) -> str | None:
+    """A warning where xpbd would build tethers but the pins may move apart (moving pins in
+    more than one pin group with different motions, or bound to a deforming body): without
+    them a pass or two a step can leave the cloth overstretched near the pins."""
+    if cfg.integrator.name != "xpbd" or model.pins.rigid:
+        return None
+    opts = cfg.integrator.options()
+    if not opts.get("tethers") or not opts.get("strain_limit"):
+        return None
+    return ("xpbd: no tethers in this shot: its pins may move apart (moving pins in more than "
+            "one pin group with different motions, or bound to a deforming body), and tethers "
+            "would fight them; at few passes a step the cloth can overstretch near the pins "
+            "(raise integrator.iterations or the substeps)")
 
 
 __all__ = ["Scene", "GarmentPart", "build_scene"]
