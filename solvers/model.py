@@ -31,14 +31,24 @@ class PinGroup:
 
     ``velocity(t)`` (m/s) may be given; otherwise it is taken by a central difference of the
     motion with a 1e-6 s step (exact for piecewise-linear motion away from its keys).
-    ``rigid``: the motion keeps the distances between the group's vertices (a translation, or
-    points bound to a rigid body); False where they may spread (points on a deforming body).
+    ``rigid``: whether the motion keeps the distances between the group's vertices (points
+    bound to a rigid body: True; to a deforming body: False); None (the default) infers it: a
+    motion that returns one 3-vector is a translation, one that returns a row per vertex may
+    spread them.
     """
 
     indices: np.ndarray
     motion: Motion | None = None
     velocity: Motion | None = None
-    rigid: bool = True
+    rigid: bool | None = None
+
+    def keeps_distances(self) -> bool:
+        """Whether the group's vertices keep their distances to one another (``rigid``)."""
+        if self.motion is None:
+            return True
+        if self.rigid is not None:
+            return bool(self.rigid)
+        return np.ndim(self.motion(0.0)) == 1
 
 
 class Projection(Protocol):
@@ -67,7 +77,7 @@ class Pins:
         # the pins keep their distances to one another: none moves, or every group moves by
         # one and the same rigid motion (one group, or groups given the same motion object)
         self.rigid = not self.moving or (
-            all(g.rigid and g.motion is not None for g in self.groups)
+            all(g.motion is not None and g.keeps_distances() for g in self.groups)
             and len({id(g.motion) for g in self.groups}) == 1)
 
     def __len__(self):

@@ -105,6 +105,44 @@ def test_points_bound_to_a_deforming_body_are_not_a_rigid_pin_group(tmp_path):
     assert len(make_integrator("xpbd", scene.model)._tethers[0]) == 0
 
 
+BALL = """shot: held
+fps: 24
+frames: {{start: 1, end: 6}}
+integrator: {{name: xpbd}}
+garments:
+  - name: patch
+    grid: {{size: [0.4, 0.4], resolution: [5, 5], origin: [-0.2, -0.2, 0.3], plane: xy}}
+    material: {{preset: cotton}}
+    attachments:
+      - {{collider: ball, indices: [0]}}
+      - {{collider: ball, indices: [4]}}
+colliders:
+  - {{name: ball, type: sphere, center: [0, 0, 0], radius: 0.29{motion}}}
+outputs: [npz]
+"""
+
+
+@pytest.mark.parametrize("motion", ["", ", motion: {translate: {keys: [[1, [0, 0, 0]], "
+                                        "[6, [0.1, 0, 0]]]}}"])
+def test_attachments_to_one_rigid_body_are_one_rigid_pin_group(tmp_path, motion):
+    """Two hard attachments to one sphere are one pin group: fixed where the sphere stands
+    still, moved by its transform where it moves; either way the pins keep their distances,
+    so XPBD ties the cloth to them and the shot has no tether warning."""
+    from solvers.integrators import make_integrator
+
+    path = tmp_path / "held.yaml"
+    path.write_text(BALL.format(motion=motion))
+    scene = build_scene(load_config(path), str(path))
+    pins = scene.model.pins
+    assert len(pins.groups) == 1 and sorted(pins.indices) == [0, 4]
+    assert pins.moving is bool(motion) and pins.rigid
+    assert len(make_integrator("xpbd", scene.model)._tethers[0]) == 23
+    assert not any("no tethers" in w for w in scene.warnings)
+    if motion:
+        np.testing.assert_allclose(pins.positions(5 / 24) - pins.rest, [[0.1, 0, 0]] * 2,
+                                   atol=1e-12)
+
+
 def test_binding_on_a_rigid_collider_follows_its_transform():
     """On a rigid collider a point keeps its coordinates in the collider's frame."""
     def motion(t):

@@ -298,6 +298,29 @@ def test_pin_entries_with_one_motion_move_as_one(tmp_path, second, tethered):
     assert any("no tethers" in w for w in scene.warnings) is not tethered
 
 
+@pytest.mark.parametrize("integrator", ["{name: xpbd}", "{name: xpbd, tethers: false}",
+                                        "{name: xpbd, strain_limit: 0}", "{name: leapfrog}"])
+def test_the_tether_warning_only_where_tethers_were_asked(tmp_path, integrator):
+    """One corner moved, the other fixed: the pins may move apart. The shot warns that it has
+    no tethers only where xpbd would have built them: not with tethers off, with no strain
+    limit, or under another integrator."""
+    from models import sheet_shot
+
+    from pipeline.config import load_config
+    from pipeline.scene.build import build_scene
+
+    text = sheet_shot("apart", 5, integrator="xpbd").replace(
+        "- corner: [x_min, y_min]",
+        "- {corner: [x_min, y_min], motion: {translate: [0.1, 0, 0]}}").replace(
+        "{name: xpbd}", integrator)
+    path = tmp_path / "apart.yaml"
+    path.write_text(text)
+    scene = build_scene(load_config(path), str(path))
+    assert scene.model.pins.moving and not scene.model.pins.rigid
+    warned = any("no tethers" in w for w in scene.warnings)
+    assert warned is (integrator == "{name: xpbd}")
+
+
 def test_a_pair_joined_by_two_springs_is_one_edge_of_its_shortest_rest_length():
     """Where two spring sets join the same pair of vertices (a bend spring over a structural
     edge), the tether's path takes the shorter spring once: along a chain of 0.2 m links,
@@ -309,8 +332,8 @@ def test_a_pair_joined_by_two_springs_is_one_edge_of_its_shortest_rest_length():
     rest = np.zeros((n, 3))
     rest[:, 0] = np.arange(n) * 0.2
     links = np.array([[i, i + 1] for i in range(n - 1)])
-    terms = (SpringSet.at_rest("near", links, rest, 100.0, 0.0),
-             SpringSet("long", links[:, ::-1], np.full(n - 1, 0.3), 100.0, 0.0, n))
+    terms = (SpringSet("long", links[:, ::-1], np.full(n - 1, 0.3), 100.0, 0.0, n),
+             SpringSet.at_rest("near", links, rest, 100.0, 0.0))
     model = ClothModel(TriMesh(rest, np.array([[0, 1, 2]])), np.full(n, 0.01), terms,
                        Pins(rest, [PinGroup([0])]))
     vertex, pin, longest = pin_tethers(model, 0.1)

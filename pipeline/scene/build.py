@@ -200,22 +200,32 @@ def _attachments(cfg: ShotConfig, requests, rest: np.ndarray, n: int, meshes: Me
                  source: str):
     """Pin groups (hard attachments), spring terms (weighted ones) and the solver colliders,
     for ``requests`` of (merged vertex indices, AttachmentConfig): each vertex bound at the
-    first frame (t = 0) to its collider (``solvers.attachments.SurfaceBinding``)."""
+    first frame (t = 0) to its collider (``solvers.attachments.SurfaceBinding``). The hard
+    attachments to one collider are one pin group, fixed where the collider does not move,
+    and rigid (their distances kept) unless it deforms."""
     from pipeline.scene.colliders import make_colliders
     from solvers.attachments import AttachmentSpring, SurfaceBinding
 
     colliders = make_colliders(cfg, meshes, source)
     by_name = {c.name: col for c, col in zip(cfg.colliders, colliders, strict=True)}
-    groups, terms = [], []
+    hard: dict[str, list[np.ndarray]] = {}
+    terms = []
     for idx, att in requests:
-        binding = SurfaceBinding(by_name[att.collider], rest[idx], 0.0)
         if att.stiffness is None:
-            start = rest[idx]
-            groups.append(PinGroup(idx, lambda t, b=binding, p=start: b.positions(t) - p,
-                                   binding.velocities, rigid=not binding.deforming))
-        else:
-            terms.append(AttachmentSpring(idx, att.stiffness, binding.positions,
-                                          binding.velocities, n))
+            hard.setdefault(att.collider, []).append(idx)
+            continue
+        binding = SurfaceBinding(by_name[att.collider], rest[idx], 0.0)
+        terms.append(AttachmentSpring(idx, att.stiffness, binding.positions,
+                                      binding.velocities, n))
+    groups = []
+    for name, parts in hard.items():
+        idx, collider = np.concatenate(parts), by_name[name]
+        if not collider.moving:
+            groups.append(PinGroup(idx))
+            continue
+        binding = SurfaceBinding(collider, rest[idx], 0.0)
+        groups.append(PinGroup(idx, lambda t, b=binding, p=rest[idx]: b.positions(t) - p,
+                               binding.velocities, rigid=not binding.deforming))
     return groups, terms, colliders
 
 
@@ -541,18 +551,18 @@ def _implicit_auto_advice(cfg: ShotConfig, model: ClothModel) -> str | None:
 
 
 def _tether_advice(cfg: ShotConfig, model: ClothModel) -> str | None:
-    """A warning where xpbd would build tethers but the pins may move apart (moving pins in
-    more than one pin group with different motions, or bound to a deforming body): without
+    """A warning where xpbd would build tethers but the pins may move apart (pin entries with
+    different motions, a moving and a fixed one, or pins bound to a deforming body): without
     them a pass or two a step can leave the cloth overstretched near the pins."""
     if cfg.integrator.name != "xpbd" or model.pins.rigid:
         return None
     opts = cfg.integrator.options()
     if not opts.get("tethers") or not opts.get("strain_limit"):
         return None
-    return ("xpbd: no tethers in this shot: its pins may move apart (moving pins in more than "
-            "one pin group with different motions, or bound to a deforming body), and tethers "
-            "would fight them; at few passes a step the cloth can overstretch near the pins "
-            "(raise integrator.iterations or the substeps)")
+    return ("xpbd: no tethers in this shot: its pins may move apart (pin entries with "
+            "different motions, a moving and a fixed one, or pins bound to a deforming body), "
+            "and tethers would fight them; at few passes a step the cloth can overstretch "
+            "near the pins (raise integrator.iterations or the substeps)")
 
 
 __all__ = ["Scene", "GarmentPart", "build_scene"]

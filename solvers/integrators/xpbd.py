@@ -116,8 +116,8 @@ class XPBD(Integrator):
                "vertex farther from its nearest pin than (1 + strain_limit) times its shortest "
                "rest path along the springs back to that distance, so that a few passes "
                "cannot let the cloth overstretch at the pins; off with false or strain_limit "
-               "0, and in shots whose pins may move apart (moving pins in more than one pin "
-               "group, or bound to a deforming body): the tethers would fight them."))
+               "0, and in shots whose pins may move apart (pin groups with different "
+               "motions, or bound to a deforming body): the tethers would fight them."))
 
     def __init__(self, model, monitor=None, **options):
         super().__init__(model, monitor, **options)
