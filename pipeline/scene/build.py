@@ -41,6 +41,7 @@ from solvers.integrators import (
     make_integrator,
 )
 from solvers.integrators.adaptive import SubstepController
+from solvers.integrators.xpbd import tethers_asked
 from solvers.mesh import TriMesh, interior_hinges, mesh_springs, seam_hinges, vertex_areas
 from solvers.model import ClothModel, PinGroup, Pins
 from solvers.monitor import StabilityMonitor
@@ -556,8 +557,7 @@ def _tether_advice(cfg: ShotConfig, model: ClothModel) -> str | None:
     them a pass or two a step can leave the cloth overstretched near the pins."""
     if cfg.integrator.name != "xpbd" or model.pins.rigid:
         return None
-    opts = cfg.integrator.options()
-    if not opts.get("tethers") or not opts.get("strain_limit"):
+    if not tethers_asked(cfg.integrator.options()):
         return None
     return ("xpbd: no tethers in this shot: its pins may move apart (pin entries with "
             "different motions, a moving and a fixed one, or pins bound to a deforming body), "

@@ -26,6 +26,13 @@ from .options import STRAIN_LIMIT, Option, declare
 _NO_TETHERS = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
 
 
+def tethers_asked(opts) -> bool:
+    """Whether xpbd's options (``tethers``, ``strain_limit``) ask for tethers: they are on and
+    the strain limit, their slack, is above 0. They are built where the pins also keep their
+    distances (``Pins.rigid``)."""
+    return bool(opts["tethers"]) and float(opts["strain_limit"]) > 0
+
+
 def pin_tethers(model, slack: float):
     """``(vertex, pin, longest)``: each free vertex that a path of springs joins to a pin, the
     nearest pin along the springs' rest lengths (Dijkstra from the pins), and ``(1 + slack)``
@@ -156,7 +163,7 @@ class XPBD(Integrator):
         # pin groups that move apart would fight the tethers (the cloth between them has to
         # stretch; measured: pins pulled to 3x tore the sheet, strain 11.6): tethers only
         # where every pin keeps its rest distance to the others (none moves, or one rigid group)
-        tethered = limit > 0 and bool(self.opts["tethers"]) and model.pins.rigid
+        tethered = tethers_asked(self.opts) and model.pins.rigid
         self._tethers = pin_tethers(model, limit) if tethered else _NO_TETHERS
         self.n_iterations = 0
         # the whole-frame kernel: spring sets, gravity and air drag, fixed pins, nothing else
