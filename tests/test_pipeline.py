@@ -229,3 +229,51 @@ def test_unconverged_solves_are_reported_never_silent(small, tmp_path):
     assert "warning: small: 5 of 5 steps did not reach the solver tolerance" in r.stderr
     rep = json.loads((out / "small" / "report.json").read_text())
     assert rep["work"]["n_unconverged"] == 5 and rep["warnings"]
+
+
+INSIDE = """shot: inside
+fps: 24
+frames: {{start: 1, end: 3}}
+integrator: {{name: backward_euler}}
+garments:
+  - name: sheet
+    grid: {{size: [1.0, 1.0], resolution: [11, 11], origin: [-0.5, -0.5, 0.0], plane: xy}}
+    material: {{preset: cotton}}
+    pins:
+      - corner: [x_min, y_min]
+colliders:
+  - {{name: ball, type: sphere, center: [0, 0, {z}], radius: 0.15}}
+outputs: [npz]
+"""
+
+
+def test_cloth_that_starts_inside_a_collider_is_a_warning_before_the_bake(tmp_path):
+    """A sheet through a ball: the free vertices closer than its radius to its centre start
+    inside, the deepest the radius less its centre's height above the sheet (130 mm); the
+    warning says how many and how deep. Why it warns: the first step puts them back on the
+    surface however short it is. As the step shrinks, the strain after it tends to that of
+    the push alone (each inside vertex moved radially onto the sphere: 0.90), not to 0, so
+    no substep count avoids it. A ball clear of the sheet gives no warning."""
+    from solvers.integrators import make_integrator
+
+    path = tmp_path / "inside.yaml"
+    path.write_text(INSIDE.format(z=0.02))
+    scene = build_scene(load_config(path), str(path))
+    model = scene.model
+    centre, radius = np.array([0.0, 0.0, 0.02]), 0.15
+    d = model.mesh.rest - centre
+    r = np.linalg.norm(d, axis=1)
+    inside = (r < radius) & model.free
+    assert np.count_nonzero(inside) == 9               # the centre and its eight neighbours
+    assert any(w.startswith("9 cloth vertices start inside collider 'ball' (up to 130 mm "
+                            "deep)") for w in scene.warnings), scene.warnings
+    pushed = model.mesh.rest.copy()
+    pushed[inside] = centre + radius * d[inside] / r[inside, None]
+    push = model.max_strain(pushed)
+    assert push > 0.85
+    for name in ("backward_euler", "leapfrog"):
+        s = make_integrator(name, model).step(model.initial_state(), 1e-5)
+        assert abs(model.max_strain(s.x) - push) < 1e-3 * push, name
+    path.write_text(INSIDE.format(z=0.2))
+    assert not any("inside collider" in w for w in build_scene(load_config(path),
+                                                                 str(path)).warnings)

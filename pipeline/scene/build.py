@@ -525,7 +525,8 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
                                                             source, meshes, colliders)
         terms.extend(extra)
     model = ClothModel(merged, mass, tuple(terms), pin_set, projections)
-    for advice in (_implicit_auto_advice(cfg, model), _tether_advice(cfg, model)):
+    for advice in (_implicit_auto_advice(cfg, model), _tether_advice(cfg, model),
+                   *_inside_advice(model, collider_infos)):
         if advice:
             warnings.append(advice)
     return Scene(cfg, model, tuple(parts), wind, collider_infos, str(source),
@@ -549,6 +550,27 @@ def _implicit_auto_advice(cfg: ShotConfig, model: ClothModel) -> str | None:
     return (f"substeps: auto with {cfg.integrator.name}: keeping {tolerance:g} m by halving "
             f"implicit steps can take hundreds to thousands of linear solves a frame on this "
             f"cloth; integrator.name: auto would choose {why}")
+
+
+def _inside_advice(model: ClothModel, infos) -> list[str]:
+    """A warning for each collider that free cloth vertices start inside (signed distance
+    below 0 at t = 0): the first step puts them back on its surface at once, whatever the
+    step, and the springs around them stretch by as much (measured: a scarf started up to 72 mm
+    into a head, strain 3.5-4.7 after the first step at 1/96 s to 1/3840 s, a divergence at
+    every substep count under xpbd), so the user should hear it before the bake."""
+    out = []
+    x = model.initial_state().x[model.free]
+    for info in infos:
+        if info.distance is None or not len(x):
+            continue
+        phi = np.asarray(info.distance(x, 0.0))
+        inside = phi < 0.0
+        if inside.any():
+            out.append(f"{int(inside.sum())} cloth vertices start inside collider "
+                       f"'{info.name}' (up to {1000 * float(-phi.min()):.3g} mm deep): the "
+                       f"first step puts them back on its surface at once, and the cloth around "
+                       f"them stretches as much, at any step; place the garment outside it")
+    return out
 
 
 def _tether_advice(cfg: ShotConfig, model: ClothModel) -> str | None:
