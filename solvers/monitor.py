@@ -21,13 +21,16 @@ class DivergenceError(RuntimeError):
     suggested_dt : a step (s) that should be stable, or None where no step is (explicit Euler
         on undamped springs).
     advice : one sentence for the user.
+    cause : None where the step is to blame, else what is (``"starts_inside"``: cloth that
+        starts inside a collider, which no step helps).
     """
 
     def __init__(self, step: int, time: float, kind: str, reason: str, max_strain: float,
-                 dt: float, suggested_dt: float | None, advice: str = ""):
+                 dt: float, suggested_dt: float | None, advice: str = "",
+                 cause: str | None = None):
         self.step, self.time, self.kind, self.reason = step, time, kind, reason
         self.max_strain, self.dt = max_strain, dt
-        self.suggested_dt, self.advice = suggested_dt, advice
+        self.suggested_dt, self.advice, self.cause = suggested_dt, advice, cause
         hint = (f"; try a step of at most {suggested_dt:.3g} s" if suggested_dt
                 else "")
         super().__init__(

@@ -277,3 +277,37 @@ def test_cloth_that_starts_inside_a_collider_is_a_warning_before_the_bake(tmp_pa
     path.write_text(INSIDE.format(z=0.2))
     assert not any("inside collider" in w for w in build_scene(load_config(path),
                                                                  str(path)).warnings)
+
+
+def test_a_first_step_divergence_from_cloth_inside_a_collider_blames_it_not_the_step(tmp_path):
+    """A ball of 0.25 m through the sheet: 21 free vertices start inside, and the push that
+    puts them on its surface strains the springs at the patch's rim by 2.17 on its own (each
+    moved radially onto the sphere), above the monitor's limit of 1, so the first step
+    diverges at 4 and at 256 substeps a frame (measured: strain 1.48 and 1.64, rising towards
+    the push's as the step shrinks; one backward-Euler step of a whole frame spreads the push,
+    0.74, and goes on). The diagnostic names the collider and suggests no step; a stiff
+    explicit step's divergence keeps its suggested step
+    (``test_diverged_shot_exits_nonzero_with_diagnostic_and_no_cache``)."""
+    path = tmp_path / "inside.yaml"
+    path.write_text(INSIDE.format(z=0.02).replace("radius: 0.15", "radius: 0.25"))
+    scene = build_scene(load_config(path), str(path))
+    assert [(c, n) for c, n, _ in scene.starts_inside] == [("ball", 21)]
+    assert abs(scene.starts_inside[0][2] - 0.23) < 1e-9
+    model = scene.model
+    centre, radius = np.array([0.0, 0.0, 0.02]), 0.25
+    d = model.mesh.rest - centre
+    r = np.linalg.norm(d, axis=1)
+    inside = (r < radius) & model.free
+    pushed = model.mesh.rest.copy()
+    pushed[inside] = centre + radius * d[inside] / r[inside, None]
+    assert model.max_strain(pushed) > 2.0
+    for substeps in (4, 256):
+        cfg = load_config(path, overrides=[f"substeps={substeps}"])
+        res = run_shot(cfg, tmp_path / f"out{substeps}", str(path))
+        rep = json.loads(Path(res.report).read_text())
+        div = rep["divergence"]
+        assert rep["status"] == "diverged" and (div["frame"], div["substep"]) == (2, 0)
+        assert div["cause"] == "starts_inside" and div["suggested_dt"] is None
+        assert "collider 'ball' (up to 230 mm deep)" in div["advice"]
+        assert "try a step" not in rep["message"] and "place the garment outside" in \
+            rep["message"]

@@ -29,7 +29,7 @@ from pipeline.io.atomic import inside, write_text_atomic
 from pipeline.run import checkpoint, threads
 from pipeline.run.checkpoint import Checkpoint, Recorder
 from pipeline.run.stepping import FrameWork, step_frames
-from pipeline.scene.build import Scene, build_scene
+from pipeline.scene.build import Scene, build_scene, inside_advice
 from solvers import kernels
 from solvers.integrators import AUTO
 from solvers.integrators.adaptive import SubstepController
@@ -188,8 +188,24 @@ def simulate(scene: Scene, on_frame=None, progress: bool = False, integ=None,
         if bar is not None:
             bar.close()
     if run.divergence is not None:
+        if start is None:
+            raise _started_inside(scene, run.divergence)
         raise run.divergence
     return integ
+
+
+def _started_inside(scene: Scene, exc: DivergenceError) -> DivergenceError:
+    """``exc``, or, where the bake diverged in its very first step and cloth starts inside a
+    collider, the same divergence blaming that instead of the step: the first step pushes
+    those vertices out at any step (``inside_advice``), so a shorter one cannot help."""
+    first = scene.config.frames.start + 1
+    if not scene.starts_inside or exc.frame != first or exc.substep != 0:
+        return exc
+    blamed = DivergenceError(exc.step, exc.time, exc.kind, exc.reason, exc.max_strain, exc.dt,
+                             None, "; ".join(inside_advice(*e) for e in scene.starts_inside),
+                             "starts_inside")
+    blamed.frame, blamed.substep = exc.frame, exc.substep
+    return blamed
 
 
 def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
@@ -287,7 +303,8 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
             "frame": exc.frame, "substep": exc.substep, "step": exc.step, "time": exc.time,
             "kind": exc.kind, "reason": exc.reason,
             "max_strain": None if not np.isfinite(exc.max_strain) else exc.max_strain,
-            "dt": exc.dt, "suggested_dt": exc.suggested_dt, "advice": exc.advice}
+            "dt": exc.dt, "suggested_dt": exc.suggested_dt, "advice": exc.advice,
+            "cause": exc.cause}
     except BaseException as exc:
         for e in exporters:
             e.abort()

@@ -79,6 +79,8 @@ class Scene:
     warnings: tuple[str, ...] = ()   # what the report should say about the scene
     up_axis: str = "Z"   # the axes and units the caches are written in (the garments' files)
     meters_per_unit: float = 1.0
+    # (collider, vertices, depth in m) of each collider that free cloth starts inside
+    starts_inside: tuple[tuple[str, int, float], ...] = ()
 
     @property
     def term_names(self) -> list[str]:
@@ -525,12 +527,13 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
                                                             source, meshes, colliders)
         terms.extend(extra)
     model = ClothModel(merged, mass, tuple(terms), pin_set, projections)
+    inside = _starts_inside(model, collider_infos)
     for advice in (_implicit_auto_advice(cfg, model), _tether_advice(cfg, model),
-                   *_inside_advice(model, collider_infos)):
+                   *(inside_advice(*entry) for entry in inside)):
         if advice:
             warnings.append(advice)
     return Scene(cfg, model, tuple(parts), wind, collider_infos, str(source),
-                 tuple(warnings), up_axis, mpu)
+                 tuple(warnings), up_axis, mpu, inside)
 
 
 def _implicit_auto_advice(cfg: ShotConfig, model: ClothModel) -> str | None:
@@ -552,12 +555,9 @@ def _implicit_auto_advice(cfg: ShotConfig, model: ClothModel) -> str | None:
             f"cloth; integrator.name: auto would choose {why}")
 
 
-def _inside_advice(model: ClothModel, infos) -> list[str]:
-    """A warning for each collider that free cloth vertices start inside (signed distance
-    below 0 at t = 0): the first step puts them back on its surface at once, whatever the
-    step, and the springs around them stretch by as much (measured: a scarf started up to 72 mm
-    into a head, strain 3.5-4.7 after the first step at 1/96 s to 1/3840 s, a divergence at
-    every substep count under xpbd), so the user should hear it before the bake."""
+def _starts_inside(model: ClothModel, infos) -> tuple[tuple[str, int, float], ...]:
+    """``(collider, vertices, depth in m)`` of each collider that free cloth vertices start
+    inside (signed distance below 0 at t = 0)."""
     out = []
     x = model.initial_state().x[model.free]
     for info in infos:
@@ -566,11 +566,22 @@ def _inside_advice(model: ClothModel, infos) -> list[str]:
         phi = np.asarray(info.distance(x, 0.0))
         inside = phi < 0.0
         if inside.any():
-            out.append(f"{int(inside.sum())} cloth vertices start inside collider "
-                       f"'{info.name}' (up to {1000 * float(-phi.min()):.3g} mm deep): the "
-                       f"first step puts them back on its surface at once, and the cloth around "
-                       f"them stretches as much, at any step; place the garment outside it")
-    return out
+            out.append((info.name, int(inside.sum()), float(-phi.min())))
+    return tuple(out)
+
+
+def inside_advice(collider: str, vertices: int, depth: float) -> str:
+    """The warning for cloth that starts inside a collider: the first step puts those
+    vertices back on its surface at once, whatever the step, and the springs around them
+    stretch towards the push's own strain as the step shrinks (measured: a scarf started up
+    to 72 mm into a head, strain 3.5-4.7 after the first step at 1/96 s to 1/3840 s, a
+    divergence at every substep count under xpbd), so the user should hear it before the
+    bake; a divergence in that first step says it again instead of suggesting a shorter step
+    (``pipeline.run.runner.simulate``)."""
+    return (f"{vertices} cloth vertices start inside collider '{collider}' (up to "
+            f"{1000 * depth:.3g} mm deep): the first step puts them back on its surface at "
+            f"once, and the shorter the step, the more the cloth around them stretches (up "
+            f"to the push's own strain); place the garment outside it")
 
 
 def _tether_advice(cfg: ShotConfig, model: ClothModel) -> str | None:
