@@ -165,6 +165,14 @@ def test_sigterm_then_resume_gives_the_uninterrupted_bake(tmp_path, name, text):
     assert r.returncode == 0, r.stderr
     assert f"{shot}: resuming after frame {int(state['frame'])}" in r.stderr
     assert_same_bake(ref, out, shot)
+    # the summary: the frames this run simulated (those after the checkpoint), and the
+    # solver steps of the whole bake (the counters came back from the checkpoint), which are
+    # the uninterrupted bake's
+    start = int(text.split("start: ")[1].split(",")[0])
+    steps = json.loads((ref / shot / "report.json").read_text())["work"]["n_steps"]
+    assert (f"{shot}: {end - start + 1} frames ({end - int(state['frame'])} simulated by this "
+            f"run, resumed after frame {int(state['frame'])}; {steps:,} solver steps in the "
+            f"bake) in ") in r.stdout, r.stdout
     # the report's work holds the contact counters (equal to the uninterrupted bake's above)
     work = json.loads((out / shot / "report.json").read_text())["work"]
     if name in ("contact", "character"):
