@@ -93,6 +93,34 @@ def test_hard_attachments_follow_the_deforming_surface(tmp_path, lift):
     assert np.abs(frames[-1][free] - frames[0][free]).max() > 0.05   # the rest moved too
 
 
+def test_hard_attachments_move_at_the_surfaces_rate():
+    """The attached vertices' velocities are the body's at their material points: in the
+    middle of frame f to f + 1 (the first of the two substeps), the slope of ``A p + b``
+    between the frames, ``(A(f+1) - A(f)) p + b(f+1) - b(f)`` per frame, times the fps (the
+    samples are linear between frames). A pin moving at the wrong rate would drag the
+    cloth beside it in an implicit step even where its positions are right."""
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path, _ = _shot(Path(tmp), z=0.5)
+        cfg = load_config(path)
+        scene = build_scene(cfg, str(path))
+    idx = scene.model.pins.indices
+    foot = scene.model.mesh.rest[idx]
+    integ = scene.make_integrator()
+    s = scene.model.initial_state()
+    worst, fastest = 0.0, 0.0
+    for f in range(1, 24):
+        s = integ.step(s, scene.dt)              # to the middle of frame f to f + 1
+        (A0, b0), (A1, b1) = affine(f), affine(f + 1)
+        rate = (foot @ (A1 - A0).T + (b1 - b0)) * cfg.fps
+        worst = max(worst, float(np.abs(s.v[idx] - rate).max()))
+        fastest = max(fastest, float(np.abs(rate).max()))
+        s = integ.step(s, scene.dt)
+    assert fastest > 0.25 and worst < 1e-4 * fastest, (worst, fastest)
+
+
 def test_points_bound_to_a_deforming_body_are_not_a_rigid_pin_group(tmp_path):
     """The body stretches, so its attached rows spread: the pins are not rigid, and XPBD
     builds no tethers from them (they would hold the cloth to the rows' rest distances)."""

@@ -121,6 +121,21 @@ def test_surface_velocity_and_distance_of_a_translating_ball():
                   < 0.01)       # the polyhedron is within 1 cm of the round ball
 
 
+def test_surface_velocity_of_a_spinning_stretching_ball_is_that_of_the_closest_point():
+    """Vertex velocities that differ (a linear field: spin about z at 1 rad/s and a stretch
+    along x, ``v = p Wᵀ``): the surface velocity at a query is the field at its closest point
+    on the surface, ``(x - φ n) Wᵀ``, which only the right barycentric weights give (a
+    translation, above, is the same for any weights that sum to 1)."""
+    v, tris = ball(400, 0.25)
+    W = np.array([[0.3, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    col = DeformingMeshCollider(tris, lambda t: v + t * v @ W.T, lambda t: v @ W.T)
+    x = np.array([[0.0, 0.0, 0.4], [0.5, 0.3, -0.1], [0.05, -0.31, 0.12], [0.2, 0.1, 0.05]])
+    q = col.query(x, 0.0)
+    foot = x - q.phi[:, None] * q.normal
+    np.testing.assert_allclose(q.velocity, foot @ W.T, atol=1e-12)
+    assert np.ptp(q.velocity, axis=0).max() > 0.2      # the points move differently
+
+
 def test_a_body_sweeping_through_a_vertex_in_one_step_carries_it_out():
     """The ball moves 0.3 m in one step (more than its radius) through a resting vertex; the
     continuous check against the moving triangles puts it on the surface it met, the layer

@@ -362,7 +362,8 @@ def test_stiff_membrane_is_stable_at_film_rate():
 
 def test_stiffer_warp_stretches_less():
     """Same sheet hanging from an edge under the same load, once along warp (x) and once
-    along weft (y): warp 4x stiffer than weft, so the warp extension is the smaller."""
+    along weft (y): warp 4x stiffer than weft, so in the linear range (strains of a few
+    per cent here) the warp extension is a quarter of the weft's (measured 0.255)."""
     ext = {}
     for axis, edge in (("warp", "x_max"), ("weft", "y_max")):
         g = (-9.81, 0, 0) if axis == "warp" else (0, -9.81, 0)
@@ -371,7 +372,7 @@ def test_stiffer_warp_stretches_less():
         s = _settle(model, h=0.5, steps=300)
         k = 0 if axis == "warp" else 1
         ext[axis] = np.ptp(s.x[:, k]) - 1.0
-    assert 0 < ext["warp"] < 0.5 * ext["weft"], ext
+    assert 0 < ext["warp"] and ext["warp"] / ext["weft"] == pytest.approx(0.25, rel=0.05), ext
 
 
 # --------------------------------------------------------------------------- configs

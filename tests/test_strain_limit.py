@@ -52,6 +52,11 @@ def test_velocity_limit_removes_stretching_rate_without_adding_energy():
     at_limit = springs.strain(x) >= 0.05 * (1 - 1e-3)
     rate = np.einsum("ij,ij->i", d, w[i] - w[j]) / np.linalg.norm(d, axis=1)
     assert at_limit.any() and rate[at_limit].max() < 1e-9
+    # the limit is one-sided: a sheet contracting towards its centre (every spring at the
+    # limit shortening) keeps its velocities exactly, where a two-sided constraint would
+    # stop the springs at the limit from coming back
+    c = x.mean(axis=0) - x
+    np.testing.assert_array_equal(lim.limit_velocity(x, c), c)
 
 
 def test_pins_pulled_apart_gain_no_energy_from_the_limiter():
@@ -136,6 +141,10 @@ def test_triangle_velocity_limit_adds_no_energy_and_stops_stretching():
     _, g = fam.gradients(x, at_limit)
     rate = np.einsum("mak,mak->m", g, w[fam.elements[at_limit]])
     assert len(at_limit) and rate.max() < 1e-9
+    # one-sided: a contraction towards the centre (every triangle at the limit shrinking)
+    # keeps its velocities exactly
+    c = x.mean(axis=0) - x
+    np.testing.assert_array_equal(lim.limit_velocity(x, c), c)
 
 
 def test_strain_terms_are_the_flagged_terms_else_every_spring_set():

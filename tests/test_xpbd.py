@@ -200,6 +200,22 @@ def test_tethers_hold_the_cloth_at_the_pins():
     assert stretch[False] > 1.3, stretch
 
 
+def test_a_tether_puts_a_vertex_beyond_it_back_on_its_sphere():
+    """The tether projection alone (no springs): a vertex 1.5 m from its pin on a 1 m tether
+    ends exactly on the sphere, in the direction it had (0.8, 0.6, 0); one within its tether
+    and the pin do not move. (The sheet test above only bounds the reach, which a tether
+    that pulled too far would also meet.)"""
+    x = np.array([[0.1, 0.2, 0.3], [1.3, 1.1, 0.3], [0.4, 0.6, 0.3]])
+    start = x.copy()
+    none_i, none_f = np.zeros(0, np.int64), np.zeros(0)
+    cuts = np.zeros(4, np.int64)
+    kernels.xpbd_project(x, x.copy(), none_i, none_i, none_f, none_f, none_f, none_f,
+                         np.array([0.0, 1.0, 1.0]), none_f, 1, none_i, none_f,
+                         np.array([1, 2]), np.array([0, 0]), np.array([1.0, 1.0]), cuts, cuts)
+    np.testing.assert_allclose(x[1], start[0] + [0.8, 0.6, 0.0], atol=1e-15)
+    np.testing.assert_array_equal(x[[0, 2]], start[[0, 2]])
+
+
 def test_tethers_leave_a_motion_within_them_alone():
     """Where no vertex reaches its tether (a stiff sheet swinging from rest), the tethers do
     nothing: the steps are the same bits with and without them."""
