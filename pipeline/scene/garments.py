@@ -17,7 +17,9 @@ from pipeline.scene.selectors import (
     GarmentSelectable,
     missing_group,
     missing_map,
+    select_vertices,
     selection_problems,
+    weight_map,
 )
 from solvers.mesh import TriMesh, boundary_chain
 
@@ -64,6 +66,34 @@ def garment_source(g: GarmentConfig, key: KeyPath, meshes: MeshFiles) -> Garment
     return _from_loaded("pattern", loaded, stitches)
 
 
+def _pin_conflicts(g: GarmentConfig, sel) -> list[tuple[KeyPath, str]]:
+    """Pin entries that pin the same vertex exactly (no weights, or weight 1) with different
+    motions: a vertex follows one pin, so one of the two motions would be dropped without a
+    word (the first entry's was kept)."""
+    hard = []
+    for pin in g.pins:
+        idx = select_vertices(pin, sel)
+        if pin.weights is not None:
+            idx = idx[weight_map(pin.weights, sel)[idx] >= 1]
+        hard.append(idx)
+    out = []
+    for j, pin in enumerate(g.pins):
+        for i in range(j):
+            if g.pins[i].motion == pin.motion:
+                continue
+            shared = np.intersect1d(hard[i], hard[j])
+            if len(shared):
+                what = ("it moves and pins.{i} does not" if g.pins[i].motion is None else
+                        "pins.{i} moves and it does not" if pin.motion is None else
+                        "pins.{i} moves otherwise").format(i=i)
+                out.append((("pins", j), f"{len(shared)} of its vertices (vertex "
+                            f"{int(shared[0])} first) are pinned by pins.{i} too, and {what}: "
+                            "a vertex follows one pin; take them out of one selection or give "
+                            "both the same motion"))
+                break
+    return out
+
+
 def garment_problems(g: GarmentConfig, src: GarmentSource) -> list[tuple[KeyPath, str]]:
     """Everything ``g`` names that its mesh lacks, as (key path below the garment, message):
     pin selections and weight maps, material maps, seam groups."""
@@ -73,6 +103,8 @@ def garment_problems(g: GarmentConfig, src: GarmentSource) -> list[tuple[KeyPath
         out += [(("pins", k) + where, msg) for where, msg in selection_problems(pin, sel)]
         if pin.weights is not None and (msg := missing_map(pin.weights, sel)):
             out.append((("pins", k, "weights"), msg))
+    if not out:
+        out += _pin_conflicts(g, sel)
     for k, att in enumerate(g.attachments):
         out += [(("attachments", k) + where, msg) for where, msg in selection_problems(att, sel)]
     if g.material.maps is not None:

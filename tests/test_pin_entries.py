@@ -1,0 +1,42 @@
+"""Pin entries of one garment that overlap: the same motion is fine, different motions are a
+config error (a vertex follows one pin)."""
+
+from __future__ import annotations
+
+from click.testing import CliRunner
+from models import sheet_shot
+
+from pipeline.cli import main
+
+MOVE = "motion: {translate: {keys: [[1, [0, 0, 0]], [6, [0, 0, 1]]]}}"
+
+
+def test_two_pin_entries_that_move_one_vertex_differently_are_a_config_error(tmp_path):
+    """Pins 0 (fixed) and 1 (moving) both pin vertex 0 exactly: a vertex follows one pin, so
+    one motion was dropped without a word (which one depended on the order). Now it is a
+    config error naming the later entry and the earlier; the same motion twice, or a
+    moving entry over other vertices, is fine."""
+    from pipeline.config import ConfigError, load_config
+    from pipeline.scene.build import build_scene
+
+    cfg = tmp_path / "small.yaml"
+    cfg.write_text(sheet_shot("small", 7))
+    for extra, error in [(f"{{indices: [0], {MOVE}}}", "pinned by pins.0 too, and it moves "
+                          "and pins.0 does not"),
+                         ("{indices: [0, 1]}", None),
+                         (f"{{indices: [3], {MOVE}}}", None)]:
+        c = load_config(cfg, [f"garments.0.pins.1={extra}"])
+        if error is None:
+            build_scene(c, str(cfg))
+            continue
+        try:
+            build_scene(c, str(cfg))
+        except ConfigError as exc:
+            text = str(exc)
+        else:
+            raise AssertionError("no error")
+        assert "garments.0.pins.1" in text and "1 of its vertices (vertex 0 first)" in text
+        assert error in text, text
+    r = CliRunner().invoke(main, ["run", str(cfg), "--out", str(tmp_path / "out"), "--set",
+                                  f"garments.0.pins.1={{indices: [0], {MOVE}}}"])
+    assert r.exit_code == 2 and "garments.0.pins.1" in r.output
