@@ -244,3 +244,7 @@ def test_sheet_frames_fall_on_movie_frames():
     assert sheet_indices(60, 9, 1, 2) == [0, 8, 14, 22, 30, 36, 44, 52, 59]
     assert sheet_indices(6, 9, 1) == [0, 1, 2, 3, 4, 5]          # fewer frames than panels
     assert sheet_indices(60, (1, 30, 60), 1, 2) == [0, 29, 59]   # frame numbers as given
+    # the movie's step would put two panels on one frame: the nearest frames instead, so the
+    # sheet has the panels asked for (it had 6 of 9 and 5 of 9)
+    assert sheet_indices(10, 9, 1, 2) == [0, 1, 2, 3, 4, 6, 7, 8, 9]
+    assert sheet_indices(48, 9, 1, 12) == [0, 6, 12, 18, 24, 29, 35, 41, 47]

@@ -79,13 +79,20 @@ def sheet_indices(n_frames: int, frames, frame_start: int, stride: int = 1) -> l
     """Frame indices (0-based in the shot) of the contact-sheet panels.
 
     ``frames`` is a count (evenly spaced, first and last included, the others on the
-    nearest multiple of ``stride``, the movie's step, so that the movie reuses those panels)
-    or a tuple of frame numbers.
+    nearest multiple of ``stride``, the movie's step, so that the movie reuses those panels,
+    unless two would land on one: then on the nearest frame, so that the sheet has as many
+    panels as asked, or as the shot has frames) or a tuple of frame numbers.
     """
     if isinstance(frames, int):
-        k = np.linspace(0, n_frames - 1, min(frames, n_frames))
-        k[1:-1] = np.round(k[1:-1] / stride) * stride
-        return sorted(set(np.clip(k.round().astype(int), 0, n_frames - 1).tolist()))
+        count = min(frames, n_frames)
+        k = np.linspace(0, n_frames - 1, count)
+        snapped = k.copy()
+        snapped[1:-1] = np.round(k[1:-1] / stride) * stride
+        for pick in (snapped, k):   # rounding k itself never merges two (spacing >= 1)
+            out = sorted(set(np.clip(pick.round().astype(int), 0, n_frames - 1).tolist()))
+            if len(out) == count:
+                return out
+        return out
     return [f - frame_start for f in frames]
 
 
