@@ -33,9 +33,12 @@ class DivergenceError(RuntimeError):
         self.suggested_dt, self.advice, self.cause = suggested_dt, advice, cause
         hint = (f"; try a step of at most {suggested_dt:.3g} s" if suggested_dt
                 else "")
+        # advice that goes on the hint ("or use an implicit integrator") follows it in one
+        # sentence
+        joint = ", " if hint and advice.startswith("or ") else ". "
         super().__init__(
             f"diverged at step {step} (t = {time:.4g} s, dt = {dt:.3g} s): {reason}; "
-            f"max strain {max_strain:.3g}{hint}{'. ' + advice if advice else ''}")
+            f"max strain {max_strain:.3g}{hint}{joint + advice if advice else ''}")
 
 
 def stiffness_bounds(model: ClothModel) -> tuple[float, float]:

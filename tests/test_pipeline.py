@@ -154,6 +154,7 @@ def test_diverged_shot_exits_nonzero_with_diagnostic_and_no_cache(small, tmp_pat
                "--set", "garments.0.material.springs.structural.stiffness=1e6")
     assert r.returncode == 1
     assert "diverged" in r.stderr and "frame" in r.stderr and "try a step" in r.stderr
+    assert " s, or use an implicit integrator (backward_euler)" in r.stderr   # one sentence
     rep = json.loads((out / "small" / "report.json").read_text())
     assert rep["status"] == "diverged" and rep["divergence"]["suggested_dt"] < 1 / 24
     assert not (out / "small" / "small.npz").exists()
