@@ -98,6 +98,22 @@ def _run(configs, out, overrides, resume, checkpoint_every, quiet):
         except ConfigError as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(EXIT_INVALID)
+    seen = {}
+    for path, shot in zip(configs, shots, strict=True):
+        if shot.name in seen:
+            click.echo(f"error: {path}: shot {shot.name!r} is also the shot of {seen[shot.name]}"
+                       f"; both would write {Path(out) / shot.name} (give each its own shot "
+                       f"name)", err=True)
+            sys.exit(EXIT_INVALID)
+        seen[shot.name] = path
+    for shot in shots:   # a folder that cannot be made is found before any bake
+        folder = Path(out) / shot.name
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            click.echo(f"error: {shot.name}: cannot create the output folder {folder}: "
+                       f"{exc.strerror or exc}", err=True)
+            sys.exit(EXIT_INVALID)
     checkpoints = [None] * len(shots)
     if resume:   # every checkpoint is checked before any shot runs
         for k, shot in enumerate(shots):
@@ -123,6 +139,12 @@ def _run(configs, out, overrides, resume, checkpoint_every, quiet):
         except ConfigError as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(EXIT_INVALID)
+        except Exception as exc:   # noqa: BLE001 - one shot's failure is reported, the
+            # others still bake (its report.json says failed, with the error)
+            failed = True
+            click.echo(f"error: {shot.name} failed: {type(exc).__name__}: {exc} (report: "
+                       f"{Path(out) / shot.name / 'report.json'})", err=True)
+            continue
         for warning in rep["warnings"]:
             if warning not in shot.scene.warnings:
                 click.echo(f"warning: {shot.name}: {warning}", err=True)
@@ -329,7 +351,7 @@ def batch(paths, jobs, scheduler, out, overrides, resume, checkpoint_every, quie
 
 
 def _batch(paths, jobs, scheduler, out, overrides, resume, checkpoint_every, quiet):
-    from pipeline.run.batch import collect_configs, run_batch, summary_table
+    from pipeline.run.batch import SchedulerError, collect_configs, run_batch, summary_table
 
     configs = collect_configs(paths)
     if not configs:
@@ -343,9 +365,13 @@ def _batch(paths, jobs, scheduler, out, overrides, resume, checkpoint_every, qui
         for warning in res.warnings:   # as each shot ends (the workers build the scenes)
             click.echo(f"warning: {res.shot}: {warning}", err=True)
 
-    report = run_batch(configs, Path(out), jobs=jobs, scheduler=scheduler,
-                       overrides=overrides, on_done=on_done, resume=resume,
-                       checkpoint_every=checkpoint_every)
+    try:
+        report = run_batch(configs, Path(out), jobs=jobs, scheduler=scheduler,
+                           overrides=overrides, on_done=on_done, resume=resume,
+                           checkpoint_every=checkpoint_every)
+    except SchedulerError as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(EXIT_INVALID)
     if not quiet:
         click.echo(summary_table(report["results"]))
         click.echo(f"report: {Path(out) / 'batch_report.json'}")

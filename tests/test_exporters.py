@@ -118,6 +118,24 @@ def test_registry_covers_every_kind():
         make_exporter("abc", Path("unused"))
 
 
+def test_every_file_an_exporter_writes_is_one_a_new_bake_replaces(shot, monkeypatch):
+    """``cache_names`` lists what a bake of the shot removes when it does not write it again
+    (the runner's stale caches): every backend's final names, the USD of either kind and the
+    preview's movie with and without ffmpeg, must be in it."""
+    from pipeline.exporters import cache_names
+    from pipeline.exporters import preview as pv
+
+    info = shot[0]
+    names = set()
+    for ffmpeg in (True, False):
+        monkeypatch.setattr(pv, "ffmpeg_available", lambda f=ffmpeg: f)
+        for kind in FILE_KINDS:
+            names |= {p.name for p in make_exporter(kind, Path("unused"))._outputs(info)}
+    assert {"test_shot_preview.mp4", "test_shot_preview.gif", "test_shot.usda",
+            "test_shot.usdc"} <= names
+    assert names <= set(cache_names(info.shot)), names - set(cache_names(info.shot))
+
+
 def test_null_exporter_writes_nothing(shot, tmp_path):
     info, frames = shot
     ex = make_exporter("null", tmp_path / "out")

@@ -235,6 +235,18 @@ def test_a_checkpoint_of_another_format_or_other_solver_parts_is_refused(tmp_pat
         assert r.returncode == 2 and str(path) in r.stderr and says in r.stderr, r.stderr
         (res,) = run_batch([str(cfg)], tmp_path, jobs=1, resume=True)["shots"]
         assert res["status"] == "invalid" and says in res["message"], res
+    # a truncated state file, or frame file, is refused the same way before any bake (they
+    # were a zipfile traceback, the frame file's only once the shot had started)
+    np.savez(path, **good)
+    chunk = path.parent / str(good["chunks"][0])
+    for damaged, says in [(path, "unreadable checkpoint (BadZipFile"),
+                          (chunk, "unreadable checkpoint frame file (BadZipFile")]:
+        intact = damaged.read_bytes()
+        damaged.write_bytes(intact[:200])
+        r = muslin("run", cfg, "--out", tmp_path, "--resume")
+        assert r.returncode == 2 and f"{damaged}: {says}" in r.stderr, r.stderr
+        assert "Traceback" not in r.stderr
+        damaged.write_bytes(intact)
     assert not (tmp_path / "sheet" / "sheet.npz").exists()
 
 

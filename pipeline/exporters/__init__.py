@@ -41,6 +41,18 @@ _BACKENDS: dict[str, tuple[str, str]] = {
 KINDS: tuple[str, ...] = tuple(_BACKENDS)
 """Valid ``kind`` values, available without importing any backend (for CLI/config checks)."""
 
+# what follows the shot's name in every file an exporter writes (tests/test_exporters.py
+# checks each backend's names against it)
+_CACHE_SUFFIXES = (".npz", ".pc2", "_rest.obj", ".usdc", ".usda", ".rrd", "_preview.png",
+                   "_preview.mp4", "_preview.gif")
+
+
+def cache_names(shot: str) -> tuple[str, ...]:
+    """The file names any exporter can write for ``shot`` in its folder: those a new bake
+    of the shot replaces or removes, so that no cache of an earlier bake (another config,
+    other outputs, or a bake that diverged) stays beside the new report."""
+    return tuple(shot + suffix for suffix in _CACHE_SUFFIXES)
+
 
 def exporter_class(kind: str) -> type:
     """The class for ``kind``, importing its module now. Raises ``KeyError`` for unknown kinds."""
@@ -75,6 +87,7 @@ __all__ = [
     "FrameData",
     "GarmentTopology",
     "ShotInfo",
+    "cache_names",
     "exporter_class",
     "make_exporter",
 ]

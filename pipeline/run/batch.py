@@ -253,6 +253,10 @@ def _run_local(jobs: Sequence[ShotJob], n_jobs: int,
     return results
 
 
+class SchedulerError(RuntimeError):
+    """``--scheduler`` names no Dask scheduler that can be reached (nothing ran)."""
+
+
 def _run_dask(jobs: Sequence[ShotJob], n_jobs: int, scheduler: str, retries: int,
               on_done: Callable[[BatchResult], None]) -> list[BatchResult]:
     from distributed import Client, LocalCluster, as_completed
@@ -264,7 +268,12 @@ def _run_dask(jobs: Sequence[ShotJob], n_jobs: int, scheduler: str, retries: int
                                env=dict(THREAD_ENV), dashboard_address=None)
         client = Client(cluster)
     else:
-        client = Client(scheduler)
+        try:
+            client = Client(scheduler)
+        except (OSError, ValueError, TypeError) as exc:   # unreachable, or not an address
+            raise SchedulerError(f"cannot connect to the Dask scheduler {scheduler!r} "
+                                 f"({type(exc).__name__}: {exc}); give tcp://host:port of a "
+                                 f"running scheduler, or 'local'") from exc
     results = []
     try:
         keys = [f"muslin-{job.index}-{Path(job.config).stem}" for job in jobs]
@@ -364,5 +373,5 @@ def summary_table(results: Sequence[BatchResult]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["THREAD_ENV", "BatchResult", "ShotJob", "collect_configs", "run_batch", "run_job",
-           "pin_threads", "set_thread_env", "summary_table"]
+__all__ = ["THREAD_ENV", "BatchResult", "SchedulerError", "ShotJob", "collect_configs",
+           "run_batch", "run_job", "pin_threads", "set_thread_env", "summary_table"]

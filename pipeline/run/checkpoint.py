@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import secrets
 import shutil
+import zipfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -144,7 +145,7 @@ def load(shot_dir: Path, config_hash: str, config: str = "the config") -> Checkp
                             tuple(_group(z, f"term{k}") for k in range(n_terms)),
                             _group(z, "controller"), path.parent, saved_hash,
                             tuple(str(c) for c in z["chunks"]))
-    except (OSError, KeyError, ValueError) as exc:
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         if isinstance(exc, CheckpointError):
             raise
         raise CheckpointError(f"{path}: unreadable checkpoint ({type(exc).__name__}: {exc})")\
@@ -152,6 +153,20 @@ def load(shot_dir: Path, config_hash: str, config: str = "the config") -> Checkp
     missing = [c for c in ck.chunks if not (ck.folder / c).is_file()]
     if missing:
         raise CheckpointError(f"{path}: frame files missing: {', '.join(missing)}")
+    for name in ck.chunks:   # a damaged frame file is found now, not after hours of baking
+        chunk = ck.folder / name
+        try:
+            with np.load(chunk, allow_pickle=False) as z:
+                absent = {"frame", "t", "x", "stat_keys"} - set(z.files)
+                n = len(z["frame"])
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+            raise CheckpointError(f"{chunk}: unreadable checkpoint frame file "
+                                  f"({type(exc).__name__}: {exc}); remove {ck.folder} to bake "
+                                  f"from the start") from exc
+        if absent or n == 0:
+            raise CheckpointError(f"{chunk}: not a checkpoint frame file (no "
+                                  f"{', '.join(sorted(absent)) or 'frames'}); remove "
+                                  f"{ck.folder} to bake from the start")
     return ck
 
 

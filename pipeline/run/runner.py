@@ -194,6 +194,22 @@ def simulate(scene: Scene, on_frame=None, progress: bool = False, integ=None,
     return integ
 
 
+def _remove_stale(out_dir: Path, shot: str, written) -> None:
+    """Remove the shot's caches in ``out_dir`` that this bake did not write (``cache_names``):
+    those of an earlier bake, of another config or other outputs, which a reader of the
+    folder would take for this one's (a bake that diverged or failed writes none). An
+    interrupted bake keeps them, beside the report they belong to, until it is resumed."""
+    from pipeline.exporters import cache_names
+
+    keep = {Path(p).name for p in written}
+    for name in cache_names(shot):
+        if name not in keep:
+            try:
+                (out_dir / name).unlink(missing_ok=True)
+            except NotADirectoryError:   # no folder, no caches (the error is reported)
+                return
+
+
 def _started_inside(scene: Scene, exc: DivergenceError) -> DivergenceError:
     """``exc``, or, where the bake diverged in its very first step and cloth starts inside a
     collider, the same divergence blaming that instead of the step: the first step pushes
@@ -313,6 +329,7 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
         if isinstance(exc, Exception):
             report.update(status="failed", error=f"{type(exc).__name__}: {exc}",
                           per_frame=per_frame)
+            _remove_stale(out_dir, cfg.shot, [])
             write_text_atomic(out_dir / "report.json", json.dumps(report, indent=1))
         raise
     t_end = time.perf_counter()
@@ -347,6 +364,7 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
                         "reach the solver tolerance (see per_frame solver_residual)")
     report["warnings"] = warnings
     report_path = out_dir / "report.json"
+    _remove_stale(out_dir, cfg.shot, written)
     write_text_atomic(report_path, json.dumps(report, indent=1))
     checkpoint.remove(out_dir)
     return ShotResult(cfg.shot, status, len(per_frame), t_end - t_start, max_strain, message,
