@@ -538,3 +538,28 @@ def test_work_precision_bench_without_blender(tmp_path, monkeypatch):
     same = [r for r in rows if r["method"] == "verlet" and r["error_m"] < r["resolution_m"]]
     assert same and all("below the truth's resolution" in r["note"] for r in same)
     assert all(r["error_m"] <= r["tolerance_m"] for r in rows if r["method"] == "auto")
+
+
+def test_the_budget_row_runs_xpbd_at_blender_q5s_cost(monkeypatch):
+    """"At Blender q5's cost" is measured at that cost: xpbd's substeps are priced by its
+    ladder row nearest the budget in log cost (320 steps in 200 ms, against 160 in 100 ms,
+    for 150 ms), 150 ms × 320 / 200 ms = 240 substeps; no row without a q5 row, nor where the
+    count is already a ladder row."""
+    from pipeline.checks import work_precision as wp
+
+    calls = []
+    monkeypatch.setattr(wp, "_row", lambda *args, **kw: calls.append((args, kw)) or "row")
+
+    def row(method, substeps, ms):
+        r = dict.fromkeys(wp.COLUMNS, "")
+        r.update(method=method, substeps=substeps, ms_per_frame=ms, status="ok")
+        return r
+
+    mine = [row("xpbd", 160, 100.0), row("xpbd", 320, 200.0), row("leapfrog", 500, 120.0)]
+    assert wp.budget_row(9, None, mine, [row("blender", 5, 150.0)], 1000.0) == "row"
+    (args, kw), = calls
+    assert args == (9, 1000.0, None, "xpbd", "xpbd", 240, {}, None)
+    assert kw["note"] == "substeps priced at Blender q5's 150 ms"
+    assert wp.budget_row(9, None, mine, [row("blender", 10, 150.0)], 1000.0) is None
+    assert wp.budget_row(9, None, mine, [row("blender", 5, 200.0)], 1000.0) is None  # 320
+    assert len(calls) == 1

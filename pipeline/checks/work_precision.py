@@ -120,37 +120,63 @@ def muslin_rows(size: int, truth: Truth, progress=None,
                 stiffness: float = STIFFNESS["structural"]) -> list[dict]:
     """The bench rows of every Muslin run at ``size`` and ``stiffness`` against ``truth``."""
     rows = []
-    frames = truth.window
-    for label, name, substeps, options, tol in _runs(size, stiffness):
-        model = reference_sheet(size, stiffness)
-        positions, run, integ, used = _bake(model, name, substeps, options, tol, frames)
-        row = dict.fromkeys(COLUMNS, "")
-        row.update(size=size, stiffness_n_m=stiffness, method=label, integrator=integ.name,
-                   window=frames, resolution_m=truth.resolution,
-                   substeps=substeps if substeps != "auto" else
-                   f"auto {min(used, default=0)}-{max(used, default=0)}",
-                   options=" ".join(f"{k}={v}" for k, v in options.items()),
-                   tolerance_m="" if tol is None else tol)
-        steps = run.frames + (run.divergence is not None)
-        if steps:
-            row["ms_per_frame"] = 1e3 * run.seconds / steps
-        if run.divergence is not None:
-            exc = run.divergence
-            row.update(status="diverged", note=f"frame {exc.frame}: {exc.kind}")
-        else:
-            err = truth.errors(positions)
-            row.update(status="ok", error_m=err["worst"], worst_frame=err["worst_frame"],
-                       final_error_m="" if err["final"] is None else err["final"])
-            notes = []
-            if err["worst"] < truth.resolution:
-                notes.append(f"below the truth's resolution ({1e3 * truth.resolution:.3g} mm)")
-            if tol is not None and err["worst"] > tol:
-                notes.append("tolerance not met")
-            row["note"] = "; ".join(notes)
-        rows.append(row)
+    for run in _runs(size, stiffness):
+        rows.append(_row(size, stiffness, truth, *run))
         if progress is not None:
-            progress(row)
+            progress(rows[-1])
     return rows
+
+
+def _row(size, stiffness, truth, label, name, substeps, options, tol, note="") -> dict:
+    """The bench row of one Muslin run (``_runs``' tuple) against ``truth``."""
+    frames = truth.window
+    model = reference_sheet(size, stiffness)
+    positions, run, integ, used = _bake(model, name, substeps, options, tol, frames)
+    row = dict.fromkeys(COLUMNS, "")
+    row.update(size=size, stiffness_n_m=stiffness, method=label, integrator=integ.name,
+               window=frames, resolution_m=truth.resolution,
+               substeps=substeps if substeps != "auto" else
+               f"auto {min(used, default=0)}-{max(used, default=0)}",
+               options=" ".join(f"{k}={v}" for k, v in options.items()),
+               tolerance_m="" if tol is None else tol)
+    steps = run.frames + (run.divergence is not None)
+    if steps:
+        row["ms_per_frame"] = 1e3 * run.seconds / steps
+    notes = [note] if note else []
+    if run.divergence is not None:
+        exc = run.divergence
+        row.update(status="diverged", note="; ".join(notes + [f"frame {exc.frame}: {exc.kind}"]))
+        return row
+    err = truth.errors(positions)
+    row.update(status="ok", error_m=err["worst"], worst_frame=err["worst_frame"],
+               final_error_m="" if err["final"] is None else err["final"])
+    if err["worst"] < truth.resolution:
+        notes.append(f"below the truth's resolution ({1e3 * truth.resolution:.3g} mm)")
+    if tol is not None and err["worst"] > tol:
+        notes.append("tolerance not met")
+    row["note"] = "; ".join(notes)
+    return row
+
+
+def budget_row(size: int, truth: Truth, mine, blender,
+               stiffness: float = STIFFNESS["structural"]) -> dict | None:
+    """xpbd at as many substeps as Blender quality 5's cost allows (its one free parameter,
+    set from the cost per step of its ladder row nearest that cost in this run), so that
+    "at Blender q5's cost" is measured at that cost rather than at the ladder row below it;
+    None without a q5 row or an xpbd row to price a step by. Its measured cost may still
+    exceed the budget (timings vary), and then the comparison leaves it out."""
+    q5 = next((r for r in blender if r["substeps"] == 5 and r["ms_per_frame"] != ""), None)
+    ladder = [r for r in mine if r["method"] == "xpbd" and r["status"] == "ok"
+              and r["ms_per_frame"] != "" and r["substeps"] in XPBD_SUBSTEPS]
+    if q5 is None or not ladder:
+        return None
+    budget = float(q5["ms_per_frame"])
+    near = min(ladder, key=lambda r: abs(math.log(r["ms_per_frame"] / budget)))
+    n = int(budget * near["substeps"] / near["ms_per_frame"])
+    if n < 1 or n in XPBD_SUBSTEPS:
+        return None
+    return _row(size, stiffness, truth, "xpbd", "xpbd", n, {}, None,
+                note=f"substeps priced at Blender q5's {budget:.0f} ms")
 
 
 def blender_python() -> tuple[str | None, str]:
@@ -362,15 +388,19 @@ def main(sizes=(33, 65, 129), out_dir: Path = Path("outputs/bench"), blender: bo
                  f"{1e3 * truth.halving[:truth.window + 1].max():.3f} mm); predictable window "
                  f"frames 1-{truth.window}, its resolution {1e3 * truth.resolution:.3g} mm "
                  f"({'cached, ' if truth.cached else ''}{truth.seconds:.0f} s)")
-            rows += muslin_rows(size, truth, progress=lambda r: print(
+            ours = muslin_rows(size, truth, progress=lambda r: print(
                 f"  {r['method']} x{r['substeps']}: {r['status']}", file=sys.stderr),
                 stiffness=k)
+            rows += ours
             if python is not None:
                 try:
-                    rows += blender_rows(python, size, truth, k)
+                    theirs = blender_rows(python, size, truth, k)
                 except (RuntimeError, OSError, KeyError, ValueError) as exc:
                     # the Muslin rows of this and the other sizes still count
                     echo(f"{size}², {k:g} N/m: Blender's bake failed, no Blender rows: {exc}")
+                else:
+                    extra = budget_row(size, truth, ours, theirs, k)
+                    rows += theirs + ([extra] if extra is not None else [])
     echo(format_table(rows))
     for line in ratios(rows):
         echo(line)
