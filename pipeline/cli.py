@@ -34,8 +34,15 @@ def _interrupted(exc: interrupt.Interrupted, where: str) -> None:
 set_option = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
                           help="Override a config key, e.g. garments.0.grid.resolution=[65,65]"
                                " (repeatable).")
+def _folder(ctx, param, value):
+    if value is not None and not str(value).strip():
+        raise click.BadParameter("empty; name a folder (the default is outputs)")
+    return value
+
+
 out_option = click.option("--out", "out", type=click.Path(file_okay=False), default="outputs",
-                          show_default=True, help="Output folder; each shot writes <out>/<shot>/.")
+                          show_default=True, callback=_folder,
+                          help="Output folder; each shot writes <out>/<shot>/.")
 resume_option = click.option(
     "--resume", is_flag=True,
     help="Continue each shot from its checkpoint (<out>/<shot>/checkpoint/); a shot without "
@@ -77,14 +84,17 @@ def run(configs, out, overrides, resume, checkpoint_every, quiet):
     running shot's checkpoint).
     """
     interrupt.install()
+    folders: list[Path] = []
     try:
-        _run(configs, out, overrides, resume, checkpoint_every, quiet)
+        _run(configs, out, overrides, resume, checkpoint_every, quiet, folders)
     except interrupt.Interrupted as exc:
-        _interrupted(exc, f"checkpoints under {out}; continue with --resume"
-                     if checkpoint_every else "no checkpoint (--checkpoint-every 0)")
+        saved = [f for f in folders if (f / "checkpoint" / "state.npz").is_file()]
+        _interrupted(exc, "no checkpoint (--checkpoint-every 0)" if not checkpoint_every else
+                     f"checkpoints under {out}; continue with --resume" if saved else
+                     "no checkpoint yet (no frame was finished); run again to start over")
 
 
-def _run(configs, out, overrides, resume, checkpoint_every, quiet):
+def _run(configs, out, overrides, resume, checkpoint_every, quiet, folders=None):
     from pipeline import api
     from pipeline.config import ConfigError
     from pipeline.run import checkpoint
@@ -108,6 +118,8 @@ def _run(configs, out, overrides, resume, checkpoint_every, quiet):
         seen[shot.name] = path
     for shot in shots:   # a folder that cannot be made is found before any bake
         folder = Path(out) / shot.name
+        if folders is not None:
+            folders.append(folder)
         try:
             folder.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
@@ -422,10 +434,20 @@ def golden_record(configs, frames, tolerance, reason, golden_dir, project):
         except ValueError:
             raise click.BadParameter(f"not a comma-separated list of integers: {frames}",
                                      param_hint="--frames") from None
+    if (tolerance or 0.0) > g.DEFAULT_TOLERANCE and not reason.strip():
+        raise click.UsageError(f"--tolerance {tolerance:g} m is above the default "
+                               f"{g.DEFAULT_TOLERANCE:g} m: say why with --reason (why does "
+                               f"this shot depend on round-off?)")
     gdir = Path(golden_dir) if golden_dir else Path(project) / g.GOLDEN_SUBDIR
     failed = False
-    for path in configs:
-        cfg = _load(path, ())
+    cfgs = [_load(path, ()) for path in configs]
+    for path, cfg in zip(configs, cfgs, strict=True):   # usage errors before any bake
+        lo, hi = cfg.frames.start, cfg.frames.end
+        bad = [f for f in frame_list or () if not lo <= f <= hi]
+        if bad:
+            raise click.BadParameter(f"frames {bad} are outside {path}'s frames {lo}..{hi}",
+                                     param_hint="--frames")
+    for path, cfg in zip(configs, cfgs, strict=True):
         try:
             gold = g.record(cfg, path, frame_list, tolerance or g.DEFAULT_TOLERANCE, reason)
         except ConfigError as exc:

@@ -83,3 +83,10 @@ def test_a_scheduler_that_is_not_there_is_exit_2(tmp_path):
     assert r.exit_code == 2, r.output
     assert "cannot connect to the Dask scheduler 'not-an-address'" in r.output
 
+
+
+def test_an_empty_output_folder_is_a_usage_error(tmp_path):
+    """``--out ""`` baked into the current folder without a word."""
+    for command in ("run", "batch"):
+        r = run(command, shot(tmp_path), "--out", "")
+        assert r.exit_code == 2 and "Invalid value for '--out': empty" in r.output, r.output

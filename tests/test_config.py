@@ -466,6 +466,16 @@ def test_override_errors_are_marked(tmp_path):
     assert "did you mean 'tolerance'?" in str(err) and "(from --set)" in str(err)
 
 
+def test_a_union_key_is_one_error_at_the_key_itself(tmp_path):
+    """``substeps`` is an int >= 1 or 'auto': a bad value is one error at ``substeps`` saying
+    both, not one per union member at ``substeps.constrained-int`` and
+    ``substeps.literal['auto']`` (pydantic's names, not keys)."""
+    err = error_of(write_config(tmp_path, BASE), ["substeps=-3"])
+    assert [e.key_path for e in err.errors] == ["substeps"], str(err)
+    assert err.message == ("Input should be greater than or equal to 1, or input should be "
+                           "'auto' (got -3)")
+
+
 @pytest.mark.parametrize("override, fragment", [
     ("fps", "expected key.path=value"),
     ("=3", "empty key"),

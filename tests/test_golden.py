@@ -93,7 +93,8 @@ def test_record_then_check_round_trip_with_review(tiny, tmp_path):
     assert {"/world/golden", "/world/new"} <= entities
 
     r = invoke("golden", "record", tiny, "--frames", "1,99", "--golden-dir", gdir)
-    assert r.exit_code == 1 and "outside the shot's range" in r.output
+    # bad usage, found before any bake: exit 2 as for every invalid input (it was 1)
+    assert r.exit_code == 2 and "frames [99] are outside" in r.output and "1..6" in r.output
 
 
 def test_compare_names_the_worst_vertex():
@@ -133,7 +134,7 @@ def test_same_shot_in_two_processes_gives_identical_npz_bytes(tmp_path):
 def test_a_larger_tolerance_needs_a_reason_that_every_check_prints(tiny, tmp_path):
     gdir = tmp_path / "golden"
     r = invoke("golden", "record", tiny, "--tolerance", "0.01", "--golden-dir", gdir)
-    assert r.exit_code == 1 and "needs a reason" in r.output
+    assert r.exit_code == 2 and "say why with --reason" in r.output
     assert not (gdir / "tiny.npz").exists()
     reason = "it buckles either way"
     r = invoke("golden", "record", tiny, "--tolerance", "0.01", "--reason", reason,

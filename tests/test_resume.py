@@ -192,6 +192,35 @@ def test_sigint_exits_130_with_a_checkpoint(tmp_path):
     assert sorted(f.name for f in (tmp_path / "sheet").iterdir()) == ["checkpoint"]
 
 
+def test_an_interrupt_before_any_checkpoint_does_not_send_the_user_to_resume(tmp_path,
+                                                                            monkeypatch):
+    """Stopped while the scenes are built (before any shot's folder or checkpoint exists),
+    ``muslin run`` says there is no checkpoint (it said "continue with --resume"); stopped
+    once a shot has one, it points at --resume. (An interrupt inside the first frame saves
+    the start frame, so a checkpoint exists from the bake's start.)"""
+    from click.testing import CliRunner
+
+    from pipeline import cli
+    from pipeline.run import interrupt
+
+    cfg = tmp_path / "sheet.yaml"
+    cfg.write_text(sheet_shot("sheet", 5, 4))
+
+    def stop(*args, folders, saved):
+        if saved:
+            folders.append(tmp_path / "sheet")
+            (tmp_path / "sheet" / "checkpoint").mkdir(parents=True)
+            (tmp_path / "sheet" / "checkpoint" / "state.npz").write_bytes(b"")
+        raise interrupt.Interrupted(signal.SIGINT)
+
+    for saved, says in [(False, "no checkpoint yet (no frame was finished)"),
+                        (True, f"checkpoints under {tmp_path}; continue with --resume")]:
+        monkeypatch.setattr(cli, "_run", lambda *a, s=saved: stop(*a[:-1], folders=a[-1],
+                                                                   saved=s))
+        r = CliRunner().invoke(cli.main, ["run", str(cfg), "--out", str(tmp_path)])
+        assert r.exit_code == 130 and says in r.output, r.output
+
+
 def test_checkpoint_of_an_edited_config_is_refused(tmp_path):
     cfg = tmp_path / "sheet.yaml"
     cfg.write_text(sheet_shot("sheet", 15, 120, "backward_euler", "npz, pc2"))
@@ -302,6 +331,8 @@ def test_batch_sigterm_then_resume_skips_finished_and_resumes_partial(tmp_path):
     report = json.loads((out / "batch_report.json").read_text())
     by_shot = {s["shot"]: s for s in report["shots"]}
     assert by_shot["done"]["status"] == "ok" and by_shot["done"]["message"] == "finished already"
+    # frames as users count them, as for a shot baked by this batch (it said 3, the steps)
+    assert by_shot["done"]["frames"] == 4 and by_shot["long"]["frames"] == 150
     assert done_report.stat().st_mtime_ns == before                 # not baked again
     assert by_shot["long"]["status"] == "ok"
     assert_same_bake(ref, out, "long")

@@ -216,9 +216,28 @@ def _short(value: Any) -> str:
 _TAGGED = {"colliders": (2, _COLLIDER_TYPES), "integrator": (1, SECTION_MODELS)}
 
 
+# how pydantic names the member of a plain union that an error came from (``substeps`` is an
+# int >= 1 or 'auto': ``substeps.constrained-int``, ``substeps.literal['auto']``): not keys
+_UNION_MEMBER = re.compile(r"^(constrained-|literal\[|function-|lax-|strict-|json-|nullable\[|"
+                           r"list\[|tuple\[|dict\[|union\[|chain\[|is-instance\[|"
+                           r"(int|float|str|bool|none)$)")
+
+
 def _map_errors(exc: ValidationError, source: ConfigSource) -> list[ConfigError]:
     out: list[ConfigError] = []
     raw = exc.errors(include_url=False)
+    for e in raw:
+        e["loc"] = tuple(k for k in e["loc"]
+                         if not (isinstance(k, str) and _UNION_MEMBER.match(k)))
+    merged: dict = {}   # the branches of one union, failed on one value: one error
+    for e in raw:
+        key = (e["loc"], repr(e.get("input")))
+        if key in merged and e["type"] not in ("extra_forbidden", "missing"):
+            merged[key]["msg"] += f", or {e['msg'][0].lower()}{e['msg'][1:]}"
+            e["merged"] = True
+        else:
+            merged.setdefault(key, e)
+    raw = [e for e in raw if not e.get("merged")]
     for e in raw:
         loc: KeyPath = tuple(e["loc"])
         kind = e["type"]

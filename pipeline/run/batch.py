@@ -149,7 +149,7 @@ def run_job(job: ShotJob) -> BatchResult:
     if job.resume:
         done = _finished(cfg, shot_dir)
         if done is not None:
-            return BatchResult(shot=cfg.shot, status="ok", frames=done["frames_simulated"],
+            return BatchResult(shot=cfg.shot, status="ok", frames=done["frames_baked"],
                                max_strain=done["max_strain"], message="finished already",
                                outputs=list(done["written"]),
                                report=str(shot_dir / "report.json"),
