@@ -91,7 +91,7 @@ def run(configs, out, overrides, resume, checkpoint_every, quiet):
         saved = [f for f in folders if (f / "checkpoint" / "state.npz").is_file()]
         _interrupted(exc, "no checkpoint (--checkpoint-every 0)" if not checkpoint_every else
                      f"checkpoints under {out}; continue with --resume" if saved else
-                     "no checkpoint yet (no frame was finished); run again to start over")
+                     "no checkpoint to resume from; run the shots not finished again")
 
 
 def _run(configs, out, overrides, resume, checkpoint_every, quiet, folders=None):
@@ -100,11 +100,16 @@ def _run(configs, out, overrides, resume, checkpoint_every, quiet, folders=None)
     from pipeline.run import checkpoint
 
     # every shot loaded and its scene built first: a config or mesh problem in any shot
-    # stops the run before the first one is simulated
+    # stops the run before the first one is simulated; a file named twice bakes once
+    named = {}
+    for c in configs:
+        named.setdefault(Path(c).resolve(), c)
+    configs = list(named.values())
     shots = []
     for path in configs:
         try:
             shots.append(api.load_shot(path, overrides))
+            shots[-1].scene.make_integrator()   # options and scene support, as validate
         except ConfigError as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(EXIT_INVALID)
@@ -154,8 +159,13 @@ def _run(configs, out, overrides, resume, checkpoint_every, quiet, folders=None)
         except Exception as exc:   # noqa: BLE001 - one shot's failure is reported, the
             # others still bake (its report.json says failed, with the error)
             failed = True
-            click.echo(f"error: {shot.name} failed: {type(exc).__name__}: {exc} (report: "
-                       f"{Path(out) / shot.name / 'report.json'})", err=True)
+            report = Path(out) / shot.name / "report.json"
+            try:   # the runner's report of the failure, where it got that far
+                said = json.loads(report.read_text())["status"] == "failed"
+            except (OSError, ValueError, KeyError):
+                said = False
+            click.echo(f"error: {shot.name} failed: {type(exc).__name__}: {exc}"
+                       + (f" (report: {report})" if said else ""), err=True)
             continue
         for warning in rep["warnings"]:
             if warning not in shot.scene.warnings:

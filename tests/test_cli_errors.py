@@ -90,3 +90,10 @@ def test_an_empty_output_folder_is_a_usage_error(tmp_path):
     for command in ("run", "batch"):
         r = run(command, shot(tmp_path), "--out", "")
         assert r.exit_code == 2 and "Invalid value for '--out': empty" in r.output, r.output
+
+
+def test_a_config_named_twice_bakes_once(tmp_path):
+    cfg = shot(tmp_path)
+    r = run("run", cfg, tmp_path / "." / "small.yaml", "--out", tmp_path / "out")
+    assert r.exit_code == 0, r.output
+    assert r.output.count("small: 6 frames") == 1, r.output

@@ -24,7 +24,11 @@ def test_two_pin_entries_that_move_one_vertex_differently_are_a_config_error(tmp
     for extra, error in [(f"{{indices: [0], {MOVE}}}", "pinned by pins.0 too, and it moves "
                           "and pins.0 does not"),
                          ("{indices: [0, 1]}", None),
-                         (f"{{indices: [3], {MOVE}}}", None)]:
+                         (f"{{indices: [3], {MOVE}}}", None),
+                         # moving alike, as written or in effect
+                         ("{indices: [0], motion: {translate: [0, 0, 0]}}", None),
+                         ("{indices: [0], motion: {translate: {keys: [[1, [0, 0, 0]]]}}}",
+                          None)]:
         c = load_config(cfg, [f"garments.0.pins.1={extra}"])
         if error is None:
             build_scene(c, str(cfg))
@@ -37,6 +41,17 @@ def test_two_pin_entries_that_move_one_vertex_differently_are_a_config_error(tmp
             raise AssertionError("no error")
         assert "garments.0.pins.1" in text and "1 of its vertices (vertex 0 first)" in text
         assert error in text, text
+    # two entries with the same keyframes, or a constant offset written two ways, over one
+    # vertex: alike
+    two = cfg.read_text().replace("      - corner: [x_max, y_min]\n",
+                                  f"      - {{corner: [x_max, y_min], {MOVE}}}\n"
+                                  f"      - {{indices: [6], {MOVE}}}\n"
+                                  "      - {corner: [x_min, y_min], motion: {translate: "
+                                  "{keys: [[3, [0, 0, 0]], [5, [0, 0, 0]]]}}}\n")
+    assert two != cfg.read_text()
+    alike = tmp_path / "alike.yaml"
+    alike.write_text(two)
+    build_scene(load_config(alike), str(alike))
     r = CliRunner().invoke(main, ["run", str(cfg), "--out", str(tmp_path / "out"), "--set",
                                   f"garments.0.pins.1={{indices: [0], {MOVE}}}"])
     assert r.exit_code == 2 and "garments.0.pins.1" in r.output

@@ -68,6 +68,14 @@ def test_integrator_that_cannot_run_the_scene_is_a_config_error(tmp_path):
         assert "integrator.name" in r.stderr and "plasticity" in r.stderr
         assert "Traceback" not in r.stderr
     assert not out.exists()
+    # after a shot that can run it, too: found before the first shot bakes (it was found
+    # when the bake reached it, the shots before it baked and those after it not)
+    good = tmp_path / "good.yaml"
+    good.write_text(SMALL)
+    r = muslin("run", str(good), cfg, "--out", str(out), "--set", "integrator.name=projective",
+               "--set", "frames.end=3")
+    assert r.returncode == 2 and "plasticity" in r.stderr, r.stderr
+    assert not out.exists()
 
 
 def test_missing_mesh_file_is_a_config_error(tmp_path):
@@ -302,7 +310,9 @@ def test_a_first_step_divergence_from_cloth_inside_a_collider_blames_it_not_the_
     pushed = model.mesh.rest.copy()
     pushed[inside] = centre + radius * d[inside] / r[inside, None]
     assert model.max_strain(pushed) > 2.0
-    for substeps in (4, 256):
+    # the scene's own estimate of the push (along the distance's gradient) is the same
+    assert abs(scene.start_push_strain - model.max_strain(pushed)) < 1e-6
+    for substeps in (4, 16, 256):
         cfg = load_config(path, overrides=[f"substeps={substeps}"])
         res = run_shot(cfg, tmp_path / f"out{substeps}", str(path))
         rep = json.loads(Path(res.report).read_text())
@@ -312,3 +322,23 @@ def test_a_first_step_divergence_from_cloth_inside_a_collider_blames_it_not_the_
         assert "collider 'ball' (up to 230 mm deep)" in div["advice"]
         assert "try a step" not in rep["message"] and "place the garment outside" in \
             rep["message"]
+
+
+def test_a_first_step_divergence_the_step_caused_keeps_its_suggested_step(tmp_path):
+    """The corner pin jumps 3 m in the first step (symplectic Euler, one step a frame), which
+    diverges; a ball that one vertex starts 0.1 mm inside cannot explain that (its push
+    strains nothing), so the diagnostic still suggests a shorter step (a review found the
+    collider blamed)."""
+    path = tmp_path / "inside.yaml"
+    path.write_text(INSIDE.format(z=0.1499).replace("{name: backward_euler}",
+                                                    "{name: symplectic_euler}"))
+    cfg = load_config(path, overrides=[
+        "garments.0.pins.0={corner: [x_min, y_min], motion: {translate: {keys: "
+        "[[1, [0, 0, 0]], [2, [3, 0, 0]]]}}}"])
+    scene = build_scene(cfg, str(path))
+    assert [n for _, n, _ in scene.starts_inside] == [1]
+    assert scene.start_push_strain < 1e-6
+    rep = json.loads(Path(run_shot(cfg, tmp_path / "out", str(path)).report).read_text())
+    div = rep["divergence"]
+    assert rep["status"] == "diverged" and (div["frame"], div["substep"]) == (2, 0)
+    assert div["cause"] is None and div["suggested_dt"] > 0 and "try a step" in rep["message"]

@@ -213,7 +213,7 @@ def test_an_interrupt_before_any_checkpoint_does_not_send_the_user_to_resume(tmp
             (tmp_path / "sheet" / "checkpoint" / "state.npz").write_bytes(b"")
         raise interrupt.Interrupted(signal.SIGINT)
 
-    for saved, says in [(False, "no checkpoint yet (no frame was finished)"),
+    for saved, says in [(False, "no checkpoint to resume from"),
                         (True, f"checkpoints under {tmp_path}; continue with --resume")]:
         monkeypatch.setattr(cli, "_run", lambda *a, s=saved: stop(*a[:-1], folders=a[-1],
                                                                    saved=s))

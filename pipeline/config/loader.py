@@ -217,18 +217,20 @@ _TAGGED = {"colliders": (2, _COLLIDER_TYPES), "integrator": (1, SECTION_MODELS)}
 
 
 # how pydantic names the member of a plain union that an error came from (``substeps`` is an
-# int >= 1 or 'auto': ``substeps.constrained-int``, ``substeps.literal['auto']``): not keys
-_UNION_MEMBER = re.compile(r"^(constrained-|literal\[|function-|lax-|strict-|json-|nullable\[|"
-                           r"list\[|tuple\[|dict\[|union\[|chain\[|is-instance\[|"
-                           r"(int|float|str|bool|none)$)")
+# int >= 1 or 'auto': ``substeps.constrained-int``, ``substeps.literal['auto']``): not keys.
+# Bare type names (``int``) are left alone: a user's unknown key may be spelled so.
+_UNION_MEMBER = re.compile(r"^(constrained-[a-z]+|literal\[.*\]|function-[a-z-]+\[.*\]|"
+                           r"(lax|strict|json)-.+|(nullable|list|tuple|dict|union|chain|"
+                           r"is-instance)\[.*\])$")
 
 
 def _map_errors(exc: ValidationError, source: ConfigSource) -> list[ConfigError]:
     out: list[ConfigError] = []
     raw = exc.errors(include_url=False)
     for e in raw:
-        e["loc"] = tuple(k for k in e["loc"]
-                         if not (isinstance(k, str) and _UNION_MEMBER.match(k)))
+        if e["type"] not in ("extra_forbidden", "missing"):   # those name a key last
+            e["loc"] = tuple(k for k in e["loc"]
+                             if not (isinstance(k, str) and _UNION_MEMBER.match(k)))
     merged: dict = {}   # the branches of one union, failed on one value: one error
     for e in raw:
         key = (e["loc"], repr(e.get("input")))

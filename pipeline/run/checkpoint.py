@@ -159,6 +159,8 @@ def load(shot_dir: Path, config_hash: str, config: str = "the config") -> Checkp
             with np.load(chunk, allow_pickle=False) as z:
                 absent = {"frame", "t", "x", "stat_keys"} - set(z.files)
                 n = len(z["frame"])
+        except KeyError:
+            absent, n = {"frame"}, 0
         except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
             raise CheckpointError(f"{chunk}: unreadable checkpoint frame file "
                                   f"({type(exc).__name__}: {exc}); remove {ck.folder} to bake "

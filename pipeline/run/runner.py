@@ -211,11 +211,16 @@ def _remove_stale(out_dir: Path, shot: str, written) -> None:
 
 
 def _started_inside(scene: Scene, exc: DivergenceError) -> DivergenceError:
-    """``exc``, or, where the bake diverged in its very first step and cloth starts inside a
-    collider, the same divergence blaming that instead of the step: the first step pushes
-    those vertices out at any step (``inside_advice``), so a shorter one cannot help."""
+    """``exc``, or, where the bake diverged in its very first step, cloth starts inside a
+    collider, and pushing it out onto the surface alone strains it by at least half the
+    monitor's limit, the same divergence blaming that instead of the step: the first step
+    pushes those vertices out at any step (``inside_advice``), so a shorter one cannot
+    help. (A vertex 0.1 mm inside does not take the blame for a step that was too long.)"""
     first = scene.config.frames.start + 1
-    if not scene.starts_inside or exc.frame != first or exc.substep != 0:
+    monitor = scene.config.monitor
+    limit = 1.0 if monitor is None else monitor.max_strain
+    if (not scene.starts_inside or exc.frame != first or exc.substep != 0
+            or scene.start_push_strain < 0.5 * limit):
         return exc
     blamed = DivergenceError(exc.step, exc.time, exc.kind, exc.reason, exc.max_strain, exc.dt,
                              None, "; ".join(inside_advice(*e) for e in scene.starts_inside),

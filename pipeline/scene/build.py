@@ -79,8 +79,10 @@ class Scene:
     warnings: tuple[str, ...] = ()   # what the report should say about the scene
     up_axis: str = "Z"   # the axes and units the caches are written in (the garments' files)
     meters_per_unit: float = 1.0
-    # (collider, vertices, depth in m) of each collider that free cloth starts inside
+    # (collider, vertices, depth in m) of each collider that free cloth starts inside, and
+    # the strain of the start with those vertices pushed onto the surfaces (0 without any)
     starts_inside: tuple[tuple[str, int, float], ...] = ()
+    start_push_strain: float = 0.0
 
     @property
     def term_names(self) -> list[str]:
@@ -527,13 +529,13 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
                                                             source, meshes, colliders)
         terms.extend(extra)
     model = ClothModel(merged, mass, tuple(terms), pin_set, projections)
-    inside = _starts_inside(model, collider_infos)
+    inside, push = _starts_inside(model, collider_infos)
     for advice in (_implicit_auto_advice(cfg, model), _tether_advice(cfg, model),
                    *(inside_advice(*entry) for entry in inside)):
         if advice:
             warnings.append(advice)
     return Scene(cfg, model, tuple(parts), wind, collider_infos, str(source),
-                 tuple(warnings), up_axis, mpu, inside)
+                 tuple(warnings), up_axis, mpu, inside, push)
 
 
 def _implicit_auto_advice(cfg: ShotConfig, model: ClothModel) -> str | None:
@@ -555,19 +557,33 @@ def _implicit_auto_advice(cfg: ShotConfig, model: ClothModel) -> str | None:
             f"cloth; integrator.name: auto would choose {why}")
 
 
-def _starts_inside(model: ClothModel, infos) -> tuple[tuple[str, int, float], ...]:
+def _starts_inside(model: ClothModel, infos) -> tuple[tuple[tuple[str, int, float], ...],
+                                                     float]:
     """``(collider, vertices, depth in m)`` of each collider that free cloth vertices start
-    inside (signed distance below 0 at t = 0)."""
+    inside (signed distance below 0 at t = 0), and the strain of the start with those
+    vertices pushed out onto the surfaces (``x - φ ∇φ``, the gradient by central
+    differences): what the first step does to them at any step."""
     out = []
-    x = model.initial_state().x[model.free]
+    x0 = model.initial_state().x
+    free = np.flatnonzero(model.free)
+    pushed = x0.copy()
     for info in infos:
-        if info.distance is None or not len(x):
+        if info.distance is None or not len(free):
             continue
+        x = x0[free]
         phi = np.asarray(info.distance(x, 0.0))
         inside = phi < 0.0
-        if inside.any():
-            out.append((info.name, int(inside.sum()), float(-phi.min())))
-    return tuple(out)
+        if not inside.any():
+            continue
+        out.append((info.name, int(inside.sum()), float(-phi.min())))
+        y, eps = x[inside], 1e-6
+        grad = np.stack([(np.asarray(info.distance(y + eps * e, 0.0))
+                          - np.asarray(info.distance(y - eps * e, 0.0))) / (2 * eps)
+                         for e in np.eye(3)], axis=1)
+        norm = np.linalg.norm(grad, axis=1, keepdims=True)
+        grad = np.divide(grad, norm, out=np.zeros_like(grad), where=norm > 0)
+        pushed[free[inside]] = y - phi[inside, None] * grad
+    return tuple(out), (float(model.max_strain(pushed)) if out else 0.0)
 
 
 def inside_advice(collider: str, vertices: int, depth: float) -> str:

@@ -66,6 +66,24 @@ def garment_source(g: GarmentConfig, key: KeyPath, meshes: MeshFiles) -> Garment
     return _from_loaded("pattern", loaded, stitches)
 
 
+def _same_motion(a, b) -> bool:
+    """Whether two pin motions (None: fixed) move alike: equal as written, or equal offsets at
+    every key frame of either and half-way between (``translate: [0, 0, 1]`` and ``{keys:
+    [[1, [0, 0, 1]]]}``; ``translate: [0, 0, 0]`` and no motion)."""
+    if a == b:
+        return True
+    curves = [None if m is None else m.translate for m in (a, b)]
+    keys = sorted({float(k[0]) for c in curves if c is not None for k in c.keys})
+    frames = np.unique(np.concatenate([keys, np.convolve(keys, [0.5, 0.5], "valid"),
+                                       [keys[0] - 1.0, keys[-1] + 1.0]]))
+
+    def offsets(c):
+        return np.zeros((len(frames), 3)) if c is None else \
+            np.array([np.asarray(c(f), np.float64) for f in frames])
+
+    return bool(np.allclose(offsets(curves[0]), offsets(curves[1]), rtol=0.0, atol=1e-12))
+
+
 def _pin_conflicts(g: GarmentConfig, sel) -> list[tuple[KeyPath, str]]:
     """Pin entries that pin the same vertex exactly (no weights, or weight 1) with different
     motions: a vertex follows one pin, so one of the two motions would be dropped without a
@@ -79,7 +97,7 @@ def _pin_conflicts(g: GarmentConfig, sel) -> list[tuple[KeyPath, str]]:
     out = []
     for j, pin in enumerate(g.pins):
         for i in range(j):
-            if g.pins[i].motion == pin.motion:
+            if _same_motion(g.pins[i].motion, pin.motion):
                 continue
             shared = np.intersect1d(hard[i], hard[j])
             if len(shared):
