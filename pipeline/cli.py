@@ -109,7 +109,12 @@ def _run(configs, out, overrides, resume, checkpoint_every, quiet, folders=None)
     for path in configs:
         try:
             shots.append(api.load_shot(path, overrides))
-            shots[-1].scene.make_integrator()   # options and scene support, as validate
+            try:   # options and scene support, as validate does
+                shots[-1].scene.make_integrator()
+            except ConfigError:
+                raise
+            except Exception:   # noqa: BLE001 - the bake reports it as that shot's failure
+                pass
         except ConfigError as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(EXIT_INVALID)

@@ -93,7 +93,11 @@ def test_an_empty_output_folder_is_a_usage_error(tmp_path):
 
 
 def test_a_config_named_twice_bakes_once(tmp_path):
+    import os
+
     cfg = shot(tmp_path)
-    r = run("run", cfg, tmp_path / "." / "small.yaml", "--out", tmp_path / "out")
+    other = os.path.relpath(cfg)            # another spelling of the same file
+    assert other != str(cfg)
+    r = run("run", cfg, other, "--out", tmp_path / "out")
     assert r.exit_code == 0, r.output
     assert r.output.count("small: 6 frames") == 1, r.output

@@ -474,6 +474,9 @@ def test_a_union_key_is_one_error_at_the_key_itself(tmp_path):
     assert [e.key_path for e in err.errors] == ["substeps"], str(err)
     assert err.message == ("Input should be greater than or equal to 1, or input should be "
                            "'auto' (got -3)")
+    # 'auto' or a bool: one error at the key (pydantic's member tag there is a bare 'bool')
+    err = error_of(write_config(tmp_path, BASE), ["preview.camera.follow=maybe"])
+    assert [e.key_path for e in err.errors] == ["preview.camera.follow"], str(err)
     # an unknown key spelled like a type is still a key (the member names are only stripped
     # from type errors)
     for key in ("str", "int"):

@@ -3,6 +3,7 @@ config error (a vertex follows one pin)."""
 
 from __future__ import annotations
 
+import pytest
 from click.testing import CliRunner
 from models import sheet_shot
 
@@ -41,6 +42,15 @@ def test_two_pin_entries_that_move_one_vertex_differently_are_a_config_error(tmp
             raise AssertionError("no error")
         assert "garments.0.pins.1" in text and "1 of its vertices (vertex 0 first)" in text
         assert error in text, text
+    # the same keys, linear against smooth: equal at the keys and half-way between, apart
+    # everywhere else (z 0.2 against 0.104 at frame 2)
+    keys = "{keys: [[1, [0, 0, 0]], [6, [0, 0, 1]]], interpolation: %s}"
+    c = load_config(cfg, ["garments.0.pins.0={indices: [0], motion: {translate: %s}}"
+                          % (keys % "linear"),
+                          "garments.0.pins.1={indices: [0], motion: {translate: %s}}"
+                          % (keys % "smooth")])
+    with pytest.raises(ConfigError, match="pins.0 moves otherwise"):
+        build_scene(c, str(cfg))
     # two entries with the same keyframes, or a constant offset written two ways, over one
     # vertex: alike
     two = cfg.read_text().replace("      - corner: [x_max, y_min]\n",

@@ -342,3 +342,13 @@ def test_a_first_step_divergence_the_step_caused_keeps_its_suggested_step(tmp_pa
     div = rep["divergence"]
     assert rep["status"] == "diverged" and (div["frame"], div["substep"]) == (2, 0)
     assert div["cause"] is None and div["suggested_dt"] > 0 and "try a step" in rep["message"]
+    # the pin 3 m away from the start already: the start is strained (29), the push adds
+    # nothing, and the collider is still not to blame
+    cfg = load_config(path, overrides=[
+        "garments.0.pins.0={corner: [x_min, y_min], motion: {translate: {keys: "
+        "[[1, [3, 0, 0]]]}}}"])
+    scene = build_scene(cfg, str(path))
+    assert scene.model.max_strain(scene.model.initial_state().x) > 10
+    assert scene.start_push_strain < 1e-6
+    rep = json.loads(Path(run_shot(cfg, tmp_path / "out2", str(path)).report).read_text())
+    assert rep["status"] == "diverged" and rep["divergence"]["cause"] is None

@@ -216,12 +216,13 @@ def _short(value: Any) -> str:
 _TAGGED = {"colliders": (2, _COLLIDER_TYPES), "integrator": (1, SECTION_MODELS)}
 
 
-# how pydantic names the member of a plain union that an error came from (``substeps`` is an
-# int >= 1 or 'auto': ``substeps.constrained-int``, ``substeps.literal['auto']``): not keys.
-# Bare type names (``int``) are left alone: a user's unknown key may be spelled so.
+# how pydantic names the member of a plain union that a type error came from (``substeps``
+# is an int >= 1 or 'auto': ``substeps.constrained-int``, ``substeps.literal['auto']``;
+# ``follow`` 'auto' or a bool: ``follow.bool``): not keys. (Unknown and missing keys, which
+# a user may spell ``int``, are left alone: ``_map_errors``.)
 _UNION_MEMBER = re.compile(r"^(constrained-[a-z]+|literal\[.*\]|function-[a-z-]+\[.*\]|"
                            r"(lax|strict|json)-.+|(nullable|list|tuple|dict|union|chain|"
-                           r"is-instance)\[.*\])$")
+                           r"is-instance)\[.*\]|int|float|str|bool|none)$")
 
 
 def _map_errors(exc: ValidationError, source: ConfigSource) -> list[ConfigError]:

@@ -161,7 +161,8 @@ def load(shot_dir: Path, config_hash: str, config: str = "the config") -> Checkp
                 n = len(z["frame"])
         except KeyError:
             absent, n = {"frame"}, 0
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        except (OSError, ValueError, TypeError, AttributeError, EOFError,
+                zipfile.BadZipFile) as exc:   # not an npz of arrays (an .npy, a 0-d frame)
             raise CheckpointError(f"{chunk}: unreadable checkpoint frame file "
                                   f"({type(exc).__name__}: {exc}); remove {ck.folder} to bake "
                                   f"from the start") from exc

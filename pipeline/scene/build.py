@@ -560,9 +560,10 @@ def _implicit_auto_advice(cfg: ShotConfig, model: ClothModel) -> str | None:
 def _starts_inside(model: ClothModel, infos) -> tuple[tuple[tuple[str, int, float], ...],
                                                      float]:
     """``(collider, vertices, depth in m)`` of each collider that free cloth vertices start
-    inside (signed distance below 0 at t = 0), and the strain of the start with those
-    vertices pushed out onto the surfaces (``x - φ ∇φ``, the gradient by central
-    differences): what the first step does to them at any step."""
+    inside (signed distance below 0 at t = 0), and the strain that pushing those vertices
+    out onto the surfaces adds to the start's (``x - φ ∇φ``, the gradient by central
+    differences; the largest increase of an element's strain): what the first step does
+    to them at any step, apart from what the start already has (pins placed away)."""
     out = []
     x0 = model.initial_state().x
     free = np.flatnonzero(model.free)
@@ -570,7 +571,7 @@ def _starts_inside(model: ClothModel, infos) -> tuple[tuple[tuple[str, int, floa
     for info in infos:
         if info.distance is None or not len(free):
             continue
-        x = x0[free]
+        x = pushed[free]          # after the pushes out of the colliders before this one
         phi = np.asarray(info.distance(x, 0.0))
         inside = phi < 0.0
         if not inside.any():
@@ -583,7 +584,11 @@ def _starts_inside(model: ClothModel, infos) -> tuple[tuple[tuple[str, int, floa
         norm = np.linalg.norm(grad, axis=1, keepdims=True)
         grad = np.divide(grad, norm, out=np.zeros_like(grad), where=norm > 0)
         pushed[free[inside]] = y - phi[inside, None] * grad
-    return tuple(out), (float(model.max_strain(pushed)) if out else 0.0)
+    if not out:
+        return (), 0.0
+    added = max((np.max(t.strain(pushed) - t.strain(x0), initial=0.0)
+                 for t in model.strain_terms), default=0.0)
+    return tuple(out), float(added)
 
 
 def inside_advice(collider: str, vertices: int, depth: float) -> str:

@@ -68,14 +68,16 @@ def garment_source(g: GarmentConfig, key: KeyPath, meshes: MeshFiles) -> Garment
 
 def _same_motion(a, b) -> bool:
     """Whether two pin motions (None: fixed) move alike: equal as written, or equal offsets at
-    every key frame of either and half-way between (``translate: [0, 0, 1]`` and ``{keys:
-    [[1, [0, 0, 1]]]}``; ``translate: [0, 0, 0]`` and no motion)."""
+    every key frame of either, at seven points between each two (where a linear and a smooth
+    curve through the same keys part, apart from half-way) and beyond the ends
+    (``translate: [0, 0, 1]`` and ``{keys: [[1, [0, 0, 1]]]}``; ``translate: [0, 0, 0]`` and
+    no motion)."""
     if a == b:
         return True
     curves = [None if m is None else m.translate for m in (a, b)]
-    keys = sorted({float(k[0]) for c in curves if c is not None for k in c.keys})
-    frames = np.unique(np.concatenate([keys, np.convolve(keys, [0.5, 0.5], "valid"),
-                                       [keys[0] - 1.0, keys[-1] + 1.0]]))
+    keys = np.array(sorted({float(k[0]) for c in curves if c is not None for k in c.keys}))
+    between = (keys[:-1, None] + np.diff(keys)[:, None] * np.arange(1, 8) / 8).ravel()
+    frames = np.unique(np.concatenate([keys, between, [keys[0] - 1.0, keys[-1] + 1.0]]))
 
     def offsets(c):
         return np.zeros((len(frames), 3)) if c is None else \
