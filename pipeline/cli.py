@@ -449,19 +449,18 @@ def golden_record(configs, frames, tolerance, reason, golden_dir, project):
         except ValueError:
             raise click.BadParameter(f"not a comma-separated list of integers: {frames}",
                                      param_hint="--frames") from None
-    if (tolerance or 0.0) > g.DEFAULT_TOLERANCE and not reason.strip():
-        raise click.UsageError(f"--tolerance {tolerance:g} m is above the default "
-                               f"{g.DEFAULT_TOLERANCE:g} m: say why with --reason (why does "
-                               f"this shot depend on round-off?)")
+    try:   # usage errors, before any bake: record's own checks
+        g.check_tolerance(tolerance or g.DEFAULT_TOLERANCE, reason)
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
     gdir = Path(golden_dir) if golden_dir else Path(project) / g.GOLDEN_SUBDIR
     failed = False
     cfgs = [_load(path, ()) for path in configs]
-    for path, cfg in zip(configs, cfgs, strict=True):   # usage errors before any bake
-        lo, hi = cfg.frames.start, cfg.frames.end
-        bad = [f for f in frame_list or () if not lo <= f <= hi]
-        if bad:
-            raise click.BadParameter(f"frames {bad} are outside {path}'s frames {lo}..{hi}",
-                                     param_hint="--frames")
+    for path, cfg in zip(configs, cfgs, strict=True):
+        try:
+            g.check_frames(cfg, frame_list or [])
+        except ValueError as exc:
+            raise click.BadParameter(f"{path}: {exc}", param_hint="--frames") from None
     for path, cfg in zip(configs, cfgs, strict=True):
         try:
             gold = g.record(cfg, path, frame_list, tolerance or g.DEFAULT_TOLERANCE, reason)

@@ -146,11 +146,20 @@ def capture(scene, frames: list[int]) -> np.ndarray:
     return out
 
 
-def _check_frames(cfg: ShotConfig, frames: list[int]) -> None:
+def check_frames(cfg: ShotConfig, frames: list[int]) -> None:
+    """ValueError where a frame lies outside the shot's frame range."""
     lo, hi = cfg.frames.start, cfg.frames.end
     bad = [f for f in frames if not lo <= f <= hi]
     if bad:
         raise ValueError(f"frames {bad} are outside the shot's range {lo}..{hi}")
+
+
+def check_tolerance(tolerance: float, reason: str) -> None:
+    """ValueError where a tolerance above the default comes without its reason."""
+    if tolerance > DEFAULT_TOLERANCE and not reason.strip():
+        raise ValueError(f"--tolerance {tolerance:g} m is above the default "
+                         f"{DEFAULT_TOLERANCE:g} m: say why with --reason (why does this "
+                         "shot depend on round-off?)")
 
 
 def record(cfg: ShotConfig, source: str, frames: list[int] | None = None,
@@ -158,11 +167,9 @@ def record(cfg: ShotConfig, source: str, frames: list[int] | None = None,
     """Simulate ``cfg`` and return its golden frames (default :func:`default_frames`).
 
     A ``tolerance`` above the default needs its ``reason`` (ValueError otherwise)."""
-    if tolerance > DEFAULT_TOLERANCE and not reason.strip():
-        raise ValueError(f"a tolerance above {DEFAULT_TOLERANCE:g} m needs a reason "
-                         "(--reason): why does this shot depend on round-off?")
+    check_tolerance(tolerance, reason)
     frames = sorted(set(frames)) if frames else default_frames(cfg.frames.start, cfg.frames.end)
-    _check_frames(cfg, frames)
+    check_frames(cfg, frames)
     scene = build_scene(cfg, source)
     return Golden(cfg.shot, tuple(frames), capture(scene, frames), config_hash(cfg), versions(),
                   float(tolerance), reason.strip())
@@ -220,7 +227,7 @@ def check(cfg: ShotConfig, source: str, golden_dir: Path) -> CheckResult:
     res.config_changed = gold.config_hash != config_hash(cfg)
     frames = list(gold.frames)
     try:
-        _check_frames(cfg, frames)
+        check_frames(cfg, frames)
     except ValueError as exc:
         res.problems.append(f"golden {exc}")
         return res

@@ -158,9 +158,7 @@ def load(shot_dir: Path, config_hash: str, config: str = "the config") -> Checkp
         try:
             with np.load(chunk, allow_pickle=False) as z:
                 absent = {"frame", "t", "x", "stat_keys"} - set(z.files)
-                n = len(z["frame"])
-        except KeyError:
-            absent, n = {"frame"}, 0
+                n = 0 if "frame" in absent else len(z["frame"])
         except (OSError, ValueError, TypeError, AttributeError, EOFError,
                 zipfile.BadZipFile) as exc:   # not an npz of arrays (an .npy, a 0-d frame)
             raise CheckpointError(f"{chunk}: unreadable checkpoint frame file "

@@ -80,7 +80,8 @@ class Scene:
     up_axis: str = "Z"   # the axes and units the caches are written in (the garments' files)
     meters_per_unit: float = 1.0
     # (collider, vertices, depth in m) of each collider that free cloth starts inside, and
-    # the strain of the start with those vertices pushed onto the surfaces (0 without any)
+    # the most that pushing those vertices onto the surfaces adds to an element's strain
+    # (0 without any)
     starts_inside: tuple[tuple[str, int, float], ...] = ()
     start_push_strain: float = 0.0
 
