@@ -600,3 +600,38 @@ def test_rerun_colliders_move_deform_and_colour_the_contact(shot, tmp_path):
     assert len(np.unique(rgb, axis=0)) > 3    # the sagging middle is nearer than the ends
     strain = rrd_temporal(path, "/world/shirt_front/strain", "Mesh3D:vertex_positions")
     np.testing.assert_allclose(strain[fd.frame], fd.positions[0], rtol=1e-6)
+
+
+def test_usd_keeps_every_group_and_map_under_its_own_name(shot, tmp_path):
+    """Two groups whose names sanitize alike both come back, a map named like the
+    exporter's own primvars (pinned, st, normals) does not clash with them, and every name
+    the artist gave is kept in customData and read back by the loader."""
+    from pxr import Usd, UsdGeom
+
+    from pipeline.io.meshes import load_mesh
+
+    info, frames = shot
+    g = info.garments[0]
+    n = len(g.rest_positions)
+    groups = {"front-left": np.array([0, 1]), "front_left": np.array([2, 3]),
+              "left_btorso.0": np.array([4]), "pinned": np.array([5, 6])}
+    maps = {"pinned": np.linspace(0, 1, n), "st": np.full(n, 0.5), "normals": np.ones(n)}
+    g2 = dataclasses.replace(g, groups=groups, maps=maps)
+    info2 = dataclasses.replace(info, garments=(g2,))
+    frames2 = [dataclasses.replace(f, positions=f.positions[:1]) for f in frames]
+    (path,) = export("usda", tmp_path, info2, frames2)
+    stage = Usd.Stage.Open(str(path))
+    mesh = UsdGeom.Mesh(next(p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)))
+    subsets = {s.GetPrim().GetCustomDataByKey("muslin:group"): list(s.GetIndicesAttr().Get())
+               for s in UsdGeom.Subset.GetAllGeomSubsets(mesh) if s.GetFamilyNameAttr().Get()
+               == "muslin:group"}
+    assert subsets == {k: v.tolist() for k, v in groups.items()}
+    api = UsdGeom.PrimvarsAPI(mesh)
+    assert str(api.GetPrimvar("pinned").GetTypeName()) == "int[]"     # the pin flags
+    assert not api.GetPrimvar("normals")                 # would replace the mesh's normals
+    loaded = load_mesh(path)
+    assert {k: v.tolist() for k, v in loaded.groups.items() if k in groups} == \
+        {k: v.tolist() for k, v in groups.items()}
+    assert set(loaded.maps) == set(maps)
+    for k, v in maps.items():
+        np.testing.assert_allclose(loaded.maps[k], v, atol=1e-7)

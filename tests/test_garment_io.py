@@ -214,3 +214,59 @@ garments:
     along_x = v * [1 + eps, 1, 1]
     assert membrane.energy(along_y) == pytest.approx(0.5 * 4000 * E**2 * area, rel=1e-9)
     assert membrane.energy(along_x) == pytest.approx(0.5 * 1000 * E**2 * area, rel=1e-9)
+
+
+def test_usd_prim_under_a_moved_parent_comes_back_in_its_own_frame(tmp_path):
+    """A mesh under a transformed Xform is simulated in the world but cached in its own
+    frame: the PC2, the rest OBJ and the USD mesh's points are the artist's points, and the
+    USD mesh carries the transform, so that a DCC applying the object's transform (or a USD
+    reader) sees the cloth where it was simulated, falling down the world's axis."""
+    from pxr import Gf, Usd, UsdGeom
+
+    src = tmp_path / "cloth.usda"
+    stage = Usd.Stage.CreateNew(str(src))
+    UsdGeom.SetStageMetersPerUnit(stage, 0.01)
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    world = UsdGeom.Xform.Define(stage, "/World")
+    world.AddTranslateOp().Set(Gf.Vec3d(10.0, 150.0, -20.0))
+    world.AddRotateXOp().Set(90.0)          # the file's local z is the world's -y
+    mesh = UsdGeom.Mesh.Define(stage, "/World/Cloth")
+    # a 60 x 60 cm square in its local x-z plane: upright in the world after the rotation
+    pts = np.array([[x, 0.0, z] for z in (0.0, -30.0, -60.0) for x in (0.0, 30.0, 60.0)])
+    mesh.CreatePointsAttr(pts.tolist())
+    mesh.CreateFaceVertexCountsAttr([4] * 4)
+    mesh.CreateFaceVertexIndicesAttr([0, 1, 4, 3, 1, 2, 5, 4, 3, 4, 7, 6, 4, 5, 8, 7])
+    UsdGeom.Subset.CreateGeomSubset(mesh, "top", UsdGeom.Tokens.point, [6, 7, 8])
+    stage.GetRootLayer().Save()
+    m = np.asarray(UsdGeom.Xformable(mesh.GetPrim()).ComputeLocalToWorldTransform(
+        Usd.TimeCode.Default()))
+    in_world = pts @ m[:3, :3] + m[3, :3]                     # file units, y up
+    np.testing.assert_allclose(in_world[:, 1], [150, 150, 150, 180, 180, 180, 210, 210, 210],
+                               atol=1e-9)
+    loaded = load_mesh(src)
+    np.testing.assert_allclose(loaded.vertices, y_up_to_z_up(in_world * 0.01), atol=1e-12)
+
+    cfg = tmp_path / "shot.yaml"
+    cfg.write_text(SHOT.replace("panel.obj{mesh_extra}", "cloth.usda").format(
+        pin="group: top").replace("cm_panel", "moved").replace("name: panel", "name: cloth"))
+    report = run_shot(cfg, tmp_path / "out")
+    assert report["status"] == "ok"
+    out = tmp_path / "out" / "moved"
+    header, samples = read_pc2(out / "moved.pc2")
+    np.testing.assert_allclose(samples[0], pts, atol=1e-4)          # the artist's points
+    np.testing.assert_allclose(load_mesh(out / "moved_rest.obj").vertices, pts, atol=1e-6)
+    usd = Usd.Stage.Open(str(out / "moved.usdc"))
+    cloth = UsdGeom.Mesh(usd.GetPrimAtPath("/moved/cloth"))
+    np.testing.assert_allclose(np.asarray(cloth.GetPointsAttr().Get(1)), pts, atol=1e-4)
+    xf = np.asarray(UsdGeom.Xformable(cloth.GetPrim()).ComputeLocalToWorldTransform(4))
+    np.testing.assert_allclose(xf, m, atol=1e-9)
+    local4 = np.asarray(cloth.GetPointsAttr().Get(4), np.float64)
+    np.testing.assert_allclose(local4, samples[-1], atol=1e-4)     # PC2 and USD agree
+    world4 = local4 @ xf[:3, :3] + xf[3, :3]
+    npz = np.load(out / "moved.npz")["positions"][-1] / 0.01       # cache axes (y up), m
+    np.testing.assert_allclose(world4, npz, atol=1e-3)
+    # pinned at the top, the free rows fall down the world's y (the mesh's local +z, not
+    # its local -y, which the rotation turned horizontal)
+    np.testing.assert_allclose(world4[[6, 7, 8]], in_world[[6, 7, 8]], atol=1e-3)
+    assert np.all(world4[:6, 1] < in_world[:6, 1] - 0.05)
+    np.testing.assert_allclose(world4[:, 2], in_world[:, 2], atol=1e-3)   # stays in its plane

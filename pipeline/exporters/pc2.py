@@ -41,7 +41,9 @@ def obj_text(info: ShotInfo) -> str:
         f"# Muslin rest mesh for shot {info.shot}: {len(topo.rest_positions)} vertices",
         f"o {info.shot}",
     ]
-    rest = topo.rest_positions / info.meters_per_unit
+    # each garment in its own frame (a USD prim's transform undone), in the file unit
+    rest = np.concatenate([g.local(g.rest_positions) for g in info.garments]) \
+        / info.meters_per_unit
     lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in rest]
     vt_offset = 0
     corners: list[np.ndarray | None] = []   # per garment, each corner's 1-based vt
@@ -98,9 +100,10 @@ class Pc2Exporter(FileExporter):
     def _write(self, data: FrameData) -> None:
         assert self._fp is not None
         assert self.info is not None
-        for p in data.positions:
-            # in the file unit, so that the cache applies to the artist's mesh unchanged
-            p = np.asarray(p, np.float64) / self.info.meters_per_unit
+        for g, p in zip(self.info.garments, data.positions):
+            # in the garment's own frame and the file unit, so that the cache applies to the
+            # artist's mesh unchanged
+            p = g.local(p) / self.info.meters_per_unit
             self._fp.write(np.ascontiguousarray(p, dtype="<f4").tobytes())
 
     def _finish(self) -> None:

@@ -4,6 +4,7 @@ Layout::
 
     /<shot>                 Xform, the default prim
         /<garment>          Mesh: topology once; points, normals, extent time-sampled per frame
+                            (in the artist's prim's frame, under its transform, where it had one)
             /pinned         GeomSubset, elementType "point": the pinned vertices
         /colliders          Scope, when the shot has colliders
             /<collider>     Xform with one xformOp:transform (time-sampled when it moves)
@@ -37,6 +38,12 @@ from pipeline.scene.info import ShotInfo
 if TYPE_CHECKING:
     from pxr import Usd, UsdGeom
 
+# What the exporter writes under a garment's mesh besides the artist's groups and maps: a
+# group or map of one of these names is written as group_<name> or map_<name> (normals: a
+# primvars:normals would replace the mesh's own normals in every reader)
+_SUBSET_NAMES = ("pinned",)
+_PRIMVAR_NAMES = ("st", "pinned", "normals", "displayColor", "displayOpacity")
+
 # A soft palette so that several garments are told apart in usdview (displayColor).
 _COLORS = ((0.80, 0.45, 0.35), (0.35, 0.55, 0.80), (0.45, 0.70, 0.40), (0.85, 0.75, 0.35))
 
@@ -49,12 +56,18 @@ def usd_identifier(name: str) -> str:
     return ident
 
 
-def unique_identifiers(names: list[str]) -> list[str]:
-    """Sanitize ``names`` and make them unique (``a-b`` and ``a_b`` must not share a prim)."""
+def unique_identifiers(names: list[str], reserved: tuple[str, ...] = (),
+                       prefix: str = "") -> list[str]:
+    """Sanitize ``names`` and make them unique (``a-b`` and ``a_b`` must not share a prim).
+
+    A name whose identifier is one of ``reserved`` (what the exporter itself writes beside
+    them) gets ``prefix`` in front; none of the results is reserved."""
     out: list[str] = []
-    seen: set[str] = set()
+    seen: set[str] = set(reserved)
     for name in names:
         base = ident = usd_identifier(name)
+        if ident in seen and ident in reserved:
+            base = ident = usd_identifier(prefix + ident)
         k = 1
         while ident in seen:
             ident = f"{base}_{k}"
@@ -110,7 +123,10 @@ class UsdExporter(FileExporter):
             mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
             mesh.CreateDoubleSidedAttr(True)
             # Rest state as the default (untimed) value: what a reader sees without a time code.
-            rest = (np.asarray(g.rest_positions, np.float64) * self._scale).astype(np.float32)
+            # points in the garment's own frame under its transform (the artist's prim's)
+            if g.transform is not None:
+                mesh.AddTransformOp().Set(self._affine(g.transform))
+            rest = (g.local(g.rest_positions) * self._scale).astype(np.float32)
             mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(rest))
             mesh.CreateExtentAttr(Vt.Vec3fArray.FromNumpy(np.stack([rest.min(0), rest.max(0)])))
             mesh.CreateNormalsAttr()
@@ -130,17 +146,22 @@ class UsdExporter(FileExporter):
                     "st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.vertex
                 )
                 st.Set(Vt.Vec2fArray.FromNumpy(np.asarray(g.uvs, np.float32)))
-            for name, members in sorted(g.groups.items()):
-                ident = usd_identifier(name)
-                if ident == "pinned":
-                    ident = "group_pinned"
-                UsdGeom.Subset.CreateGeomSubset(
+            # groups and maps keep their own names in customData: a USD identifier cannot
+            # hold every name ("left_btorso.0"), and two names may sanitize alike
+            groups = sorted(g.groups.items())
+            for (name, members), ident in zip(groups, unique_identifiers(
+                    [name for name, _ in groups], _SUBSET_NAMES, "group_")):
+                subset = UsdGeom.Subset.CreateGeomSubset(
                     mesh, ident, UsdGeom.Tokens.point,
                     Vt.IntArray.FromNumpy(np.asarray(members, np.int32)), "muslin:group")
-            for name, values in sorted(g.maps.items()):
-                primvars.CreatePrimvar(
-                    usd_identifier(name), Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex
-                ).Set(Vt.FloatArray.FromNumpy(np.asarray(values, np.float32)))
+                subset.GetPrim().SetCustomDataByKey("muslin:group", name)
+            maps = sorted(g.maps.items())
+            for (name, values), ident in zip(maps, unique_identifiers(
+                    [name for name, _ in maps], _PRIMVAR_NAMES, "map_")):
+                primvar = primvars.CreatePrimvar(
+                    ident, Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex)
+                primvar.Set(Vt.FloatArray.FromNumpy(np.asarray(values, np.float32)))
+                primvar.GetAttr().SetCustomDataByKey("muslin:map", name)
             pinned = np.asarray(g.pinned, np.int32).reshape(-1)
             UsdGeom.Subset.CreateGeomSubset(
                 mesh, "pinned", UsdGeom.Tokens.point, Vt.IntArray.FromNumpy(pinned), "pinned"
@@ -164,6 +185,14 @@ class UsdExporter(FileExporter):
         M[:3, :3] = np.asarray(R).T
         M[3, :3] = np.asarray(p) * self._scale
         return Gf.Matrix4d(M.tolist())
+
+    def _affine(self, m: np.ndarray):
+        """Gf.Matrix4d of a row-vector affine ``m`` (translation in m) in stage units."""
+        from pxr import Gf
+
+        m = np.array(m, np.float64)
+        m[3, :3] *= self._scale
+        return Gf.Matrix4d(m.tolist())
 
     def _define_colliders(self, stage, path, info: ShotInfo) -> None:
         from pxr import UsdGeom, Vt
@@ -226,7 +255,7 @@ class UsdExporter(FileExporter):
         assert self.info is not None
         t = Usd.TimeCode(data.frame)
         for g, mesh, p in zip(self.info.garments, self._meshes, data.positions):
-            p32 = (np.asarray(p, np.float64) * self._scale).astype(np.float32)
+            p32 = (g.local(p) * self._scale).astype(np.float32)
             mesh.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(p32), t)
             # Normals from the stored float32 points so they match what a reader sees.
             nrm = vertex_normals(p32, np.asarray(g.faces)).astype(np.float32)

@@ -82,6 +82,11 @@ class LoadedMesh:
         Size of the file unit in m (the scale applied to the file coordinates).
     up_axis : str
         ``"Z"`` or ``"Y"``: the file's up axis.
+    to_world : ndarray, shape (4, 4), float64, or None
+        The USD prim's local-to-world transform (file units and axes, USD's convention: row
+        vectors, ``[p, 1] @ to_world``) that ``vertices`` has been moved by; None where it is
+        the identity (and for other files). The caches write the points back in the prim's
+        own frame (``pipeline.scene.info.GarmentTopology.transform``).
     """
 
     vertices: np.ndarray
@@ -98,6 +103,7 @@ class LoadedMesh:
     loose_edges: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
     meters_per_unit: float = 1.0
     up_axis: str = "Z"
+    to_world: np.ndarray | None = None
 
     def corner_uvs(self) -> np.ndarray | None:
         """UVs per triangle corner (m, 3, 2), seams kept, or None without UVs."""
@@ -120,6 +126,7 @@ class _Raw:
     loose_edges: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
     meters_per_unit: float | None = None
     up_axis: str | None = None
+    to_world: np.ndarray | None = None
 
 
 def load_mesh(path: Path, prim: str | None = None, scale: float | None = None,
@@ -297,12 +304,20 @@ def _read_usd(path: Path, prim_path: str | None) -> _Raw:
         raise MeshError(f"{path}: faceVertexCounts do not match faceVertexIndices")
     # USD matrices act on row vectors: p_world = [p, 1] @ M.
     m = np.asarray(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(time), dtype=np.float64)
-    homo = np.hstack([points, np.ones((len(points), 1))]) @ m
-    points = homo[:, :3] / homo[:, 3:4]
+    if not np.allclose(m[:, 3], [0.0, 0.0, 0.0, 1.0]) or abs(np.linalg.det(m[:3, :3])) < 1e-12:
+        raise MeshError(f"{path}: mesh {prim.GetPath()}'s transform is projective or "
+                        "singular; only invertible affine transforms are supported")
+    points = points @ m[:3, :3] + m[3, :3]
     raw = _Raw(points, counts, indices)
+    if not np.allclose(m, np.eye(4), rtol=0.0, atol=1e-12):
+        raw.to_world = m
     raw.uv_values, raw.uv_indices = _usd_uvs(mesh, time, len(points), indices)
     starts = np.concatenate([[0], np.cumsum(counts)])
-    for subset in UsdGeom.Subset.GetAllGeomSubsets(mesh):
+    # a Muslin cache keeps each group's own name beside its USD identifier; those come last,
+    # so that an artist's group named like the cache's own pin subset ("pinned") wins
+    subsets = sorted(UsdGeom.Subset.GetAllGeomSubsets(mesh),
+                     key=lambda s: s.GetPrim().GetCustomDataByKey("muslin:group") is not None)
+    for subset in subsets:
         elements = np.asarray(subset.GetIndicesAttr().Get(time) or [], np.int64)
         kind = subset.GetElementTypeAttr().Get()
         if kind == UsdGeom.Tokens.face:
@@ -311,7 +326,8 @@ def _read_usd(path: Path, prim_path: str | None) -> _Raw:
                                 "face out of range")
             elements = np.concatenate([indices[starts[f]:starts[f + 1]] for f in elements]
                                       or [np.zeros(0, np.int64)])
-        raw.groups[subset.GetPrim().GetName()] = np.unique(elements)
+        name = subset.GetPrim().GetCustomDataByKey("muslin:group") or subset.GetPrim().GetName()
+        raw.groups[str(name)] = np.unique(elements)
     for primvar in UsdGeom.PrimvarsAPI(prim).GetPrimvars():
         type_name = str(primvar.GetTypeName())
         interp = primvar.GetInterpolation()
@@ -319,7 +335,8 @@ def _read_usd(path: Path, prim_path: str | None) -> _Raw:
                 and interp in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying)):
             values = primvar.ComputeFlattened(time)
             if values is not None and len(values) == len(points):
-                raw.maps[primvar.GetPrimvarName()] = np.asarray(values, np.float64)
+                name = primvar.GetAttr().GetCustomDataByKey("muslin:map")
+                raw.maps[str(name or primvar.GetPrimvarName())] = np.asarray(values, np.float64)
     if UsdGeom.StageHasAuthoredMetersPerUnit(stage):
         raw.meters_per_unit = float(UsdGeom.GetStageMetersPerUnit(stage))
     if stage.HasAuthoredMetadata(UsdGeom.Tokens.upAxis):
@@ -416,7 +433,7 @@ def _build(path: Path, vertices: np.ndarray, raw: _Raw, mpu: float, up: str) -> 
                       triangle_corners=corners, quads=quads, uvs=uvs,
                       uv_values=raw.uv_values, uv_indices=raw.uv_indices,
                       groups=dict(raw.groups), maps=dict(raw.maps), loose_edges=loose,
-                      meters_per_unit=mpu, up_axis=up)
+                      meters_per_unit=mpu, up_axis=up, to_world=raw.to_world)
 
 
 def _repeats_in_face(flat: np.ndarray, face_of: np.ndarray) -> bool:

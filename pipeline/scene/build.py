@@ -19,7 +19,7 @@ import numpy as np
 
 from pipeline.config import ConfigError, ContinuumConfig, GarmentConfig, ShotConfig
 from pipeline.config.curves import make_translation, make_wind
-from pipeline.io.meshes import LoadedMesh, z_up_to_y_up
+from pipeline.io.meshes import LoadedMesh, y_up_to_z_up, z_up_to_y_up
 from pipeline.scene.garments import (
     GarmentSource,
     garment_problems,
@@ -161,7 +161,22 @@ def _topology(g: GarmentPart, to_cache) -> GarmentTopology:
                            face_counts=src.face_counts, face_indices=src.face_indices,
                            uv_values=src.uv_values, uv_indices=src.uv_indices,
                            groups=dict(src.groups), maps=dict(src.maps),
-                           loose_edges=src.loose_edges)
+                           loose_edges=src.loose_edges,
+                           transform=_cache_transform(src, to_cache))
+
+
+def _cache_transform(src: LoadedMesh, to_cache) -> np.ndarray | None:
+    """The artist's mesh's local-to-world transform (``LoadedMesh.to_world``: file units and
+    axes) in the cache axes with its translation in m: with ``F`` the change from the file's
+    frame (in m) to the cache axes, ``F⁻¹ M F`` (row vectors)."""
+    if src.to_world is None:
+        return None
+    scale = np.diag([src.meters_per_unit] * 3 + [1.0])   # file units -> m
+    axes = y_up_to_z_up(np.eye(3)) if src.up_axis == "Y" else np.eye(3)
+    frame = np.eye(4)
+    frame[:3, :3] = axes @ to_cache(np.eye(3))   # rows: the file axes' images in the cache's
+    change = scale @ frame
+    return np.linalg.inv(change) @ src.to_world @ change
 
 
 def _collider_in(c: ColliderInfo, to_cache) -> ColliderInfo:

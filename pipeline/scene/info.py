@@ -41,6 +41,12 @@ class GarmentTopology:
         Named per-vertex weight maps.
     loose_edges : ndarray, shape (e, 2), int, or None
         Edges in no face (sewing edges), local indices.
+    transform : ndarray, shape (4, 4), float64, or None
+        Where the artist's mesh had a transform (a USD prim under a moved parent): its
+        local-to-world matrix in the cache axes, translation in m (row vectors, ``[p, 1] @
+        transform``). Positions and ``rest_positions`` are in the world; the caches that give
+        the artist's mesh back (USD, PC2, rest OBJ) write ``local(p)`` and the USD mesh this
+        transform. None: the identity.
     """
 
     name: str
@@ -55,6 +61,15 @@ class GarmentTopology:
     groups: dict = field(default_factory=dict)
     maps: dict = field(default_factory=dict)
     loose_edges: np.ndarray | None = None
+    transform: np.ndarray | None = None
+
+    def local(self, p: np.ndarray) -> np.ndarray:
+        """World positions (n, 3) in m in the garment's own frame (``transform``'s inverse)."""
+        p = np.asarray(p, np.float64)
+        if self.transform is None:
+            return p
+        inv = np.linalg.inv(self.transform)
+        return p @ inv[:3, :3] + inv[3, :3]
 
     def polygons(self) -> tuple[np.ndarray, np.ndarray]:
         """(face_counts (F,), face_indices (C,)): the artist's faces, else the triangles."""
