@@ -552,6 +552,46 @@ def test_obj_ngon_fan_and_seam_uvs(tmp_path):
     assert load_mesh(seam).uvs is None
 
 
+def _signed_areas(mesh) -> np.ndarray:
+    v, t = mesh.vertices, mesh.triangles
+    return 0.5 * np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])[:, 2]
+
+
+@pytest.mark.parametrize("first", range(6))
+def test_concave_ngon_is_ear_clipped_wherever_its_fan_would_fold(tmp_path, first):
+    """An L-shaped hexagon (0.03 m², counter-clockwise) listed from each of its corners: its
+    triangles all face up and tile it exactly (the fan from a corner that does not see the
+    whole face folds a triangle outside the L and covered 0.04 m²); the triangles are the
+    fan's wherever the fan is valid."""
+    corners = [(0.2, 0.1), (0.1, 0.1), (0.1, 0.2), (0.0, 0.2), (0.0, 0.0), (0.2, 0.0)]
+    corners = corners[first:] + corners[:first]
+    path = tmp_path / "l.obj"
+    path.write_text("".join(f"v {x} {y} 1\n" for x, y in corners) + "f 1 2 3 4 5 6\n")
+    mesh = load_mesh(path)
+    areas = _signed_areas(mesh)
+    assert len(areas) == 4 and np.all(areas > 0.004)
+    assert areas.sum() == pytest.approx(0.03, rel=1e-12)
+    fan = [[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 5]]
+    p = np.array(corners)[np.array(fan)]
+    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    fan_folds = np.any(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] <= 0)
+    assert fan_folds == (first in (0, 2, 3, 5))   # corners that do not see the whole L
+    assert (mesh.triangles.tolist() == fan) == (not fan_folds)
+    np.testing.assert_array_equal(np.sort(mesh.triangle_corners, axis=None),
+                                  np.sort(mesh.triangles, axis=None))   # one corner a vertex
+
+
+def test_ngon_with_straight_corners_loads_from_any_corner(tmp_path):
+    """A 2 x 1 rectangle with a vertex in the middle of each long side (common after
+    T-junction fixes): the fan from a corner has two zero-area triangles, which made the
+    mesh refused; ear clipping tiles it with four triangles of positive area."""
+    path = tmp_path / "rect.obj"
+    path.write_text("v 0 0 0\nv 1 0 0\nv 2 0 0\nv 2 1 0\nv 1 1 0\nv 0 1 0\n"
+                    "f 1 2 3 4 5 6\n")
+    areas = _signed_areas(load_mesh(path))
+    assert len(areas) == 4 and np.all(areas > 0.1) and areas.sum() == pytest.approx(2.0)
+
+
 def test_mesh_errors(tmp_path):
     with pytest.raises(MeshError, match="not found"):
         load_mesh(tmp_path / "none.obj")

@@ -60,7 +60,9 @@ class LoadedMesh:
         The faces' vertex indices, face after face (C = sum of ``face_counts``).
     triangles : ndarray, shape (m, 3), int64
         All faces triangulated, in face order: a triangle as is, a quad ``(a, b, c, d)`` as
-        ``(a, b, c), (a, c, d)``, an n-gon as the fan ``(v0, vi, vi+1)``.
+        ``(a, b, c), (a, c, d)``, an n-gon as the fan ``(v0, vi, vi+1)``, wherever that fan
+        covers the face (every convex face); other faces (concave ones, faces with a straight
+        corner at v0) by ear clipping in their plane.
     triangle_corners : ndarray, shape (m, 3), int64
         For each triangle corner, its face corner (index into ``face_indices``).
     quads : ndarray, shape (q, 4), int64
@@ -402,17 +404,12 @@ def _build(path: Path, vertices: np.ndarray, raw: _Raw, mpu: float, up: str) -> 
     if loose.size and (loose.min() < 0 or loose.max() >= n):
         raise MeshError(f"{path}: loose edge vertex index out of range 0..{n - 1}")
 
-    # fan of each face: corners (s, s + i, s + i + 1), i = 1 .. count - 2
-    k = counts - 2
-    tri_face = np.repeat(np.arange(len(counts)), k)
-    i = np.arange(k.sum()) - np.repeat(np.cumsum(k) - k, k) + 1
-    s = starts[tri_face]
-    corners = np.stack([s, s + i, s + i + 1], axis=1)
+    extent = float(np.ptp(vertices, axis=0).max())
+    corners = _triangulate(vertices, counts, flat, starts, 1e-12 * extent**2)
     tris = flat[corners]
     e1 = vertices[tris[:, 1]] - vertices[tris[:, 0]]
     e2 = vertices[tris[:, 2]] - vertices[tris[:, 0]]
     area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
-    extent = float(np.ptp(vertices, axis=0).max())
     if np.any(area <= 1e-12 * extent**2):
         raise MeshError(f"{path}: {int(np.sum(area <= 1e-12 * extent**2))} zero-area triangle(s)")
 
@@ -434,6 +431,86 @@ def _build(path: Path, vertices: np.ndarray, raw: _Raw, mpu: float, up: str) -> 
                       uv_values=raw.uv_values, uv_indices=raw.uv_indices,
                       groups=dict(raw.groups), maps=dict(raw.maps), loose_edges=loose,
                       meters_per_unit=mpu, up_axis=up, to_world=raw.to_world)
+
+
+def _triangulate(vertices: np.ndarray, counts: np.ndarray, flat: np.ndarray,
+                 starts: np.ndarray, tiny: float) -> np.ndarray:
+    """Triangle corners (m, 3), indices into ``flat``, face after face: each face's fan
+    ``(s, s + i, s + i + 1)`` where every fan triangle faces the way the polygon does by more
+    than ``tiny`` (m², as the zero-area check), which every convex face passes; other faces
+    (concave ones whose first corner does not see the whole face, and faces with a straight
+    corner where the fan starts) by ear clipping in the plane of their Newell normal; a face
+    that leaves no ear there (it crosses itself in that plane: a twisted quad) keeps its fan."""
+    k = counts - 2
+    tri_face = np.repeat(np.arange(len(counts)), k)
+    i = np.arange(k.sum()) - np.repeat(np.cumsum(k) - k, k) + 1
+    s = starts[tri_face]
+    corners = np.stack([s, s + i, s + i + 1], axis=1)
+    p = vertices[flat]
+    # each face's Newell normal: the sum of its edges' (v_i x v_i+1), twice its vector area
+    nxt = np.arange(len(flat)) + 1
+    nxt[starts + counts - 1] = starts
+    normal = np.zeros((len(counts), 3))
+    np.add.at(normal, np.repeat(np.arange(len(counts)), counts), np.cross(p, p[nxt]))
+    t = p[corners]
+    signed = 0.5 * np.einsum("ij,ij->i", np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]),
+                             normal[tri_face]) / np.maximum(
+        np.linalg.norm(normal[tri_face], axis=1), 1e-300)
+    bad = np.zeros(len(counts), bool)
+    bad[tri_face[signed <= tiny]] = True
+    bad &= counts > 3      # a triangle is its own triangulation (the area check sees it)
+    if not bad.any():
+        return corners
+    pieces = []
+    for f in range(len(counts)):
+        if not bad[f]:
+            pieces.append(corners[tri_face == f])
+            continue
+        ears = _ear_clip(p[starts[f]:starts[f] + counts[f]], normal[f], tiny)
+        # no ears: the face crosses itself in its plane (a twisted, far from planar quad):
+        # its fan, as a scanned body's folded quads always had
+        pieces.append(corners[tri_face == f] if ears is None else ears + starts[f])
+    return np.concatenate(pieces).astype(np.int64)
+
+
+def _ear_clip(p: np.ndarray, normal: np.ndarray, tiny: float) -> np.ndarray | None:
+    """Ear clipping of the polygon ``p`` (k, 3) projected on the plane of ``normal``: (k - 2,
+    3) corner indices of triangles that all face along ``normal`` by more than ``tiny``, or
+    None where no ear is left (a polygon that crosses itself, or one without area)."""
+    length = np.linalg.norm(normal)
+    if length <= 0.0:
+        return None
+    n = normal / length
+    u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    q = np.stack([p @ u, p @ np.cross(n, u)], axis=1)   # counter-clockwise about n
+
+    def area(a, b, c):
+        return 0.5 * ((q[b, 0] - q[a, 0]) * (q[c, 1] - q[a, 1])
+                      - (q[b, 1] - q[a, 1]) * (q[c, 0] - q[a, 0]))
+
+    left = list(range(len(p)))
+    out = []
+    while len(left) > 3:
+        for t in range(len(left)):
+            a, b, c = left[t - 1], left[t], left[(t + 1) % len(left)]
+            if area(a, b, c) <= tiny:
+                continue          # a reflex or straight corner: not an ear
+            # no other corner inside the ear or on its sides (one on the new diagonal would
+            # be left on an edge of the rest)
+            if any(area(a, b, j) >= -tiny and area(b, c, j) >= -tiny and area(c, a, j) >= -tiny
+                   and not np.array_equal(q[j], q[a]) and not np.array_equal(q[j], q[c])
+                   for j in left if j not in (a, b, c)):
+                continue
+            out.append((a, b, c))
+            del left[t]
+            break
+        else:
+            return None
+    if area(*left) <= tiny:
+        return None
+    out.append(tuple(left))
+    return np.array(out, np.int64)
 
 
 def _repeats_in_face(flat: np.ndarray, face_of: np.ndarray) -> bool:
