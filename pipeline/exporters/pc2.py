@@ -65,7 +65,10 @@ def obj_text(info: ShotInfo) -> str:
             tokens = fv.astype(str)
         else:
             tokens = np.char.add(np.char.add(fv.astype(str), "/"), uv.astype(str))
-        lines += ["f " + " ".join(face) for face in np.split(tokens, ends[:-1])]
+        faces = np.split(tokens, ends[:-1])
+        if g.left_handed:     # OBJ faces are counter-clockwise seen from the front
+            faces = [face[::-1] for face in faces]
+        lines += ["f " + " ".join(face) for face in faces]
         if g.loose_edges is not None:
             lines += [f"l {a} {b}" for a, b in np.asarray(g.loose_edges, np.int64) + v_off + 1]
     return "\n".join(lines) + "\n"

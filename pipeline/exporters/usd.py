@@ -122,6 +122,8 @@ class UsdExporter(FileExporter):
             # Cloth is shown as simulated, never Catmull-Clark smoothed.
             mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
             mesh.CreateDoubleSidedAttr(True)
+            if g.left_handed:    # the artist's winding; the normals below face the front
+                mesh.CreateOrientationAttr(UsdGeom.Tokens.leftHanded)
             # Rest state as the default (untimed) value: what a reader sees without a time code.
             # points in the garment's own frame under its transform (the artist's prim's)
             if g.transform is not None:

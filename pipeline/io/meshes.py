@@ -13,8 +13,10 @@ seams), and drops groups and ``l`` lines.
 
 Loading also checks that the mesh is usable as cloth: at least one face, finite coordinates,
 face indices in range, no repeated vertex within a face, no edge shared by more than two
-faces, no zero-area triangle and no vertex that belongs to no face (it would get no mass).
-Anything else raises ``MeshError``.
+faces, no zero-area triangle, no two faces covering the same triangle and no vertex that
+belongs to no face (it would get no mass). Anything else raises ``MeshError``. What it accepts
+but should be told (UVs on some faces only, primvars of the wrong length, vertices lying on
+one another) is in ``LoadedMesh.notes``, which the shot's warnings repeat.
 """
 
 from __future__ import annotations
@@ -29,7 +31,14 @@ from pipeline.io.formats import USD_SUFFIXES
 
 
 class MeshError(Exception):
-    """A mesh file is missing, unreadable, or not a usable cloth mesh."""
+    """A mesh file is missing, unreadable, or not a usable cloth mesh.
+
+    ``key``: the mesh entry's key the error is about (``"path"``, or ``"prim"`` for a USD
+    prim that is missing or not a mesh)."""
+
+    def __init__(self, message: str, key: str = "path") -> None:
+        super().__init__(message)
+        self.key = key
 
 
 def y_up_to_z_up(p: np.ndarray) -> np.ndarray:
@@ -89,6 +98,13 @@ class LoadedMesh:
         vectors, ``[p, 1] @ to_world``) that ``vertices`` has been moved by; None where it is
         the identity (and for other files). The caches write the points back in the prim's
         own frame (``pipeline.scene.info.GarmentTopology.transform``).
+    left_handed : bool
+        A USD mesh authored ``orientation = leftHanded``: its faces are clockwise seen from
+        the front. ``face_indices`` stay the file's; ``triangles`` are turned counter-clockwise
+        (the front the solver, the colliders' inside and the caches' normals use).
+    notes : tuple of str
+        What loading noticed and accepted, for the shot's warnings: UVs dropped because some
+        faces have none, primvars of the wrong length, vertices lying on one another.
     """
 
     vertices: np.ndarray
@@ -106,6 +122,8 @@ class LoadedMesh:
     meters_per_unit: float = 1.0
     up_axis: str = "Z"
     to_world: np.ndarray | None = None
+    left_handed: bool = False
+    notes: tuple[str, ...] = ()
 
     def corner_uvs(self) -> np.ndarray | None:
         """UVs per triangle corner (m, 3, 2), seams kept, or None without UVs."""
@@ -129,6 +147,8 @@ class _Raw:
     meters_per_unit: float | None = None
     up_axis: str | None = None
     to_world: np.ndarray | None = None
+    left_handed: bool = False
+    notes: list = field(default_factory=list)
 
 
 def load_mesh(path: Path, prim: str | None = None, scale: float | None = None,
@@ -212,6 +232,7 @@ def _read_obj(path: Path) -> _Raw:
     indices: list[int] = []
     corner_vt: list[int] = []
     all_have_vt = True
+    faces_without_vt = 0
     face_groups: dict[str, list[int]] = {}
     current: list[str] = []
     loose: list[tuple[int, int]] = []
@@ -238,6 +259,7 @@ def _read_obj(path: Path) -> _Raw:
                         corner_vt += [_obj_index(c[1], len(vt)) for c in corners]
                     else:
                         all_have_vt = False
+                        faces_without_vt += 1
                     for name in current:
                         face_groups.setdefault(name, []).append(len(counts) - 1)
                 elif tag == "g":
@@ -252,18 +274,23 @@ def _read_obj(path: Path) -> _Raw:
     counts_a = np.array(counts, np.int64)
     indices_a = np.array(indices, np.int64)
     uv_values = uv_indices = None
+    notes = []
     if vt and all_have_vt and counts:
         uv_values = np.array(vt, np.float64)
         uv_indices = np.array(corner_vt, np.int64)
         if uv_indices.min() < 0 or uv_indices.max() >= len(vt):
             raise MeshError(f"{path}: texture coordinate index out of range 1..{len(vt)}")
+    elif vt and counts:
+        notes.append(f"{path}: {faces_without_vt} of {len(counts)} faces have no texture "
+                     "coordinates (f v, not f v/vt): the mesh's UVs are dropped, and its "
+                     "caches have none")
     starts = np.concatenate([[0], np.cumsum(counts_a)])
     groups = {}
     for name, faces in face_groups.items():
         members = [indices_a[starts[f]:starts[f + 1]] for f in faces]
         groups[name] = np.unique(np.concatenate(members))
     return _Raw(np.array(v, np.float64), counts_a, indices_a, uv_values, uv_indices, groups,
-                {}, np.array(loose, np.int64).reshape(-1, 2))
+                {}, np.array(loose, np.int64).reshape(-1, 2), notes=notes)
 
 
 def _read_usd(path: Path, prim_path: str | None) -> _Raw:
@@ -282,9 +309,10 @@ def _read_usd(path: Path, prim_path: str | None) -> _Raw:
     if prim_path is not None:
         prim = stage.GetPrimAtPath(prim_path)
         if not prim.IsValid():
-            raise MeshError(f"{path}: no prim at {prim_path}")
+            raise MeshError(f"{path}: no prim at {prim_path}", key="prim")
         if not prim.IsA(UsdGeom.Mesh):
-            raise MeshError(f"{path}: prim {prim_path} is a {prim.GetTypeName()}, not a Mesh")
+            raise MeshError(f"{path}: prim {prim_path} is a {prim.GetTypeName()}, not a Mesh",
+                            key="prim")
     else:
         prim = next((p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)), None)
         if prim is None:
@@ -313,7 +341,13 @@ def _read_usd(path: Path, prim_path: str | None) -> _Raw:
     raw = _Raw(points, counts, indices)
     if not np.allclose(m, np.eye(4), rtol=0.0, atol=1e-12):
         raw.to_world = m
+    raw.left_handed = mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded
     raw.uv_values, raw.uv_indices = _usd_uvs(mesh, time, len(points), indices)
+    st = UsdGeom.PrimvarsAPI(prim).GetPrimvar("st")
+    if raw.uv_values is None and st and st.HasValue():
+        raw.notes.append(f"{path}: primvar st has {len(st.Get(time) or [])} values"
+                         f"{' (indexed)' if st.IsIndexed() else ''} for {st.GetInterpolation()} "
+                         "interpolation, which does not fit the mesh: the UVs are dropped")
     starts = np.concatenate([[0], np.cumsum(counts)])
     # a Muslin cache keeps each group's own name beside its USD identifier; those come last,
     # so that an artist's group named like the cache's own pin subset ("pinned") wins
@@ -336,7 +370,10 @@ def _read_usd(path: Path, prim_path: str | None) -> _Raw:
         if (type_name in ("float[]", "double[]")
                 and interp in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying)):
             values = primvar.ComputeFlattened(time)
-            if values is not None and len(values) == len(points):
+            if values is not None and len(values) != len(points):
+                raw.notes.append(f"{path}: primvar {primvar.GetPrimvarName()} has {len(values)} "
+                                 f"values for {len(points)} points: not read as a weight map")
+            elif values is not None:
                 name = primvar.GetAttr().GetCustomDataByKey("muslin:map")
                 raw.maps[str(name or primvar.GetPrimvarName())] = np.asarray(values, np.float64)
     if UsdGeom.StageHasAuthoredMetersPerUnit(stage):
@@ -378,7 +415,8 @@ def _build(path: Path, vertices: np.ndarray, raw: _Raw, mpu: float, up: str) -> 
     if not np.all(np.isfinite(vertices)):
         raise MeshError(f"{path}: vertex coordinates contain NaN or inf")
     if flat.min() < 0 or flat.max() >= n:
-        raise MeshError(f"{path}: face vertex index out of range 0..{n - 1}")
+        first = 1 if path.suffix.lower() == ".obj" else 0     # as the file counts them
+        raise MeshError(f"{path}: face vertex index out of range {first}..{n - 1 + first}")
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     face_of = np.repeat(np.arange(len(counts)), counts)
     # each corner's successor in its face, for the polygon edges
@@ -412,6 +450,23 @@ def _build(path: Path, vertices: np.ndarray, raw: _Raw, mpu: float, up: str) -> 
     area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
     if np.any(area <= 1e-12 * extent**2):
         raise MeshError(f"{path}: {int(np.sum(area <= 1e-12 * extent**2))} zero-area triangle(s)")
+    _, first, times = np.unique(np.sort(tris, axis=1), axis=0, return_index=True,
+                                return_counts=True)
+    if np.any(times > 1):
+        t = int(first[np.argmax(times > 1)])
+        twice = np.flatnonzero((np.sort(tris, axis=1) == np.sort(tris[t])).all(axis=1))
+        faces = sorted({int(face_of[corners[k, 0]]) for k in twice})
+        raise MeshError(f"{path}: faces {', '.join(map(str, faces))} overlap (they cover the "
+                        f"triangle of vertices {', '.join(map(str, sorted(tris[t])))} twice)")
+    if raw.left_handed:
+        corners = corners[:, [0, 2, 1]]     # counter-clockwise seen from the front
+        tris = flat[corners]
+    notes = list(raw.notes)
+    close = _coincident(vertices, 1e-9 * extent)
+    if close:
+        notes.append(f"{path}: {close} vertices lie on another vertex without sharing an edge "
+                     "with it (a mesh split at its UV seams or panels?): the cloth is open "
+                     "there; weld them in the file, or sew them (garments' seams)")
 
     quad_sel = starts[counts == 4][:, None] + np.arange(4)
     quads = flat[quad_sel].reshape(-1, 4)
@@ -430,7 +485,8 @@ def _build(path: Path, vertices: np.ndarray, raw: _Raw, mpu: float, up: str) -> 
                       triangle_corners=corners, quads=quads, uvs=uvs,
                       uv_values=raw.uv_values, uv_indices=raw.uv_indices,
                       groups=dict(raw.groups), maps=dict(raw.maps), loose_edges=loose,
-                      meters_per_unit=mpu, up_axis=up, to_world=raw.to_world)
+                      meters_per_unit=mpu, up_axis=up, to_world=raw.to_world,
+                      left_handed=raw.left_handed, notes=tuple(notes))
 
 
 def _triangulate(vertices: np.ndarray, counts: np.ndarray, flat: np.ndarray,
@@ -511,6 +567,14 @@ def _ear_clip(p: np.ndarray, normal: np.ndarray, tiny: float) -> np.ndarray | No
         return None
     out.append(tuple(left))
     return np.array(out, np.int64)
+
+
+def _coincident(vertices: np.ndarray, tol: float) -> int:
+    """How many vertices lie within ``tol`` (m) of another one."""
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(vertices).query_pairs(tol, output_type="ndarray")
+    return len(np.unique(pairs)) if len(pairs) else 0
 
 
 def _repeats_in_face(flat: np.ndarray, face_of: np.ndarray) -> bool:

@@ -162,7 +162,8 @@ def _topology(g: GarmentPart, to_cache) -> GarmentTopology:
                            uv_values=src.uv_values, uv_indices=src.uv_indices,
                            groups=dict(src.groups), maps=dict(src.maps),
                            loose_edges=src.loose_edges,
-                           transform=_cache_transform(src, to_cache))
+                           transform=_cache_transform(src, to_cache),
+                           left_handed=src.left_handed)
 
 
 def _cache_transform(src: LoadedMesh, to_cache) -> np.ndarray | None:
@@ -479,6 +480,8 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
         warning = size_warning(g, src)
         if warning:
             warnings.append(warning)
+        if src.loaded is not None:
+            warnings += [f"garment {g.name}: {note}" for note in src.loaded.notes]
         mass = _vertex_masses(g, src)
         hard, soft, pinned = _pins(g, src, offset, cfg, motions)
         pins += hard

@@ -47,6 +47,9 @@ class GarmentTopology:
         transform``). Positions and ``rest_positions`` are in the world; the caches that give
         the artist's mesh back (USD, PC2, rest OBJ) write ``local(p)`` and the USD mesh this
         transform. None: the identity.
+    left_handed : bool
+        The artist's faces (``face_indices``) are clockwise seen from the front (a USD mesh
+        authored ``orientation = leftHanded``); ``faces`` are counter-clockwise all the same.
     """
 
     name: str
@@ -62,6 +65,7 @@ class GarmentTopology:
     maps: dict = field(default_factory=dict)
     loose_edges: np.ndarray | None = None
     transform: np.ndarray | None = None
+    left_handed: bool = False
 
     def local(self, p: np.ndarray) -> np.ndarray:
         """World positions (n, 3) in m in the garment's own frame (``transform``'s inverse)."""

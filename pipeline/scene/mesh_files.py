@@ -37,7 +37,8 @@ class MeshFiles:
         Raises
         ------
         ConfigError
-            At ``key + ("path",)`` if the file does not load as a cloth mesh.
+            At ``key + ("path",)`` if the file does not load as a cloth mesh (``("prim",)``
+            for a USD prim that is missing or not a mesh).
         """
         file = (mesh.path, mesh.prim, mesh.scale, mesh.up_axis)
         if file not in self._read:
@@ -47,7 +48,7 @@ class MeshFiles:
                 self._read[file] = exc
         found = self._read[file]
         if isinstance(found, MeshError):
-            raise self._cfg.error(key + ("path",), str(found), self._source)
+            raise self._cfg.error(key + (found.key,), str(found), self._source)
         return found
 
     def load_pattern(self, pattern: PatternConfig, key: KeyPath):

@@ -1,0 +1,137 @@
+"""What a studio's mesh files hold that the loader must not lose or get wrong silently: UVs
+on only some faces, primvars of the wrong length, vertices split at seams, left-handed USD
+winding, faces covering one another, and errors at the key they are about."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.api import run_shot
+from pipeline.config import ConfigError, load_config
+from pipeline.io.meshes import MeshError, load_mesh
+from pipeline.scene.build import build_scene
+
+SQUARE = "v 0 0 1\nv 1 0 1\nv 1 1 1\nv 0 1 1\nv 2 0 1\nv 2 1 1\n"
+SHOT = """\
+shot: files
+fps: 24
+frames: {{start: 1, end: 3}}
+garments:
+  - name: cloth
+    mesh: {{path: {mesh}}}
+    material: {{density: 0.2, springs: {{structural: {{stiffness: 100.0}}}}}}
+    pins:
+      - {pin}
+outputs: {outputs}
+"""
+
+
+def shot(tmp_path: Path, mesh: str, pin: str = "indices: [2, 3]", outputs="[npz]") -> Path:
+    path = tmp_path / "shot.yaml"
+    path.write_text(SHOT.format(mesh=mesh, pin=pin, outputs=outputs))
+    return path
+
+
+def test_uvs_on_some_faces_only_are_a_warning_naming_the_file(tmp_path):
+    (tmp_path / "m.obj").write_text(SQUARE + "vt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\n"
+                                    "f 1/1 2/2 3/3 4/4\nf 2 5 6 3\n")
+    mesh = load_mesh(tmp_path / "m.obj")
+    assert mesh.uv_values is None
+    scene = build_scene(load_config(shot(tmp_path, "m.obj")))
+    (warning,) = [w for w in scene.warnings if "texture" in w]
+    assert "m.obj" in warning and "1 of 2 faces" in warning and "garment cloth" in warning
+
+
+def test_vertices_lying_on_one_another_are_a_warning(tmp_path):
+    """Two quads side by side whose shared side is written twice (an export split at a UV
+    seam): they are two pieces of cloth, and the warning says so."""
+    (tmp_path / "m.obj").write_text(SQUARE + "v 1 0 1\nv 1 1 1\nf 1 2 3 4\nf 7 5 6 8\n")
+    (warning,) = [w for w in build_scene(load_config(shot(tmp_path, "m.obj"))).warnings
+                  if "lie on another" in w]
+    assert warning.startswith("garment cloth: ") and "4 vertices" in warning
+    (tmp_path / "ok.obj").write_text(SQUARE + "f 1 2 3 4\nf 2 5 6 3\n")
+    assert load_mesh(tmp_path / "ok.obj").notes == ()
+
+
+def test_faces_covering_one_another_are_an_error(tmp_path):
+    """A quad and a triangle on three of its corners: manifold, but the triangle's cloth
+    would count twice (mass, springs)."""
+    (tmp_path / "m.obj").write_text(SQUARE[:SQUARE.index("v 2")] + "f 1 2 3 4\nf 1 2 3\n")
+    with pytest.raises(MeshError, match=r"faces 0, 1 overlap .*vertices 0, 1, 2"):
+        load_mesh(tmp_path / "m.obj")
+
+
+def test_obj_index_errors_count_as_the_file_does(tmp_path):
+    (tmp_path / "m.obj").write_text(SQUARE + "f 1 2 7\n")
+    with pytest.raises(MeshError, match=r"out of range 1\.\.6"):
+        load_mesh(tmp_path / "m.obj")
+
+
+def _usd(path: Path, **extra):
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+    mesh = UsdGeom.Mesh.Define(stage, "/Cloth")
+    mesh.CreatePointsAttr([(0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1), (2, 0, 1), (2, 1, 1)])
+    mesh.CreateFaceVertexCountsAttr([4, 4])
+    mesh.CreateFaceVertexIndicesAttr([0, 1, 2, 3, 1, 4, 5, 2])
+    for name, value in extra.items():
+        if name == "orientation":
+            mesh.CreateOrientationAttr(value)
+        else:
+            from pxr import Sdf
+            UsdGeom.PrimvarsAPI(mesh).CreatePrimvar(
+                name, Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex).Set(value)
+    stage.GetRootLayer().Save()
+
+
+def test_primvars_of_the_wrong_length_are_a_warning(tmp_path):
+    pytest.importorskip("pxr")
+    _usd(tmp_path / "m.usda", stiff=[1.0, 2.0, 3.0], soft=[0.5] * 6)
+    mesh = load_mesh(tmp_path / "m.usda")
+    assert set(mesh.maps) == {"soft"}
+    (note,) = mesh.notes
+    assert "primvar stiff has 3 values for 6 points" in note
+
+
+def test_a_missing_usd_prim_is_an_error_at_the_prim_key(tmp_path):
+    pytest.importorskip("pxr")
+    _usd(tmp_path / "m.usda")
+    path = tmp_path / "shot.yaml"
+    path.write_text(SHOT.format(mesh="m.usda, prim: /Nothing", pin="indices: [2, 3]",
+                                outputs="[npz]"))
+    with pytest.raises(ConfigError) as info:
+        build_scene(load_config(path))
+    assert info.value.key_path == "garments.0.mesh.prim"
+    assert "no prim at /Nothing" in info.value.message
+
+
+def test_left_handed_usd_mesh_keeps_its_winding_and_its_front(tmp_path):
+    """A mesh authored clockwise (orientation = leftHanded): the solver's triangles are
+    turned counter-clockwise, so their normals face the artist's front (here -z: clockwise
+    seen from +z); the USD cache writes the file's indices, leftHanded, and normals facing
+    that front; the rest OBJ, whose faces are always counter-clockwise, reverses each."""
+    pytest.importorskip("pxr")
+    from pxr import Usd, UsdGeom
+
+    _usd(tmp_path / "m.usda", orientation=UsdGeom.Tokens.leftHanded)
+    mesh = load_mesh(tmp_path / "m.usda")
+    assert mesh.left_handed
+    v, t = mesh.vertices, mesh.triangles
+    normals = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    assert np.all(normals[:, 2] < 0)
+    np.testing.assert_array_equal(mesh.face_indices, [0, 1, 2, 3, 1, 4, 5, 2])
+    report = run_shot(shot(tmp_path, "m.usda", outputs="[usd, pc2]"), tmp_path / "out")
+    assert report["status"] == "ok"
+    out = Usd.Stage.Open(str(tmp_path / "out" / "files" / "files.usdc"))
+    cloth = UsdGeom.Mesh(out.GetPrimAtPath("/files/cloth"))
+    assert cloth.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded
+    assert list(cloth.GetFaceVertexIndicesAttr().Get()) == [0, 1, 2, 3, 1, 4, 5, 2]
+    assert np.all(np.asarray(cloth.GetNormalsAttr().Get(1))[:, 2] < -0.99)
+    rest = (tmp_path / "out" / "files" / "files_rest.obj").read_text()
+    assert [line for line in rest.splitlines() if line.startswith("f ")] == \
+        ["f 4 3 2 1", "f 3 6 5 2"]
