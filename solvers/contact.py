@@ -60,7 +60,13 @@ class Contact(ForceTerm):
     ``jacobian_x`` (definite part) ``−k n nᵀ`` per active pair, on a static diagonal pattern
     (inactive vertices get zero blocks); ``exact=True`` adds the curvature term
     ``k (d − φ) ∇²φ``. ``jacobian_v``: ``−η (I − n nᵀ)`` (static) or
-    ``−μ|f_n|/|u| (I − n nᵀ − t tᵀ)`` (kinetic, ``t = u/|u|``), symmetric negative semi-definite.
+    ``−μ|f_n|/|u| (I − n nᵀ − t tᵀ)`` (kinetic, ``t = u/|u|``), symmetric negative
+    semi-definite; with ``stop_damping`` given, a kinetic pair whose friction would stop its
+    vertex within the step (``μ|f_n| ≥ s |u|``, ``s = m/h``) gets the secant ``−μ|f_n|/|u|
+    (I − n nᵀ)`` instead (the lagged friction of IPC): the derivative has no part along t, so
+    a linearized step applied the whole kinetic force for the whole step and sent such a
+    vertex back (43 m/s backwards for one sliding at 1 m/s, measured); with the secant the
+    step can at most stop it, while sliding pairs keep the exact derivative.
 
     Parameters
     ----------
@@ -74,12 +80,19 @@ class Contact(ForceTerm):
         chosen by the caller (pipeline.scene.colliders uses ``100 m_i / h``). The static regime
         creeps at ``|f_t| / η``.
     active : (n,) bool, the vertices that collide (pinned ones need not); default all.
+    stop_damping : s in N·s/m, scalar or (n,), ``m_i / h`` of the step: see ``jacobian_v``
+        (default None: the derivative everywhere).
+    normal_damping : c in N·s/m, scalar or (n,): a dashpot ``−c (v − v_c)·n n`` on the
+        normal motion of every vertex in the layer (Rayleigh potential ``½ c ((v − v_c)·n)²``,
+        Jacobian ``−c n nᵀ``); default 0. Explicit integrators need it: without it the
+        penalty is a lossless spring and a sheet dropped 5 cm onto a floor bounced back to
+        5.4 cm (backward Euler's own damping stops it).
     """
 
     name = "contact"
 
     def __init__(self, colliders, thickness, friction, stiffness, n, friction_damping=None,
-                 active=None):
+                 active=None, normal_damping=None, stop_damping=None):
         self.colliders = tuple(colliders)
         m = len(self.colliders)
         self.thickness = _per_collider(thickness, m, "thickness")
@@ -93,8 +106,15 @@ class Contact(ForceTerm):
         self.active = np.ones(n, bool) if active is None else np.asarray(active, bool).copy()
         idx = np.arange(n)
         self.pattern_x = BlockPattern(idx, idx, idx, np.ones(n))
-        has_friction = np.any(self.friction > 0) and np.any(self.eta > 0)
-        self.pattern_v = self.pattern_x if has_friction else None
+        self.stop = None if stop_damping is None else \
+            np.broadcast_to(np.asarray(stop_damping, np.float64), (n,)).copy()
+        c = 0.0 if normal_damping is None else normal_damping
+        self.c = np.broadcast_to(np.asarray(c, np.float64), (n,)).copy()
+        if np.any(self.c < 0):
+            raise ValueError("contact normal damping must be non-negative")
+        self._friction_on = bool(np.any(self.friction > 0) and np.any(self.eta > 0))
+        damped = bool(np.any(self.c > 0))
+        self.pattern_v = self.pattern_x if self._friction_on or damped else None
         self._cache_key = None
         self._cache = None
 
@@ -132,7 +152,10 @@ class Contact(ForceTerm):
         for c, i, q in self._contacts(x, t):
             fn = (self.k[i] * (self.thickness[c] - q.phi))[:, None] * q.normal
             np.add.at(f, i, fn)
-            if self.pattern_v is not None and self.friction[c] > 0:
+            if self.pattern_v is not None:
+                vn = np.einsum("ij,ij->i", v[i] - q.velocity, q.normal)
+                np.add.at(f, i, -(self.c[i] * vn)[:, None] * q.normal)
+            if self._friction_on and self.friction[c] > 0:
                 u, speed, cap, static = self._friction(c, i, q, v)
                 scale = np.where(static, self.eta[i],
                                  cap / np.where(speed > 0, speed, 1.0))
@@ -150,7 +173,9 @@ class Contact(ForceTerm):
             return 0.0
         total = 0.0
         for c, i, q in self._contacts(x, self._cache_key[0]):
-            if self.friction[c] == 0:
+            vn = np.einsum("ij,ij->i", v[i] - q.velocity, q.normal)
+            total += float(np.sum(0.5 * self.c[i] * vn**2))
+            if not self._friction_on or self.friction[c] == 0:
                 continue
             u, speed, cap, static = self._friction(c, i, q, v)
             eta = self.eta[i]
@@ -187,17 +212,31 @@ class Contact(ForceTerm):
             return None
         J = np.zeros((self.n, 3, 3))
         for c, i, q in self._contacts(x, t):
-            if self.friction[c] == 0:
-                continue
             n = q.normal
+            np.add.at(J, i, -self.c[i, None, None] * (n[:, :, None] * n[:, None, :]))
+            if not self._friction_on or self.friction[c] == 0:
+                continue
             P = _EYE - n[:, :, None] * n[:, None, :]
             u, speed, cap, static = self._friction(c, i, q, v)
             tdir = u / np.where(speed > 0, speed, 1.0)[:, None]
             kin = cap / np.where(speed > 0, speed, 1.0)
+            # the part along the sliding direction: 0 (the derivative), or the secant's where
+            # the friction would stop the vertex within the step
+            along = np.ones(len(i)) if self.stop is None else \
+                (cap < self.stop[i] * speed).astype(np.float64)
+            tt = tdir[:, :, None] * tdir[:, None, :]
             blocks = np.where(static[:, None, None], -self.eta[i, None, None] * P,
-                              -kin[:, None, None] * (P - tdir[:, :, None] * tdir[:, None, :]))
+                              -kin[:, None, None] * (P - along[:, None, None] * tt))
             np.add.at(J, i, blocks)
         return J
+
+
+def _shorten(t: np.ndarray, by: np.ndarray) -> np.ndarray:
+    """Vectors ``t`` (k, 3) each shortened by ``by`` (k,), at most to zero (Coulomb friction
+    on a tangential motion or velocity)."""
+    length = np.linalg.norm(t, axis=1)
+    keep = np.maximum(length - by, 0.0) / np.where(length > 0, length, 1.0)
+    return t * keep[:, None]
 
 
 # --------------------------------------------------------------------------- post-step CCD
@@ -218,12 +257,22 @@ class ContactProjection:
     removes kinetic energy, it never adds any). Vertices already inside the collider at the
     start are pushed out to its surface. Pinned vertices are left alone.
 
+    Coulomb friction ``μ`` (per collider) acts on what the check corrects, as the penalty's
+    acts on what it holds: the tangential motion kept after the entry (or beside a push) is
+    shortened by up to ``μ`` times the normal motion removed, and the relative tangential
+    velocity by up to ``μ`` times the normal velocity removed, never past zero (a vertex
+    caught every step, as one is whose fall in a step ``g h²`` exceeds half the layer, else
+    slid frictionless; on a slope steeper than ``atan μ`` it now slides at ``g (sin θ − μ
+    cos θ)``, and stays on a gentler one).
+
     Work counter: ``n_projected`` (vertex corrections in all).
     """
 
-    def __init__(self, colliders, free: np.ndarray, thickness=0.0, max_trace: int = 48):
+    def __init__(self, colliders, free: np.ndarray, thickness=0.0, max_trace: int = 48,
+                 friction=0.0):
         self.colliders = tuple(colliders)
         self.thickness = _per_collider(thickness, len(self.colliders), "thickness")
+        self.friction = _per_collider(friction, len(self.colliders), "friction")
         self.free = np.asarray(free, bool)
         self.max_trace = int(max_trace)
         self.n_projected = 0
@@ -276,8 +325,11 @@ class ContactProjection:
             trigger = np.where(barrier > 0, 0.5 * barrier, 0.0)
             psi0, psi1 = phi0 - barrier, phi1 - barrier
             length = np.linalg.norm(y1 - y0, axis=1)
-            # a segment that reaches ψ = 0 is at least ψ0 + ψ1 long (ψ is 1-Lipschitz)
-            cand = (phi1 < trigger) | ((psi0 >= 0) & (length > psi0 + np.abs(psi1)))
+            # a segment that reaches ψ = 0 is at least ψ0 + ψ1 long (ψ is 1-Lipschitz); a
+            # vertex the barrier's tolerance put just below the layer's boundary (ψ0 < 0 by
+            # up to 1e-6 d) is checked too: it went straight through a ball
+            near = psi0 >= -1e-6 * self.thickness[c] - 1e-12
+            cand = (phi1 < trigger) | (near & (length > np.maximum(psi0, 0.0) + np.abs(psi1)))
             if not cand.any():
                 continue
             k = np.flatnonzero(cand)
@@ -300,7 +352,9 @@ class ContactProjection:
                 ye = a[e] + s[e, None] * dirn[e]
                 ne = col._local(ye, False)[1]
                 rest = b[e] - ye
-                slide = ye + rest - np.einsum("ij,ij->i", rest, ne)[:, None] * ne
+                rn = np.einsum("ij,ij->i", rest, ne)
+                tangent = _shorten(rest - rn[:, None] * ne, self.friction[c] * np.abs(rn))
+                slide = ye + tangent
                 ps, ns, _ = col._local(slide, False)
                 out[e] = slide - np.minimum(ps - bar[e], 0.0)[:, None] * ns
             deep = inside0 | (~entered & deep_end)
@@ -308,7 +362,11 @@ class ContactProjection:
                 dd = np.flatnonzero(deep)
                 pd, nd, _ = col._local(b[dd], False)
                 target = np.where(inside0[dd], 0.0, bar[dd])
-                out[dd] = b[dd] - np.minimum(pd - target, 0.0)[:, None] * nd
+                push = np.maximum(target - pd, 0.0)
+                step = b[dd] - a[dd]
+                tangent = step - np.einsum("ij,ij->i", step, nd)[:, None] * nd
+                kept = _shorten(tangent, self.friction[c] * push)
+                out[dd] = b[dd] + (kept - tangent) + push[:, None] * nd
             moved = entered | deep
             if not moved.any():
                 continue
@@ -317,7 +375,10 @@ class ContactProjection:
             q = col.query(x[vid], new.t)
             rel = v[vid] - q.velocity
             vn = np.einsum("ij,ij->i", rel, q.normal)
+            u = rel - vn[:, None] * q.normal
+            removed = np.maximum(-vn, 0.0)
             v[vid] -= np.minimum(vn, 0.0)[:, None] * q.normal
+            v[vid] += _shorten(u, self.friction[c] * removed) - u
             self.n_projected += len(vid)
         return State(x, v, new.t)
 

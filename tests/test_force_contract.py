@@ -53,7 +53,10 @@ class Case:
     internal : forces between the cloth's own vertices (translation invariant, summing to 0).
     lagged : derivatives the term leaves out by design: ``"x"`` where ``jacobian_x(exact=True)``
         omits a documented position dependence (contact friction), ``"t"`` where
-        ``force_rate`` omits a documented time dependence (the normals' rotation).
+        ``force_rate`` omits a documented time dependence (the normals' rotation), ``"v"``
+        where ``jacobian_v`` is kinetic friction's secant for pairs it would stop within the
+        step (``Contact`` with ``stop_damping``: the derivative plus ``-μ|f_n|/|u| t tᵀ`` for
+        each, checked as such).
     """
 
     label: str
@@ -179,6 +182,12 @@ def _contact_cases():
                        friction_damping=rng.uniform(20, 50, n))
         cases.append(Case(f"friction {regime}", term, x, rng.normal(size=(n, 3)) * speed, t,
                           lagged=frozenset("xt")))
+    # stopping pairs: the secant (a step of 1/100 s: s = m/h with m uniform in 1e-4..1e-2 kg)
+    term = Contact(_five_colliders(_spin), 0.3, [0.3, 0.5, 0.2, 0.4, 0.6], k, n,
+                   friction_damping=rng.uniform(20, 50, n),
+                   stop_damping=rng.uniform(1e-2, 1.0, n))
+    cases.append(Case("friction, some stopping", term, x, rng.normal(size=(n, 3)) * 0.3, t,
+                      lagged=frozenset("xtv")))
     in_contact = np.any(cases[0].term.forces(x, v, t) != 0, axis=1)
     assert np.count_nonzero(in_contact) > n // 2          # many vertices in contact
     return cases
@@ -384,6 +393,47 @@ def test_force_is_minus_energy_and_dissipation_gradients(cls):
                                    atol=RTOL * np.abs(f).max(), err_msg=case.label)
 
 
+def _kinetic_secant_part(term: Contact, x, v, t) -> np.ndarray:
+    """What Contact's kinetic friction block adds to its derivative: ``-μ|f_n|/|u| t tᵀ``
+    per sliding pair (the secant's part along the sliding direction, which the derivative of
+    a force of constant magnitude lacks)."""
+    out = np.zeros((3 * len(x), 3 * len(x)))
+    kinetic = 0
+    for c, i, q in term._contacts(x, t):
+        if term.friction[c] == 0:
+            continue
+        u, speed, cap, static = term._friction(c, i, q, v)
+        for j, uj, sj, cj, st in zip(i, u, speed, cap, static):
+            if not st and sj > 0 and cj >= term.stop[j] * sj:
+                d = uj / sj
+                out[3 * j:3 * j + 3, 3 * j:3 * j + 3] -= cj / sj * np.outer(d, d)
+                kinetic += 1
+    return out
+
+
+def test_kinetic_friction_secant_cannot_reverse_a_sliding_vertex():
+    """One vertex sliding at 1 m/s into a floor's layer, one backward-Euler step of its
+    linearized friction: its friction would stop it within the step (3.5 N on 1 g for 10 ms
+    is 35 m/s), so the block is the secant and the step slows it (|u'| < |u|, same
+    direction); the derivative's step would apply the whole kinetic force and send it back
+    at 34 m/s."""
+    from solvers.colliders import Plane
+
+    term = Contact([Plane([0, 0, 0], [0, 0, 1])], 0.005, 0.5, 1.0e4, 1,
+                   friction_damping=1.0e3, stop_damping=1e-3 / 0.01)
+    x, v, m, h = np.array([[0.0, 0.0, 0.0043]]), np.array([[1.0, 0.0, 0.0]]), 1e-3, 0.01
+    f = term.forces(x, v)
+    assert f[0, 0] == pytest.approx(-0.5 * 1.0e4 * 0.0007)            # kinetic: μ k depth
+    J = term.jacobian_v(x, v)[0]
+    dv = np.linalg.solve(m * np.eye(3) - h * J, h * f[0])
+    assert 0.0 < v[0, 0] + dv[0] < 1.0
+    exact = J + 0.5 * 1.0e4 * 0.0007 * np.outer([1, 0, 0], [1, 0, 0])   # no t tᵀ part
+    np.testing.assert_allclose(
+        Contact([Plane([0, 0, 0], [0, 0, 1])], 0.005, 0.5, 1.0e4, 1,
+                friction_damping=1.0e3).jacobian_v(x, v)[0], exact, atol=1e-12)   # without
+    assert v[0, 0] + np.linalg.solve(m * np.eye(3) - h * exact, h * f[0])[0] < -30.0
+
+
 @pytest.mark.parametrize("cls", CLASSES, ids=_ids)
 def test_jacobians_match_finite_differences(cls):
     """``jacobian_x(exact=True)`` and ``jacobian_v`` are the derivatives of ``forces``; a term
@@ -396,7 +446,10 @@ def test_jacobians_match_finite_differences(cls):
             assert _rel(J, _fd(lambda y: term.forces(y, v, t), x)) < RTOL, case.label
         if term.pattern_v is not None:
             D = dense_jacobian(term.pattern_v, term.jacobian_v(x, v, t), n)
-            assert _rel(D, _fd(lambda w: term.forces(x, w, t), v)) < RTOL, case.label
+            F = _fd(lambda w: term.forces(x, w, t), v)
+            if "v" in case.lagged:
+                F = F + _kinetic_secant_part(term, x, v, t)
+            assert _rel(D, F) < RTOL, case.label
         else:
             np.testing.assert_array_equal(term.forces(x, v, t),
                                           term.forces(x, np.zeros_like(v), t), case.label)

@@ -222,6 +222,11 @@ def make_colliders(cfg: ShotConfig, meshes: MeshFiles, source: str = "<config>")
     return [_collider(cfg, k, meshes, source) for k in range(len(cfg.colliders))]
 
 
+# the damping ratio of the explicit methods' contact penalty along the normal (see
+# contact_setup): a landing keeps (e^(-πζ/√(1-ζ²)))² = 2.7 % of its energy
+CONTACT_DAMPING_RATIO = 0.5
+
+
 def contact_setup(cfg: ShotConfig, mesh: TriMesh, mass: np.ndarray, free: np.ndarray,
                   terms_so_far=(), source: str = "<config>", meshes: MeshFiles | None = None,
                   colliders: list[Collider] | None = None):
@@ -230,7 +235,10 @@ def contact_setup(cfg: ShotConfig, mesh: TriMesh, mass: np.ndarray, free: np.nda
     Mesh colliders are read through ``meshes``, the build's ``MeshFiles`` (a new one if
     None), unless ``colliders`` (``make_colliders``) are given."""
     h = cfg.dt
-    explicit = not INTEGRATORS[cfg.integrator.name].implicit
+    # projective dynamics folds contact into its step explicitly: it takes the explicit
+    # methods' m/h² scale (the implicit one, m/h² + 10 Σ k_s, threw a sheet to 834 m)
+    explicit = (not INTEGRATORS[cfg.integrator.name].implicit
+                or getattr(INTEGRATORS[cfg.integrator.name], "explicit_contact", False))
     ct = cfg.contact
     n = len(mass)
     terms, projections, infos = [], [], []
@@ -242,11 +250,17 @@ def contact_setup(cfg: ShotConfig, mesh: TriMesh, mass: np.ndarray, free: np.nda
             (0.5 * mass / h**2 if explicit
              else mass / h**2 + 10.0 * _spring_stiffness(terms_so_far, n))
         ratio = min(ct.friction_damping, 1.0) if explicit else ct.friction_damping
+        # explicit methods: the penalty half-critically damped along the normal (c h / m =
+        # 0.71 at k = m / (2 h²), inside the explicit dampers' limit), so cloth lands
+        # instead of bouncing back; backward Euler's numerical damping does that itself
+        damping = CONTACT_DAMPING_RATIO * 2.0 * np.sqrt(k_c * mass) if explicit else None
         terms.append(Contact(colliders, [c.thickness for c in cfg.colliders],
                              [c.friction for c in cfg.colliders], k_c, n,
-                             friction_damping=ratio * mass / h, active=free))
+                             friction_damping=ratio * mass / h, active=free,
+                             normal_damping=damping, stop_damping=mass / h))
         projections.append(ContactProjection(colliders, free,
-                                              [c.thickness for c in cfg.colliders]))
+                                              [c.thickness for c in cfg.colliders],
+                                              friction=[c.friction for c in cfg.colliders]))
         for col, c in zip(colliders, cfg.colliders):
             v, f, params = _display(col)
             infos.append(ColliderInfo(col.name, col.kind, np.asarray(v, np.float64), f, params,

@@ -257,6 +257,9 @@ class Projective(Integrator):
 
     name, order = "projective", 1
     implicit = True
+    # contact is folded into the step's target explicitly (see the class): its penalty must
+    # have the explicit methods' stiffness scale
+    explicit_contact = True
     options = declare(
         Option("iterations", int, "count", 10, "Local/global iterations per step.", minimum=1),
         Option("min_relative_decrease", float, "dimensionless", 0.0,
