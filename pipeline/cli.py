@@ -336,11 +336,16 @@ def bench(sizes, frames, integrators, linear_solvers, no_reference, out, project
         work_precision(sizes, Path(out), blender=not no_blender, echo=click.echo,
                        stiffnesses=stiffnesses)
         return
+    from pipeline.checks.bench import available_linear_solvers
     from pipeline.checks.bench import main as bench_main
 
     def names(text):
         return text.split(",") if text else None
 
+    from solvers.integrators import INTEGRATORS
+
+    _known(names(integrators), sorted(INTEGRATORS), "--integrators", "integrator")
+    _known(names(linear_solvers), available_linear_solvers(), "--solvers", "linear solver")
     bench_main(sizes, frames, Path(out), names(integrators), names(linear_solvers),
                reference=not no_reference, projective_iterations=projective_iterations,
                newton_iterations=newton_iterations or ())
@@ -384,6 +389,12 @@ def _batch(paths, jobs, scheduler, out, overrides, resume, checkpoint_every, qui
     if not configs:
         click.echo("error: no *.yaml configs found", err=True)
         sys.exit(EXIT_INVALID)
+    try:   # before any shot runs: its report goes there
+        Path(out).mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        click.echo(f"error: cannot create the output folder {out}: {exc.strerror or exc}",
+                   err=True)
+        sys.exit(EXIT_INVALID)
 
     def on_done(res):
         if not quiet:
@@ -414,6 +425,15 @@ project_option = click.option(
     show_default=True,
     help="The project folder whose configs/, configs/studies/ and tests/golden/ are used by "
          "default (never the installed package's location).")
+
+
+def _known(names, known, option: str, what: str) -> None:
+    """Exit 2 (a usage error) where ``names`` holds one not in ``known``."""
+    unknown = [n for n in names or () if n not in known]
+    if unknown:
+        click.echo(f"error: {option}: unknown {what}(s) {', '.join(unknown)}; expected some "
+                   f"of {', '.join(known)}", err=True)
+        sys.exit(EXIT_INVALID)
 
 
 def _nothing_to_check(message: str) -> None:
@@ -572,6 +592,9 @@ def study_accuracy(config, integrators, substeps, repeat, frames, out, overrides
     try:
         cfg = study_config(path, overrides, frames)
         names = integrators.split(",") if integrators else None
+        from solvers.integrators import INTEGRATORS
+
+        _known(names, sorted(INTEGRATORS), "--integrators", "integrator")
         res = accuracy_study(cfg, names, subs, repeat, source=path,
                              on_row=lambda r: click.echo(
                                  f"{r.integrator} x{r.substeps}: "
@@ -605,6 +628,9 @@ def study_stability(config, integrators, quick, out, overrides, project):
 
     path = config or _study_default(project, STABILITY_CONFIG)
     names = integrators.split(",") if integrators else None
+    from solvers.integrators import INTEGRATORS
+
+    _known(names, sorted(INTEGRATORS), "--integrators", "integrator")
     try:
         rows = stability_study(path, overrides, names, **(quick_settings() if quick else {}),
                                on_row=lambda r: click.echo(

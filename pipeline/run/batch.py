@@ -123,8 +123,12 @@ def _finished(cfg, shot_dir: Path) -> dict | None:
         return None
     if report.get("status") != "ok" or report.get("config_hash") != config_hash(cfg):
         return None
+    # the outputs are the shot folder's files: the paths in the report are as the first run
+    # named them, relative to its working folder (another folder's run, or a worker's, would
+    # not find them there)
     written = report.get("written", [])
-    return report if written and all(Path(p).is_file() for p in written) else None
+    return report if written and all((shot_dir / Path(p).name).is_file()
+                                     for p in written) else None
 
 
 def run_job(job: ShotJob) -> BatchResult:
@@ -257,6 +261,11 @@ class SchedulerError(RuntimeError):
     """``--scheduler`` names no Dask scheduler that can be reached (nothing ran)."""
 
 
+# seconds a Dask scheduler address may take to answer (distributed waits 30 s by default,
+# and forever for a server that answers but is not a scheduler)
+SCHEDULER_TIMEOUT = 10
+
+
 def _run_dask(jobs: Sequence[ShotJob], n_jobs: int, scheduler: str, retries: int,
               on_done: Callable[[BatchResult], None]) -> list[BatchResult]:
     from distributed import Client, LocalCluster, as_completed
@@ -269,8 +278,10 @@ def _run_dask(jobs: Sequence[ShotJob], n_jobs: int, scheduler: str, retries: int
         client = Client(cluster)
     else:
         try:
-            client = Client(scheduler)
-        except (OSError, ValueError, TypeError) as exc:   # unreachable, or not an address
+            client = Client(scheduler, timeout=SCHEDULER_TIMEOUT)
+        except Exception as exc:   # unreachable, not an address, or not a Dask scheduler
+            # (a web server answered with garbage that distributed tried to allocate 3 EiB
+            # for); KeyboardInterrupt is not an Exception and stays an interrupt
             raise SchedulerError(f"cannot connect to the Dask scheduler {scheduler!r} "
                                  f"({type(exc).__name__}: {exc}); give tcp://host:port of a "
                                  f"running scheduler, or 'local'") from exc

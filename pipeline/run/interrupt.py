@@ -61,6 +61,17 @@ def install(defer: bool = False) -> None:
         signal.signal(sig, _handler)
 
 
+def poll() -> None:
+    """Raise :class:`Interrupted` for a signal received since ``install`` (outside deferred
+    blocks), even one raised before: an exception raised in the handler can be swallowed
+    (pxr's module loader catches and prints it when the signal lands during ``import pxr``,
+    and a batch worker's pool catches its task's), and the bake must stop all the same."""
+    global _raised
+    if _pending is not None and _defer == 0:
+        _raised = True
+        raise Interrupted(_pending)
+
+
 def received() -> int | None:
     """The first signal received since ``install``, or None."""
     return _pending
@@ -86,11 +97,11 @@ def interruptible() -> Iterator[None]:
     outer = _defer
     _defer = max(outer - 1, 0)
     try:
-        _raise_pending()
+        poll()          # a worker whose last shot was interrupted starts no other
         yield
     finally:
         _defer = outer
 
 
 __all__ = ["CHECKPOINT_EVERY", "SIGNALS", "Interrupted", "deferred", "install", "interruptible",
-           "received"]
+           "poll", "received"]

@@ -11,8 +11,10 @@ shot that finishes (ok or diverged) removes it.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import numbers
+import os
 import platform
 import sys
 import time
@@ -26,7 +28,7 @@ from pipeline.config import ShotConfig, config_hash, dump_config
 from pipeline.exporters import make_exporter
 from pipeline.exporters.base import FrameData
 from pipeline.io.atomic import inside, write_text_atomic
-from pipeline.run import checkpoint, threads
+from pipeline.run import checkpoint, interrupt, threads
 from pipeline.run.checkpoint import Checkpoint, Recorder
 from pipeline.run.stepping import FrameWork, step_frames
 from pipeline.scene.build import Scene, build_scene, inside_advice
@@ -208,6 +210,24 @@ def _remove_stale(out_dir: Path, shot: str, written) -> None:
                 (out_dir / name).unlink(missing_ok=True)
             except NotADirectoryError:   # no folder, no caches (the error is reported)
                 return
+        # a killed process's temporary files of this cache (a Dask worker that its nanny
+        # ended on an interrupt): ``pipeline.io.atomic.temp_path`` names them by its pid
+        stem, suffix = Path(name).stem, Path(name).suffix
+        for tmp in out_dir.glob(f".{stem}.*.tmp{suffix}"):
+            pid = tmp.name[len(stem) + 2:-len(".tmp" + suffix)]
+            if pid.isdigit() and int(pid) != os.getpid() and not _alive(int(pid)):
+                tmp.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` runs on this machine."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:      # another user's: alive
+        return True
+    return True
 
 
 def _started_inside(scene: Scene, exc: DivergenceError) -> DivergenceError:
@@ -287,94 +307,100 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
             spent[kind] += time.perf_counter() - t0
 
     def on_frame(frame, state, stats):
+        interrupt.poll()      # a signal whose exception an import swallowed stops it here
         export(frame, state.x, state.t, stats)
         if recorder is not None:
             recorder.frame_done(frame, state, stats)
 
-    status, message = "ok", ""
-    written: list[str] = []
-    start = None
-    try:
-        for kind, e in zip(cfg.outputs, exporters):
-            t0 = time.perf_counter()
-            e.begin(info)
-            spent[kind] += time.perf_counter() - t0
-        if resume is not None:
-            for rec in resume.frames():
-                export(rec.frame, rec.x, rec.t, rec.stats)
-            start = (resume.frame, State(resume.x.copy(), resume.v.copy(), resume.t))
-            integ.set_state(resume.integrator, start[1])
-            for term, saved in zip(scene.model.stateful, resume.terms, strict=True):
-                term.set_state(saved)
-            if controller is not None:
-                controller.set_state(resume.controller)
-        integ = simulate(scene, on_frame, progress, integ, start, controller)
-        t_sim = time.perf_counter()
-        for kind, e in zip(cfg.outputs, exporters):
-            t0 = time.perf_counter()
-            written += [str(p) for p in e.close()]
-            spent[kind] += time.perf_counter() - t0
-    except DivergenceError as exc:
-        for e in exporters:
-            e.abort()
-        t_sim = time.perf_counter()
-        status = "diverged"
-        message = f"frame {exc.frame}, substep {exc.substep}: {exc}"
-        report["divergence"] = {
-            "frame": exc.frame, "substep": exc.substep, "step": exc.step, "time": exc.time,
-            "kind": exc.kind, "reason": exc.reason,
-            "max_strain": None if not np.isfinite(exc.max_strain) else exc.max_strain,
-            "dt": exc.dt, "suggested_dt": exc.suggested_dt, "advice": exc.advice,
-            "cause": exc.cause}
-    except BaseException as exc:
-        for e in exporters:
-            e.abort()
-        if isinstance(exc, KeyboardInterrupt) and recorder is not None:
-            recorder.write()
-        if isinstance(exc, Exception):
-            report.update(status="failed", error=f"{type(exc).__name__}: {exc}",
-                          per_frame=per_frame)
-            _remove_stale(out_dir, cfg.shot, [])
-            write_text_atomic(out_dir / "report.json", json.dumps(report, indent=1))
-        raise
-    t_end = time.perf_counter()
-    n_frames = max(len(per_frame) - 1, 0)   # frame steps: the start frame is not simulated
-    stepped = n_frames - (0 if resume is None else resume.frame - cfg.frames.start)
-    sim_time = t_sim - t_built
-    max_strain = max((f["max_strain"] for f in per_frame), default=0.0)
-    report.update(
-        status=status, message=message,
-        timings={"build": t_built - t_start, "simulate": sim_time, "export": t_end - t_sim,
-                 "exporters": spent,
-                 "total": t_end - t_start},
-        frames_baked=len(per_frame), frames_simulated=n_frames, frames_stepped=stepped,
-        frames_per_second=stepped / sim_time if sim_time > 0 else 0.0,
-        resumed_from=None if resume is None else resume.frame,
-        max_strain=max_strain,
-        work={**integ.counters(), **scene.model.counters()},
-        threads=threads.describe(), kernels=kernels.kernel_status(),
-        written=written, per_frame=per_frame)
-    warnings = list(scene.warnings) + list(solver_warnings)
-    if controller is not None:
-        errors = [f["error_estimate"] for f in per_frame[1:] if f["error_estimate"] is not None]
-        report["error_control"].update(
-            rejected_frames=controller.rejected,
-            max_error_estimate=max(errors, default=None),
-            substeps={"min": min((f["substeps"] for f in per_frame[1:]), default=0),
-                      "max": max((f["substeps"] for f in per_frame[1:]), default=0)})
-        warnings += [text for _frame, text in controller.warnings]
-    unconverged = report["work"]["n_unconverged"]
-    if unconverged:
-        warnings.append(f"{unconverged} of {report['work']['n_steps']} steps did not "
-                        "reach the solver tolerance (see per_frame solver_residual)")
-    report["warnings"] = warnings
-    report_path = out_dir / "report.json"
-    _remove_stale(out_dir, cfg.shot, written)
-    write_text_atomic(report_path, json.dumps(report, indent=1))
-    checkpoint.remove(out_dir)
-    return ShotResult(cfg.shot, status, len(per_frame), t_end - t_start, max_strain, message,
-                      written, str(report_path), warnings, steps=stepped,
-                      resumed_from=report["resumed_from"])
+    # from closing the exporters on, a signal waits for the shot to be written: their
+    # renames, the report and the checkpoint's removal are one step (an interrupt between
+    # two renames left new caches beside the last bake's others and its report)
+    with contextlib.ExitStack() as finishing:
+        status, message = "ok", ""
+        written: list[str] = []
+        start = None
+        try:
+            for kind, e in zip(cfg.outputs, exporters):
+                t0 = time.perf_counter()
+                e.begin(info)
+                spent[kind] += time.perf_counter() - t0
+            if resume is not None:
+                for rec in resume.frames():
+                    export(rec.frame, rec.x, rec.t, rec.stats)
+                start = (resume.frame, State(resume.x.copy(), resume.v.copy(), resume.t))
+                integ.set_state(resume.integrator, start[1])
+                for term, saved in zip(scene.model.stateful, resume.terms, strict=True):
+                    term.set_state(saved)
+                if controller is not None:
+                    controller.set_state(resume.controller)
+            integ = simulate(scene, on_frame, progress, integ, start, controller)
+            t_sim = time.perf_counter()
+            finishing.enter_context(interrupt.deferred())
+            for kind, e in zip(cfg.outputs, exporters):
+                t0 = time.perf_counter()
+                written += [str(p) for p in e.close()]
+                spent[kind] += time.perf_counter() - t0
+        except DivergenceError as exc:
+            for e in exporters:
+                e.abort()
+            t_sim = time.perf_counter()
+            status = "diverged"
+            message = f"frame {exc.frame}, substep {exc.substep}: {exc}"
+            report["divergence"] = {
+                "frame": exc.frame, "substep": exc.substep, "step": exc.step, "time": exc.time,
+                "kind": exc.kind, "reason": exc.reason,
+                "max_strain": None if not np.isfinite(exc.max_strain) else exc.max_strain,
+                "dt": exc.dt, "suggested_dt": exc.suggested_dt, "advice": exc.advice,
+                "cause": exc.cause}
+        except BaseException as exc:
+            for e in exporters:
+                e.abort()
+            if isinstance(exc, KeyboardInterrupt) and recorder is not None:
+                recorder.write()
+            if isinstance(exc, Exception):
+                report.update(status="failed", error=f"{type(exc).__name__}: {exc}",
+                              per_frame=per_frame)
+                _remove_stale(out_dir, cfg.shot, [])
+                write_text_atomic(out_dir / "report.json", json.dumps(report, indent=1))
+            raise
+        t_end = time.perf_counter()
+        n_frames = max(len(per_frame) - 1, 0)   # frame steps: the start frame is not simulated
+        stepped = n_frames - (0 if resume is None else resume.frame - cfg.frames.start)
+        sim_time = t_sim - t_built
+        max_strain = max((f["max_strain"] for f in per_frame), default=0.0)
+        report.update(
+            status=status, message=message,
+            timings={"build": t_built - t_start, "simulate": sim_time, "export": t_end - t_sim,
+                     "exporters": spent,
+                     "total": t_end - t_start},
+            frames_baked=len(per_frame), frames_simulated=n_frames, frames_stepped=stepped,
+            frames_per_second=stepped / sim_time if sim_time > 0 else 0.0,
+            resumed_from=None if resume is None else resume.frame,
+            max_strain=max_strain,
+            work={**integ.counters(), **scene.model.counters()},
+            threads=threads.describe(), kernels=kernels.kernel_status(),
+            written=written, per_frame=per_frame)
+        warnings = list(scene.warnings) + list(solver_warnings)
+        if controller is not None:
+            errors = [f["error_estimate"] for f in per_frame[1:] if f["error_estimate"] is not None]
+            report["error_control"].update(
+                rejected_frames=controller.rejected,
+                max_error_estimate=max(errors, default=None),
+                substeps={"min": min((f["substeps"] for f in per_frame[1:]), default=0),
+                          "max": max((f["substeps"] for f in per_frame[1:]), default=0)})
+            warnings += [text for _frame, text in controller.warnings]
+        unconverged = report["work"]["n_unconverged"]
+        if unconverged:
+            warnings.append(f"{unconverged} of {report['work']['n_steps']} steps did not "
+                            "reach the solver tolerance (see per_frame solver_residual)")
+        report["warnings"] = warnings
+        report_path = out_dir / "report.json"
+        _remove_stale(out_dir, cfg.shot, written)
+        write_text_atomic(report_path, json.dumps(report, indent=1))
+        checkpoint.remove(out_dir)
+        return ShotResult(cfg.shot, status, len(per_frame), t_end - t_start, max_strain, message,
+                          written, str(report_path), warnings, steps=stepped,
+                          resumed_from=report["resumed_from"])
 
 
 __all__ = ["ShotResult", "run_shot", "simulate", "versions", "dump_config"]
