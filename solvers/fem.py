@@ -501,10 +501,13 @@ class HingeBending(ForceTerm):
     """Discrete-shell bending on interior edges (Grinspun, Hirani, Desbrun & Schröder 2003,
     "Discrete shells"; Bridson, Marino & Fedkiw 2003).
 
-    ``U = Σ_hinges ½ k w (θ - θ̄)²`` with ``w = 3 |ē|² / (Ā0 + Ā1)`` from the rest edge length
+    ``U = Σ_hinges ½ k w (θ - θ̄)²`` with ``w = |ē|² / (Ā0 + Ā1)`` from the rest edge length
     and the two rest triangle areas; for a sheet bent to a cylinder of curvature κ this tends to
     ``½ k κ² · area`` (k the bending rigidity in N·m, as in the presets; the cylinder test in
-    tests/test_fem.py checks it). ``θ`` is the signed dihedral angle of ``dihedral_angles``
+    tests/test_fem.py checks it) for folds along a grid's axes or its diagonals, but not
+    across them: on a grid cut along one diagonal, a fold whose axis is the other diagonal
+    costs 2.97× that at 81², and refining does not help (a review's measurement; hinge
+    energies depend on the triangulation where triangles are not equilateral). ``θ`` is the signed dihedral angle of ``dihedral_angles``
     and ``θ̄`` the rest angle (taken from the rest shape, or given).
 
     Damping (optional) is stiffness-proportional on the fold rate: ``R = ½ β k w θ̇²``.
