@@ -507,7 +507,8 @@ class HingeBending(ForceTerm):
     tests/test_fem.py checks it) for folds along a grid's axes or its diagonals, but not
     across them: on a grid cut along one diagonal, a fold whose axis is the other diagonal
     costs 2.97× that at 81², and refining does not help (a review's measurement; hinge
-    energies depend on the triangulation where triangles are not equilateral). ``θ`` is the signed dihedral angle of ``dihedral_angles``
+    energies depend on the triangulation where triangles are not equilateral). ``θ`` is the
+    signed dihedral angle of ``dihedral_angles``
     and ``θ̄`` the rest angle (taken from the rest shape, or given).
 
     Damping (optional) is stiffness-proportional on the fold rate: ``R = ½ β k w θ̇²``.
