@@ -14,7 +14,10 @@ garments:
       max_force: 1.0         # N per stitch
       damping: 0.1           # N s/m: seams close at about 10 m/s
 colliders:
-  # scaled to 95 %: the pattern was drafted for GarmentCode's own mean body, slimmer than this
+  # scaled to 95 %: the pattern was drafted for GarmentCode's own mean body, slimmer than this.
+  # friction 0.2 while the seams close: the stitches pull the panels tight around the body,
+  # and at 0.5 its friction holds them there (wrapped cloth: the capstan effect), leaving
+  # seams 4-23 mm open after the 24 frames
   - {name: body, type: mesh, path: bodies/f_smpl_average_A40.obj, up_axis: Y, scale: 0.95,
-     thickness: 0.005, friction: 0.5}
+     thickness: 0.005, friction: 0.2}
 outputs: [npz, usd]
