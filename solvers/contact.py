@@ -113,8 +113,8 @@ class Contact(ForceTerm):
         if np.any(self.c < 0):
             raise ValueError("contact normal damping must be non-negative")
         self._friction_on = bool(np.any(self.friction > 0) and np.any(self.eta > 0))
-        damped = bool(np.any(self.c > 0))
-        self.pattern_v = self.pattern_x if self._friction_on or damped else None
+        self._damped = bool(np.any(self.c > 0))
+        self.pattern_v = self.pattern_x if self._friction_on or self._damped else None
         self._cache_key = None
         self._cache = None
 
@@ -152,7 +152,7 @@ class Contact(ForceTerm):
         for c, i, q in self._contacts(x, t):
             fn = (self.k[i] * (self.thickness[c] - q.phi))[:, None] * q.normal
             np.add.at(f, i, fn)
-            if self.pattern_v is not None:
+            if self._damped:
                 vn = np.einsum("ij,ij->i", v[i] - q.velocity, q.normal)
                 np.add.at(f, i, -(self.c[i] * vn)[:, None] * q.normal)
             if self._friction_on and self.friction[c] > 0:
@@ -173,8 +173,9 @@ class Contact(ForceTerm):
             return 0.0
         total = 0.0
         for c, i, q in self._contacts(x, self._cache_key[0]):
-            vn = np.einsum("ij,ij->i", v[i] - q.velocity, q.normal)
-            total += float(np.sum(0.5 * self.c[i] * vn**2))
+            if self._damped:
+                vn = np.einsum("ij,ij->i", v[i] - q.velocity, q.normal)
+                total += float(np.sum(0.5 * self.c[i] * vn**2))
             if not self._friction_on or self.friction[c] == 0:
                 continue
             u, speed, cap, static = self._friction(c, i, q, v)
@@ -213,7 +214,8 @@ class Contact(ForceTerm):
         J = np.zeros((self.n, 3, 3))
         for c, i, q in self._contacts(x, t):
             n = q.normal
-            np.add.at(J, i, -self.c[i, None, None] * (n[:, :, None] * n[:, None, :]))
+            if self._damped:
+                np.add.at(J, i, -self.c[i, None, None] * (n[:, :, None] * n[:, None, :]))
             if not self._friction_on or self.friction[c] == 0:
                 continue
             P = _EYE - n[:, :, None] * n[:, None, :]

@@ -450,11 +450,11 @@ def _build(path: Path, vertices: np.ndarray, raw: _Raw, mpu: float, up: str) -> 
     area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
     if np.any(area <= 1e-12 * extent**2):
         raise MeshError(f"{path}: {int(np.sum(area <= 1e-12 * extent**2))} zero-area triangle(s)")
-    _, first, times = np.unique(np.sort(tris, axis=1), axis=0, return_index=True,
-                                return_counts=True)
+    sorted_tris = np.sort(tris, axis=1)
+    _, first, times = np.unique(sorted_tris, axis=0, return_index=True, return_counts=True)
     if np.any(times > 1):
         t = int(first[np.argmax(times > 1)])
-        twice = np.flatnonzero((np.sort(tris, axis=1) == np.sort(tris[t])).all(axis=1))
+        twice = np.flatnonzero((sorted_tris == sorted_tris[t]).all(axis=1))
         faces = sorted({int(face_of[corners[k, 0]]) for k in twice})
         raise MeshError(f"{path}: faces {', '.join(map(str, faces))} overlap (they cover the "
                         f"triangle of vertices {', '.join(map(str, sorted(tris[t])))} twice)")
