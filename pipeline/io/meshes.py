@@ -443,7 +443,7 @@ def _build(path: Path, vertices: np.ndarray, raw: _Raw, mpu: float, up: str) -> 
         raise MeshError(f"{path}: loose edge vertex index out of range 0..{n - 1}")
 
     extent = float(np.ptp(vertices, axis=0).max())
-    corners = _triangulate(vertices, counts, flat, starts, 1e-12 * extent**2)
+    corners = _triangulate(vertices, counts, flat, starts, face_of, nxt, 1e-12 * extent**2)
     tris = flat[corners]
     e1 = vertices[tris[:, 1]] - vertices[tris[:, 0]]
     e2 = vertices[tris[:, 2]] - vertices[tris[:, 0]]
@@ -490,13 +490,15 @@ def _build(path: Path, vertices: np.ndarray, raw: _Raw, mpu: float, up: str) -> 
 
 
 def _triangulate(vertices: np.ndarray, counts: np.ndarray, flat: np.ndarray,
-                 starts: np.ndarray, tiny: float) -> np.ndarray:
+                 starts: np.ndarray, face_of: np.ndarray, nxt: np.ndarray,
+                 tiny: float) -> np.ndarray:
     """Triangle corners (m, 3), indices into ``flat``, face after face: each face's fan
     ``(s, s + i, s + i + 1)`` where every fan triangle faces the way the polygon does by more
     than ``tiny`` (m², as the zero-area check), which every convex face passes; other faces
     (concave ones whose first corner does not see the whole face, and faces with a straight
     corner where the fan starts) by ear clipping in the plane of their Newell normal; a face
-    that leaves no ear there (it crosses itself in that plane: a twisted quad) keeps its fan."""
+    that leaves no ear there (it crosses itself in that plane: a twisted quad) keeps its fan.
+    ``face_of``, ``nxt``: each corner's face, and its successor corner in that face."""
     k = counts - 2
     tri_face = np.repeat(np.arange(len(counts)), k)
     i = np.arange(k.sum()) - np.repeat(np.cumsum(k) - k, k) + 1
@@ -504,10 +506,8 @@ def _triangulate(vertices: np.ndarray, counts: np.ndarray, flat: np.ndarray,
     corners = np.stack([s, s + i, s + i + 1], axis=1)
     p = vertices[flat]
     # each face's Newell normal: the sum of its edges' (v_i x v_i+1), twice its vector area
-    nxt = np.arange(len(flat)) + 1
-    nxt[starts + counts - 1] = starts
     normal = np.zeros((len(counts), 3))
-    np.add.at(normal, np.repeat(np.arange(len(counts)), counts), np.cross(p, p[nxt]))
+    np.add.at(normal, face_of, np.cross(p, p[nxt]))
     t = p[corners]
     signed = 0.5 * np.einsum("ij,ij->i", np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]),
                              normal[tri_face]) / np.maximum(
@@ -517,15 +517,13 @@ def _triangulate(vertices: np.ndarray, counts: np.ndarray, flat: np.ndarray,
     bad &= counts > 3      # a triangle is its own triangulation (the area check sees it)
     if not bad.any():
         return corners
-    pieces = []
-    for f in range(len(counts)):
-        if not bad[f]:
-            pieces.append(corners[tri_face == f])
-            continue
+    pieces = np.split(corners, np.cumsum(k)[:-1])      # each face's fan
+    for f in np.flatnonzero(bad):
         ears = _ear_clip(p[starts[f]:starts[f] + counts[f]], normal[f], tiny)
         # no ears: the face crosses itself in its plane (a twisted, far from planar quad):
         # its fan, as a scanned body's folded quads always had
-        pieces.append(corners[tri_face == f] if ears is None else ears + starts[f])
+        if ears is not None:
+            pieces[f] = ears + starts[f]
     return np.concatenate(pieces).astype(np.int64)
 
 
