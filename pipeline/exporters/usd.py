@@ -181,12 +181,10 @@ class UsdExporter(FileExporter):
 
     def _matrix(self, R: np.ndarray, p: np.ndarray):
         """Gf.Matrix4d of ``x -> R x + p`` in stage units (USD multiplies row vectors)."""
-        from pxr import Gf
-
         M = np.eye(4)
         M[:3, :3] = np.asarray(R).T
-        M[3, :3] = np.asarray(p) * self._scale
-        return Gf.Matrix4d(M.tolist())
+        M[3, :3] = p
+        return self._affine(M)
 
     def _affine(self, m: np.ndarray):
         """Gf.Matrix4d of a row-vector affine ``m`` (translation in m) in stage units."""
