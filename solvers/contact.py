@@ -389,13 +389,17 @@ class ContactProjection:
 
         A vertex whose straight path touches a moving triangle (point–triangle continuous
         check, ``solvers.proximity.point_triangle_hits``), having started outside the body,
-        is carried by the surface: put at the same barycentric point of that triangle at the
-        end of the step, ``b`` out along its normal (the layer ``d`` for a vertex that
-        started outside the layer, else where it started within it). Any other vertex that
-        ends inside the barrier (as for rigid colliders) is pushed out along the normal of the
-        closest point; one that started inside the body goes to the surface. Inward relative
-        velocity is then removed."""
-        d = self.thickness[c]
+        is caught there: it goes to the same barycentric point of that triangle at the end
+        of the step, ``b`` out along its normal (the layer ``d`` for a vertex that started
+        outside the layer, else where it started within it), plus what it still moved along
+        the surface after the hit, relative to the surface, shortened by ``μ`` times what it
+        moved into it (Coulomb, as for rigid colliders: μ = 0 slides freely, a large μ
+        carries it with the surface). Any other vertex that ends inside the barrier is pushed
+        out along the normal of the closest point (one that started inside the body to the
+        surface), its step's tangential motion relative to the surface shortened by ``μ``
+        times the push. Inward relative velocity is then removed, and the tangential
+        relative velocity shortened by ``μ`` times what was removed."""
+        d, mu = self.thickness[c], self.friction[c]
         y0, y1 = old.x[ids], x[ids]
         phi0 = col.signed_distance(y0, old.t)
         barrier = np.where(phi0 >= (1 - 1e-6) * d, d, 0.0)
@@ -416,14 +420,39 @@ class ContactProjection:
             nrm = np.cross(b - a, cc - a)
             nrm /= np.linalg.norm(nrm, axis=1)[:, None]
             lift = np.where(barrier[vi] > 0, d, np.clip(phi0[vi], 0.0, d))
-            out[vi] = w[:, :1] * a + w[:, 1:2] * b + w[:, 2:] * cc + lift[:, None] * nrm
+            carried = w[:, :1] * a + w[:, 1:2] * b + w[:, 2:] * cc
+            # the vertex relative to the surface point it hit moves by dr over the step,
+            # through that point at s; inside the layer (from s_e: where φ, taken linear along
+            # the path, reaches the barrier; 0 for a vertex that started inside the layer) its
+            # tangential motion is friction's to shorten, by μ times its motion into the body
+            p_start = w[:, :1] * P0[corners[:, 0]] + w[:, 1:2] * P0[corners[:, 1]] \
+                + w[:, 2:] * P0[corners[:, 2]]
+            dr = (y1[vi] - y0[vi]) - (carried - p_start)
+            drn = np.einsum("ij,ij->i", dr, nrm)
+            drt = dr - drn[:, None] * nrm
+            b_i = barrier[vi]
+            s_e = np.where(b_i > 0, np.maximum(s * (1.0 - b_i / phi0[vi]), 0.0), 0.0)
+            slide = (s_e - s)[:, None] * drt + _shorten(
+                (1.0 - s_e)[:, None] * drt, mu * (1.0 - s_e) * np.abs(drn))
+            out[vi] = carried + lift[:, None] * nrm + slide
             moved[vi] = True
-        phi1, n1, _, _ = col.closest(out, t1)
+        phi1, n1, tri1, w1 = col.closest(out, t1)
         trigger = np.where(barrier > 0, 0.5 * barrier, 0.0)
+        target = np.where(phi0 < -1e-9, 0.0, barrier)
+        if len(vi):   # a slide that left the surface's tangent plane goes back to its layer
+            lift_to = np.full(len(ids), -np.inf)
+            lift_to[vi] = np.where(barrier[vi] > 0, d, np.clip(phi0[vi], 0.0, d))
+            low = moved & (phi1 < lift_to - 1e-9)
+            out[low] += ((lift_to - phi1)[low])[:, None] * n1[low]
         deep = ~moved & (phi1 < trigger)
         if deep.any():
-            target = np.where(phi0 < -1e-9, 0.0, barrier)
-            out[deep] += ((target - phi1)[deep])[:, None] * n1[deep]
+            push = (target - phi1)[deep]
+            nd = n1[deep]
+            corners = col.triangles[tri1[deep]]
+            surface = np.einsum("kj,kjd->kd", w1[deep], P1[corners] - P0[corners])
+            step = (y1[deep] - y0[deep]) - surface
+            tangent = step - np.einsum("ij,ij->i", step, nd)[:, None] * nd
+            out[deep] += (_shorten(tangent, mu * push) - tangent) + push[:, None] * nd
             moved |= deep
         if not moved.any():
             return
@@ -432,7 +461,9 @@ class ContactProjection:
         q = col.query(x[vid], t1)
         rel = v[vid] - q.velocity
         vn = np.einsum("ij,ij->i", rel, q.normal)
+        u = rel - vn[:, None] * q.normal
         v[vid] -= np.minimum(vn, 0.0)[:, None] * q.normal
+        v[vid] += _shorten(u, mu * np.maximum(-vn, 0.0)) - u
         self.n_projected += len(vid)
 
 

@@ -105,3 +105,80 @@ def test_a_vertex_on_the_layer_boundary_cannot_pass_through_a_ball():
         out = check.project(old, new, 1 / 6)
         assert out.x[0, 2] == pytest.approx(0.55 + d, abs=1e-6), eps
         assert out.v[0, 2] >= 0.0
+
+
+# --------------------------------------------------------------------------- deforming bodies
+def _slab(shift: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A 4 × 4 × 0.2 m box whose top face is z = 0, shifted by ``shift`` (k, 3) at each
+    sample: (triangles (12, 3) facing out, points (k, 8, 3))."""
+    corners = np.array([[x, y, z] for z in (-0.2, 0.0) for y in (-2.0, 2.0) for x in (-2.0, 2.0)])
+    quads = [(0, 2, 3, 1), (4, 5, 7, 6), (0, 1, 5, 4), (2, 6, 7, 3), (0, 4, 6, 2), (1, 3, 7, 5)]
+    tris = np.array([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))])
+    return tris, corners[None] + np.asarray(shift, float)[:, None, :]
+
+
+def bake_on_body(tmp_path: Path, name: str, *, mu: float, speed: float = 0.0, frames=73,
+                 theta=20.0) -> tuple[np.ndarray, np.ndarray]:
+    """As ``bake``, at one backward-Euler step a frame, with the floor a deforming mesh (a
+    slab of time-sampled points, moving along +x at ``speed`` m/s): (positions, the slab's
+    x shift at each frame)."""
+    from pipeline.io.animation import PointSamples, write_usd_point_samples
+
+    samples = np.arange(1.0, frames + 2.0)
+    shift = np.zeros((len(samples), 3))
+    shift[:, 0] = speed * (samples - 1) / 24.0
+    tris, points = _slab(shift)
+    write_usd_point_samples(tmp_path / f"{name}.usda", tris, PointSamples(samples, points), 24.0)
+    th = np.radians(theta)
+    text = SLOPE.format(frames=frames, substeps=1, gy=-9.81 * np.sin(th),
+                        gz=-9.81 * np.cos(th), integrator="backward_euler", z0=0.05, mu=mu)
+    text = text.replace("shot: slope", f"shot: {name}").replace(
+        "{name: floor, type: plane, point: [0, 0, 0], normal: [0, 0, 1]",
+        f"{{name: floor, type: mesh, path: {name}.usda")
+    cfg = tmp_path / f"{name}.yaml"
+    cfg.write_text(text)
+    report = run_shot(cfg, tmp_path / "out")
+    assert report["status"] == "ok"
+    return np.load(tmp_path / "out" / name / f"{name}.npz")["positions"], shift[:, 0]
+
+
+@pytest.mark.parametrize("mu", [0.8, 0.3])
+def test_coulomb_friction_on_a_deforming_body(tmp_path, mu):
+    """The slope of ``test_coulomb_friction_on_a_slope_at_one_step_a_frame`` with the floor a
+    deforming mesh (a slab whose points are time-sampled), caught by the continuous check
+    against its moving triangles as it lands: μ = 0.3 lets it slide at g (sin θ − μ cos θ) =
+    0.590 m/s² (5 %); μ = 0.8 holds it. Before, a caught vertex was stuck to its triangle
+    whatever μ while its velocity kept sliding, and the bake diverged at frame 48.
+
+    Held, it rests inside the contact layer (the mesh's distance puts it a rounding error
+    inside the layer's boundary, where the plane's puts it on it, so the penalty, not the
+    continuous check, holds it), where static friction is the penalty's regularized one: a
+    stiff damper η, which creeps at about the tangential load over η (1.4 mm/s here): at
+    most 4 mm over the 2 s, against 1.2 m had it slid at μ = 0.3's rate."""
+    pos, _ = bake_on_body(tmp_path, f"body{int(mu * 10)}", mu=mu)
+    y = pos[:, :, 1].mean(axis=1)
+    t = np.arange(len(y)) / 24.0
+    late = t >= 1.0
+    if mu > np.tan(np.radians(20.0)):
+        assert np.ptp(y[late]) < 4e-3
+    else:
+        a = 9.81 * (np.sin(np.radians(20.0)) - mu * np.cos(np.radians(20.0)))
+        fit = np.polyfit(t[late], y[late], 2)
+        assert -2.0 * fit[0] == pytest.approx(a, rel=0.05)
+
+
+def test_friction_on_a_moving_body_acts_on_the_relative_motion(tmp_path):
+    """The same slab moving along +x at 0.5 m/s under the sheet (μ = 0.3): friction carries
+    the sheet along x with the slab (its x travel from 1 s to 3 s within 2 cm of the slab's
+    1 m) while it slides downhill at the static slab's 0.590 m/s² (5 %): Coulomb's law on
+    the motion relative to the surface, the same in the slab's moving frame."""
+    pos, shift = bake_on_body(tmp_path, "conveyor", mu=0.3, speed=0.5)
+    t = np.arange(len(pos)) / 24.0
+    late = t >= 1.0
+    x = pos[:, :, 0].mean(axis=1)
+    travel = x[late][-1] - x[late][0]
+    assert travel == pytest.approx(shift[late.nonzero()[0][-1]] - shift[late.nonzero()[0][0]],
+                                   abs=0.02)
+    a = 9.81 * (np.sin(np.radians(20.0)) - 0.3 * np.cos(np.radians(20.0)))
+    fit = np.polyfit(t[late], pos[:, :, 1].mean(axis=1)[late], 2)
+    assert -2.0 * fit[0] == pytest.approx(a, rel=0.05)
