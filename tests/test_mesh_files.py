@@ -135,3 +135,90 @@ def test_left_handed_usd_mesh_keeps_its_winding_and_its_front(tmp_path):
     rest = (tmp_path / "out" / "files" / "files_rest.obj").read_text()
     assert [line for line in rest.splitlines() if line.startswith("f ")] == \
         ["f 4 3 2 1", "f 3 6 5 2"]
+
+
+# --------------------------------------------------------------------------- face sets
+STRIP = "".join(f"v {x} {y} 1\n" for x in range(4) for y in (0, 1))   # 3 quads side by side
+STRIP_FACES = ["f 1 3 4 2", "f 3 5 6 4", "f 5 7 8 6"]
+
+
+def test_obj_materials_come_back_on_their_faces(tmp_path):
+    """An OBJ whose faces carry two materials (``usemtl``; the first face none): the USD
+    cache holds a ``materialBind`` face subset per material with the file's face indices,
+    each bound to a Material of that name under ``/files/Looks``, and the rest OBJ says
+    ``usemtl`` before the same faces (``default`` where the file had none), so that it
+    loads back with the same face sets."""
+    pytest.importorskip("pxr")
+    from pxr import Usd, UsdGeom, UsdShade
+
+    (tmp_path / "m.obj").write_text(
+        STRIP + "mtllib m.mtl\n" + STRIP_FACES[0] + "\nusemtl Red Silk\n" + STRIP_FACES[1]
+        + "\nusemtl lining\n" + STRIP_FACES[2] + "\n")
+    mesh = load_mesh(tmp_path / "m.obj")
+    assert {n: (list(fs.faces), fs.family, fs.material) for n, fs in mesh.face_sets.items()} \
+        == {"Red Silk": ([1], "materialBind", "Red Silk"),
+            "lining": ([2], "materialBind", "lining")}
+    report = run_shot(shot(tmp_path, "m.obj", outputs="[usd, pc2]"), tmp_path / "out")
+    assert report["status"] == "ok"
+    out = Usd.Stage.Open(str(tmp_path / "out" / "files" / "files.usdc"))
+    cloth = UsdGeom.Mesh(out.GetPrimAtPath("/files/cloth"))
+    subsets = {s.GetPrim().GetCustomDataByKey("muslin:faceSet"): s
+               for s in UsdGeom.Subset.GetGeomSubsets(cloth, UsdGeom.Tokens.face,
+                                                       "materialBind")}
+    assert sorted(subsets) == ["Red Silk", "lining"]
+    assert UsdGeom.Subset.GetFamilyType(cloth, "materialBind") == UsdGeom.Tokens.nonOverlapping
+    for name, faces in (("Red Silk", [1]), ("lining", [2])):
+        assert list(subsets[name].GetIndicesAttr().Get()) == faces
+        bound = UsdShade.MaterialBindingAPI(subsets[name].GetPrim()).GetDirectBinding()
+        assert bound.GetMaterial().GetPrim().IsValid()
+        assert str(bound.GetMaterialPath()).startswith("/files/Looks/")
+    rest = (tmp_path / "out" / "files" / "files_rest.obj").read_text().splitlines()
+    body = [line for line in rest if line.startswith(("f ", "usemtl"))]
+    assert body == [STRIP_FACES[0], "usemtl Red_Silk", STRIP_FACES[1], "usemtl lining",
+                    STRIP_FACES[2]]
+    again = load_mesh(tmp_path / "out" / "files" / "files_rest.obj")
+    assert {n: list(fs.faces) for n, fs in again.face_sets.items()} == \
+        {"Red_Silk": [1], "lining": [2]}
+    back = load_mesh(tmp_path / "out" / "files" / "files.usdc")
+    assert {n: list(fs.faces) for n, fs in back.face_sets.items()} == \
+        {"Red Silk": [1], "lining": [2]}
+
+
+def test_usd_face_subsets_keep_their_family_and_material_binding(tmp_path):
+    """A USD mesh with a ``materialBind`` face subset bound to ``/Looks/Velvet`` and a face
+    subset of another family: the cache keeps both as face subsets with the artist's face
+    indices and family, the first bound to the same material path (resolved where the cache
+    is composed with the asset); the face subsets are also vertex groups for the pins, as
+    before, and reading the cache back gives the same face sets and no group but the
+    cache's own ``pinned``."""
+    pytest.importorskip("pxr")
+    from pxr import Usd, UsdGeom, UsdShade
+
+    path = tmp_path / "m.usda"
+    _usd(path)
+    stage = Usd.Stage.Open(str(path))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/Cloth"))
+    velvet = UsdShade.Material.Define(stage, "/Looks/Velvet")
+    trim = UsdGeom.Subset.CreateGeomSubset(mesh, "trim", UsdGeom.Tokens.face, [1],
+                                           "materialBind")
+    UsdShade.MaterialBindingAPI.Apply(trim.GetPrim()).Bind(velvet)
+    UsdGeom.Subset.CreateGeomSubset(mesh, "hem", UsdGeom.Tokens.face, [0], "hems")
+    stage.GetRootLayer().Save()
+    loaded = load_mesh(path)
+    assert loaded.face_sets["trim"].material == "/Looks/Velvet"
+    assert list(loaded.groups["hem"]) == [0, 1, 2, 3]
+    report = run_shot(shot(tmp_path, "m.usda", pin="group: hem", outputs="[usd]"),
+                      tmp_path / "out")
+    assert report["status"] == "ok"
+    out = Usd.Stage.Open(str(tmp_path / "out" / "files" / "files.usdc"))
+    cloth = UsdGeom.Mesh(out.GetPrimAtPath("/files/cloth"))
+    (bound,) = UsdGeom.Subset.GetGeomSubsets(cloth, UsdGeom.Tokens.face, "materialBind")
+    assert list(bound.GetIndicesAttr().Get()) == [1]
+    rel = UsdShade.MaterialBindingAPI(bound.GetPrim()).GetDirectBindingRel()
+    assert [str(p) for p in rel.GetTargets()] == ["/Looks/Velvet"]
+    (hem,) = UsdGeom.Subset.GetGeomSubsets(cloth, UsdGeom.Tokens.face, "hems")
+    assert list(hem.GetIndicesAttr().Get()) == [0]
+    back = load_mesh(tmp_path / "out" / "files" / "files.usdc")
+    assert {n: (list(fs.faces), fs.family, fs.material) for n, fs in back.face_sets.items()} \
+        == {"trim": ([1], "materialBind", "/Looks/Velvet"), "hem": ([0], "hems", None)}
+    assert sorted(back.groups) == sorted([*loaded.groups, "pinned"])

@@ -26,6 +26,17 @@ from pipeline.scene.info import ShotInfo
 _NUM_SAMPLES_OFFSET = PC2_HEADER.fields["num_samples"][1]
 
 
+def _face_materials(g, n_faces: int) -> list:
+    """Each face's material name for ``usemtl`` (the last part of a USD material's path), or
+    None."""
+    names: list = [None] * n_faces
+    for fs in g.face_sets.values():
+        if fs.family == "materialBind" and fs.material:
+            for f in fs.faces:
+                names[int(f)] = "_".join(fs.material.rstrip("/").split("/")[-1].split())
+    return names
+
+
 def obj_text(info: ShotInfo) -> str:
     """The rest mesh as Wavefront OBJ text: one object, one group per garment.
 
@@ -33,7 +44,9 @@ def obj_text(info: ShotInfo) -> str:
     vertex count must equal the cache's; ``g`` lines keep the garment names. Faces are the
     artist's (quads, n-gons) where a garment came from a file; texture coordinates are written
     for the garments that have them (``f v/vt``, the file's ``vt`` table with its seams), plain
-    ``f v`` otherwise; loose edges (sewing edges) as ``l``; indices are 1-based and global.
+    ``f v`` otherwise; the artist's materials (OBJ ``usemtl``, USD ``materialBind`` face
+    subsets) as ``usemtl`` before their faces; loose edges (sewing edges) as ``l``; indices
+    are 1-based and global.
     Coordinates are in the shot's file unit (``info.meters_per_unit``).
     """
     topo = merge_topology(info.garments)
@@ -56,6 +69,7 @@ def obj_text(info: ShotInfo) -> str:
         lines += [f"vt {u:.9g} {v:.9g}" for u, v in np.asarray(table, np.float64)]
         corners.append(np.asarray(rows, np.int64) + vt_offset + 1)
         vt_offset += len(table)
+    current = None
     for g, v_off, uv in zip(info.garments, topo.offsets[:-1], corners):
         lines.append(f"g {g.name}")
         counts, flat = g.polygons()
@@ -68,7 +82,13 @@ def obj_text(info: ShotInfo) -> str:
         faces = np.split(tokens, ends[:-1])
         if g.left_handed:     # OBJ faces are counter-clockwise seen from the front
             faces = [face[::-1] for face in faces]
-        lines += ["f " + " ".join(face) for face in faces]
+        for face, name in zip(faces, _face_materials(g, len(faces))):
+            if name is None and current is not None:
+                name = "default"    # a material stays in force until the next usemtl
+            if name != current:
+                lines.append(f"usemtl {name}")
+                current = name
+            lines.append("f " + " ".join(face))
         if g.loose_edges is not None:
             lines += [f"l {a} {b}" for a, b in np.asarray(g.loose_edges, np.int64) + v_off + 1]
     return "\n".join(lines) + "\n"

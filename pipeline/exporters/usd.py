@@ -6,13 +6,16 @@ Layout::
         /<garment>          Mesh: topology once; points, normals, extent time-sampled per frame
                             (in the artist's prim's frame, under its transform, where it had one)
             /pinned         GeomSubset, elementType "point": the pinned vertices
+        /Looks              Material per OBJ ``usemtl`` name, bound by the garments' face sets
         /colliders          Scope, when the shot has colliders
             /<collider>     Xform with one xformOp:transform (time-sampled when it moves)
                 /geom       Sphere, Cube (scaled), Capsule, Plane or Mesh in the collider frame
                             (a deforming mesh: time-sampled points, in the world)
 
 The faces are the artist's (quads and n-gons) where the garment came from a file, its vertex
-groups ``GeomSubset``s of family ``muslin:group`` and its weight maps float primvars, plus
+groups ``GeomSubset``s of family ``muslin:group``, its face sets (USD face subsets, OBJ
+``usemtl`` runs) face ``GeomSubset``s of their own family (``materialBind``) binding their
+material, and its weight maps float primvars, plus
 ``primvars:st`` (texCoord2f: face-varying and indexed, seams kept, for a file's UVs; vertex
 for a grid's) when the garment has UVs and ``primvars:pinned``
 (int 0/1 per vertex) so that importers which ignore point subsets (Blender turns primvars into
@@ -112,6 +115,7 @@ class UsdExporter(FileExporter):
 
         idents = unique_identifiers([g.name for g in info.garments])
         self._meshes = []
+        self._looks = {}
         for i, (g, ident) in enumerate(zip(info.garments, idents)):
             mesh = UsdGeom.Mesh.Define(stage, root.GetPath().AppendChild(ident))
             mesh.GetPrim().SetCustomDataByKey("muslin:garment", g.name)
@@ -151,12 +155,14 @@ class UsdExporter(FileExporter):
             # groups and maps keep their own names in customData: a USD identifier cannot
             # hold every name ("left_btorso.0"), and two names may sanitize alike
             groups = sorted(g.groups.items())
-            for (name, members), ident in zip(groups, unique_identifiers(
-                    [name for name, _ in groups], _SUBSET_NAMES, "group_")):
+            group_idents = unique_identifiers([name for name, _ in groups], _SUBSET_NAMES,
+                                              "group_")
+            for (name, members), ident in zip(groups, group_idents):
                 subset = UsdGeom.Subset.CreateGeomSubset(
                     mesh, ident, UsdGeom.Tokens.point,
                     Vt.IntArray.FromNumpy(np.asarray(members, np.int32)), "muslin:group")
                 subset.GetPrim().SetCustomDataByKey("muslin:group", name)
+            self._face_sets(stage, root.GetPath(), mesh, g, group_idents)
             maps = sorted(g.maps.items())
             for (name, values), ident in zip(maps, unique_identifiers(
                     [name for name, _ in maps], _PRIMVAR_NAMES, "map_")):
@@ -193,6 +199,47 @@ class UsdExporter(FileExporter):
         m = np.array(m, np.float64)
         m[3, :3] *= self._scale
         return Gf.Matrix4d(m.tolist())
+
+    def _face_sets(self, stage, root, mesh, g, taken) -> None:
+        """The artist's face sets as face ``GeomSubset``s of their family, their own names in
+        ``customData`` (``muslin:faceSet``). A material the artist's stage bound (a prim path)
+        is bound again by that path, which resolves where the cache is composed with the
+        asset; an OBJ ``usemtl`` name gets an empty ``Material`` under ``<shot>/Looks`` to
+        assign a look to."""
+        from pxr import Sdf, UsdGeom, UsdShade, Vt
+
+        sets = sorted(g.face_sets.items())
+        idents = unique_identifiers([name for name, _ in sets],
+                                    (*_SUBSET_NAMES, *taken), "faces_")
+        families = set()
+        for (name, fs), ident in zip(sets, idents):
+            subset = UsdGeom.Subset.CreateGeomSubset(
+                mesh, ident, UsdGeom.Tokens.face,
+                Vt.IntArray.FromNumpy(np.asarray(fs.faces, np.int32)), fs.family)
+            prim = subset.GetPrim()
+            prim.SetCustomDataByKey("muslin:faceSet", name)
+            if fs.family:
+                families.add(fs.family)
+            if not fs.material:
+                continue
+            prim.SetCustomDataByKey("muslin:material", fs.material)
+            if fs.material.startswith("/"):
+                path = Sdf.Path(fs.material)
+            else:   # one Material per name in the shot (names that sanitize alike differ)
+                path = self._looks.get(fs.material)
+                if path is None:
+                    ident = unique_identifiers([fs.material],
+                                               tuple(p.name for p in self._looks.values()))[0]
+                    path = root.AppendChild("Looks").AppendChild(ident)
+                    UsdShade.Material.Define(stage, path)
+                    self._looks[fs.material] = path
+            UsdShade.MaterialBindingAPI.Apply(prim)
+            prim.CreateRelationship("material:binding", False).SetTargets([path])
+        for family in sorted(families):   # disjoint sets: say so (materialBind needs it)
+            faces = [fs.faces for fs in g.face_sets.values() if fs.family == family]
+            total = np.concatenate(faces)
+            if len(np.unique(total)) == len(total):
+                UsdGeom.Subset.SetFamilyType(mesh, family, UsdGeom.Tokens.nonOverlapping)
 
     def _define_colliders(self, stage, path, info: ShotInfo) -> None:
         from pxr import UsdGeom, Vt

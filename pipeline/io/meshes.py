@@ -105,6 +105,9 @@ class LoadedMesh:
     notes : tuple of str
         What loading noticed and accepted, for the shot's warnings: UVs dropped because some
         faces have none, primvars of the wrong length, vertices lying on one another.
+    face_sets : dict of str to FaceSet
+        The artist's face sets by name: USD face ``GeomSubset``s (also read as vertex groups
+        in ``groups``), OBJ ``usemtl`` materials.
     """
 
     vertices: np.ndarray
@@ -124,12 +127,25 @@ class LoadedMesh:
     to_world: np.ndarray | None = None
     left_handed: bool = False
     notes: tuple[str, ...] = ()
+    face_sets: dict = field(default_factory=dict)
 
     def corner_uvs(self) -> np.ndarray | None:
         """UVs per triangle corner (m, 3, 2), seams kept, or None without UVs."""
         if self.uv_values is None:
             return None
         return self.uv_values[self.uv_indices[self.triangle_corners]]
+
+
+@dataclass(frozen=True)
+class FaceSet:
+    """Faces the artist grouped: a USD face ``GeomSubset`` (its family, e.g. ``materialBind``,
+    and the material it binds: a prim path in the artist's stage) or an OBJ ``usemtl`` run
+    (family ``materialBind``, the material's name). ``faces``: sorted face indices in file
+    order. The caches give them back (``pipeline.exporters``)."""
+
+    faces: np.ndarray
+    family: str = ""
+    material: str | None = None
 
 
 @dataclass
@@ -149,6 +165,7 @@ class _Raw:
     to_world: np.ndarray | None = None
     left_handed: bool = False
     notes: list = field(default_factory=list)
+    face_sets: dict = field(default_factory=dict)
 
 
 def load_mesh(path: Path, prim: str | None = None, scale: float | None = None,
@@ -235,6 +252,8 @@ def _read_obj(path: Path) -> _Raw:
     faces_without_vt = 0
     face_groups: dict[str, list[int]] = {}
     current: list[str] = []
+    materials: dict[str, list[int]] = {}
+    material: str | None = None
     loose: list[tuple[int, int]] = []
     try:
         with open(path, encoding="utf-8", errors="replace") as fh:
@@ -262,6 +281,10 @@ def _read_obj(path: Path) -> _Raw:
                         faces_without_vt += 1
                     for name in current:
                         face_groups.setdefault(name, []).append(len(counts) - 1)
+                    if material is not None:
+                        materials.setdefault(material, []).append(len(counts) - 1)
+                elif tag == "usemtl":
+                    material = " ".join(parts[1:]) or None
                 elif tag == "g":
                     current = [name for name in parts[1:] if name != "default"]
                 elif tag == "l":
@@ -289,8 +312,11 @@ def _read_obj(path: Path) -> _Raw:
     for name, faces in face_groups.items():
         members = [indices_a[starts[f]:starts[f + 1]] for f in faces]
         groups[name] = np.unique(np.concatenate(members))
+    face_sets = {name: FaceSet(np.array(faces, np.int64), "materialBind", name)
+                 for name, faces in materials.items()}
     return _Raw(np.array(v, np.float64), counts_a, indices_a, uv_values, uv_indices, groups,
-                {}, np.array(loose, np.int64).reshape(-1, 2), notes=notes)
+                {}, np.array(loose, np.int64).reshape(-1, 2), notes=notes,
+                face_sets=face_sets)
 
 
 def _read_usd(path: Path, prim_path: str | None) -> _Raw:
@@ -298,7 +324,7 @@ def _read_usd(path: Path, prim_path: str | None) -> _Raw:
     time samples): points (world space, stage units), faces, ``st``,
     point and face ``GeomSubset``s as vertex groups, float primvars as maps, and the stage's
     authored ``metersPerUnit`` and ``upAxis``."""
-    from pxr import Usd, UsdGeom
+    from pxr import Usd, UsdGeom, UsdShade
 
     try:
         stage = Usd.Stage.Open(str(path))
@@ -356,13 +382,20 @@ def _read_usd(path: Path, prim_path: str | None) -> _Raw:
     for subset in subsets:
         elements = np.asarray(subset.GetIndicesAttr().Get(time) or [], np.int64)
         kind = subset.GetElementTypeAttr().Get()
+        sub = subset.GetPrim()
         if kind == UsdGeom.Tokens.face:
             if elements.size and (elements.min() < 0 or elements.max() >= len(counts)):
-                raise MeshError(f"{path}: GeomSubset {subset.GetPrim().GetName()} names a "
-                                "face out of range")
+                raise MeshError(f"{path}: GeomSubset {sub.GetName()} names a face out of range")
+            targets = UsdShade.MaterialBindingAPI(sub).GetDirectBindingRel().GetTargets()
+            own = sub.GetCustomDataByKey("muslin:faceSet")
+            raw.face_sets[str(own or sub.GetName())] = FaceSet(
+                np.unique(elements), str(subset.GetFamilyNameAttr().Get() or ""),
+                str(targets[0]) if targets else sub.GetCustomDataByKey("muslin:material"))
+            if own is not None:   # a Muslin cache: its groups are its point subsets
+                continue
             elements = np.concatenate([indices[starts[f]:starts[f + 1]] for f in elements]
                                       or [np.zeros(0, np.int64)])
-        name = subset.GetPrim().GetCustomDataByKey("muslin:group") or subset.GetPrim().GetName()
+        name = sub.GetCustomDataByKey("muslin:group") or sub.GetName()
         raw.groups[str(name)] = np.unique(elements)
     for primvar in UsdGeom.PrimvarsAPI(prim).GetPrimvars():
         type_name = str(primvar.GetTypeName())
@@ -476,6 +509,10 @@ def _build(path: Path, vertices: np.ndarray, raw: _Raw, mpu: float, up: str) -> 
     for group, members in raw.groups.items():
         if members.size and (members.min() < 0 or members.max() >= n):
             raise MeshError(f"{path}: vertex group {group} names a vertex out of range")
+    for name, fs in raw.face_sets.items():
+        if fs.faces.size and (fs.faces.min() < 0 or fs.faces.max() >= len(counts)):
+            raise MeshError(f"{path}: face set {name} names a face out of range")
+        fs.faces.flags.writeable = False
     arrays = [vertices, counts, flat, tris, corners, quads, loose, *raw.groups.values(),
               *raw.maps.values()]
     arrays += [a for a in (uvs, raw.uv_values, raw.uv_indices) if a is not None]
@@ -486,7 +523,8 @@ def _build(path: Path, vertices: np.ndarray, raw: _Raw, mpu: float, up: str) -> 
                       uv_values=raw.uv_values, uv_indices=raw.uv_indices,
                       groups=dict(raw.groups), maps=dict(raw.maps), loose_edges=loose,
                       meters_per_unit=mpu, up_axis=up, to_world=raw.to_world,
-                      left_handed=raw.left_handed, notes=tuple(notes))
+                      left_handed=raw.left_handed, notes=tuple(notes),
+                      face_sets=dict(raw.face_sets))
 
 
 def _triangulate(vertices: np.ndarray, counts: np.ndarray, flat: np.ndarray,

@@ -163,7 +163,7 @@ def _topology(g: GarmentPart, to_cache) -> GarmentTopology:
                            groups=dict(src.groups), maps=dict(src.maps),
                            loose_edges=src.loose_edges,
                            transform=_cache_transform(src, to_cache),
-                           left_handed=src.left_handed)
+                           left_handed=src.left_handed, face_sets=dict(src.face_sets))
 
 
 def _cache_transform(src: LoadedMesh, to_cache) -> np.ndarray | None:

@@ -50,6 +50,8 @@ class GarmentTopology:
     left_handed : bool
         The artist's faces (``face_indices``) are clockwise seen from the front (a USD mesh
         authored ``orientation = leftHanded``); ``faces`` are counter-clockwise all the same.
+    face_sets : dict of str to pipeline.io.meshes.FaceSet
+        The artist's face sets (materials, USD face subsets), indices into the artist's faces.
     """
 
     name: str
@@ -66,6 +68,7 @@ class GarmentTopology:
     loose_edges: np.ndarray | None = None
     transform: np.ndarray | None = None
     left_handed: bool = False
+    face_sets: dict = field(default_factory=dict)
 
     def local(self, p: np.ndarray) -> np.ndarray:
         """World positions (n, 3) in m in the garment's own frame (``transform``'s inverse)."""
