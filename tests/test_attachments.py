@@ -227,3 +227,21 @@ def test_attachment_config_errors(tmp_path):
     # an attachment moves with its collider: motion is not one of its keys
     with pytest.raises(ConfigError, match=r"attachments\.0\.motion: unknown key 'motion'"):
         load_config(path)
+
+
+def test_an_attachment_that_loses_vertices_to_pins_says_so(tmp_path):
+    """A pinned vertex follows its pin, not an attachment that also names it: an attachment
+    whose every vertex is pinned attaches nothing, and one that loses some keeps the rest;
+    both are warnings naming the entry (before, the first was dropped in silence)."""
+    text = BALL.format(motion="").replace(
+        "    attachments:\n", "    pins:\n      - {indices: [0, 1]}\n    attachments:\n"
+    ).replace("indices: [4]}", "indices: [1, 4]}")
+    path = tmp_path / "held.yaml"
+    path.write_text(text)
+    scene = build_scene(load_config(path), str(path))
+    w0, w1 = [w for w in scene.warnings if "attachments." in w]
+    assert w0.startswith("garment patch: attachments.0 (to ball): 1 of its 1 vertices")
+    assert "attaches nothing" in w0
+    assert w1.startswith("garment patch: attachments.1 (to ball): 1 of its 2 vertices")
+    assert "attaches nothing" not in w1
+    assert sorted(scene.model.pins.indices) == [0, 1, 4]

@@ -267,3 +267,95 @@ def test_animation_config_errors_name_their_key(tmp_path):
     (tmp_path / "b.yaml").write_text(text)
     with pytest.raises(ConfigError, match=r"colliders\.0\.motion.*no rigid motion"):
         build_scene(load_config(tmp_path / "b.yaml"), str(tmp_path / "b.yaml"))
+
+
+# --------------------------------------------------------------------------- studio files
+def _rising(path, frames, tcps=None, up="Z"):
+    """A 1 m square (two triangles) at height 0.5 m of the file's up axis, rising 0.02 m a
+    time code over ``frames``; the stage says ``tcps`` time codes a second if given."""
+    from pxr import Usd, UsdGeom
+
+    flat = np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]])
+    height = 0.5 + 0.02 * (np.asarray(frames, float) - frames[0])
+    if up == "Z":
+        pts = np.stack([np.column_stack([flat, np.full(4, z)]) for z in height])
+    else:   # Y up: the square lies in x-z
+        pts = np.stack([np.column_stack([flat[:, 0], np.full(4, z), -flat[:, 1]])
+                        for z in height])
+    tris = np.array([[0, 1, 2], [0, 2, 3]])
+    write_usd_point_samples(path, tris, PointSamples(np.asarray(frames, float), pts), 24.0)
+    stage = Usd.Stage.Open(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y if up == "Y" else UsdGeom.Tokens.z)
+    if tcps is not None:
+        stage.SetTimeCodesPerSecond(tcps)
+    stage.GetRootLayer().Save()
+    return tris, pts
+
+
+BODY_SHOT = """shot: s
+fps: {fps}
+frames: {{start: 1, end: 24}}
+garments:
+  - name: sheet
+    grid: {{size: [0.2, 0.2], resolution: [3, 3], origin: [-0.1, -0.1, 1.5], plane: xy}}
+    material: {{preset: cotton}}
+colliders:
+  - {{name: body, type: mesh, {body}}}
+outputs: [npz]
+"""
+
+
+def _body_collider(tmp_path, body, fps=24):
+    (tmp_path / "s.yaml").write_text(BODY_SHOT.format(fps=fps, body=body))
+    scene = build_scene(load_config(tmp_path / "s.yaml"), str(tmp_path / "s.yaml"))
+    col = next(c for t in scene.model.terms if t.name == "contact" for c in t.colliders)
+    return col, scene
+
+
+def test_a_y_up_animated_body_stands_as_its_mesh_does(tmp_path):
+    """A Y-up stage's time-sampled body, and the same body as an OBJ with ``up_axis: Y`` and
+    a PC2 cache, are turned Z up like the mesh itself: the square stands 0.5 m high, not on
+    its side (before, the animation's points stayed Y up: the body lay in a wall)."""
+    pytest.importorskip("pxr")
+    tris, pts = _rising(tmp_path / "body.usda", np.arange(1.0, 25.0), up="Y")
+    col, _ = _body_collider(tmp_path, "path: body.usda")
+    p = np.asarray(col.points(0.0))
+    np.testing.assert_allclose(p[:, 2], 0.5, atol=1e-6)
+    np.testing.assert_allclose(p[:, :2], [[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]],
+                               atol=1e-6)
+    write_obj(tmp_path / "body.obj", pts[0], tris)
+    write_pc2(tmp_path / "body.pc2", PointSamples(np.arange(1.0, 25.0), pts))
+    col2, _ = _body_collider(tmp_path, "path: body.obj, cache: body.pc2, up_axis: Y")
+    np.testing.assert_allclose(np.asarray(col2.points(0.0)), p, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(col2.points(0.5)), np.asarray(col.points(0.5)),
+                               atol=1e-6)
+
+
+def test_usd_time_codes_are_seconds_at_the_stage_rate(tmp_path):
+    """A body authored at 24 time codes a second (rising 0.48 m/s) in a 48 fps shot rises
+    0.48 m/s: time code c is c / 24 s, shot frame f is f / 48 s. Before, time code was taken
+    as shot frame and the body rose twice as fast."""
+    pytest.importorskip("pxr")
+    _rising(tmp_path / "body.usda", np.arange(0.0, 49.0), tcps=24.0)
+    col, _ = _body_collider(tmp_path, "path: body.usda", fps=48)
+    rise = np.asarray(col.points(0.25))[:, 2] - np.asarray(col.points(0.0))[:, 2]
+    np.testing.assert_allclose(rise, 0.48 * 0.25, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(col.velocities(0.3))[:, 2], 0.48, atol=1e-6)
+
+
+def test_an_animation_outside_the_shot_is_a_warning(tmp_path):
+    """A body cached at frames 1001-1024 in a shot of frames 1-24 would stand still at its
+    first pose all shot: a warning names the collider and both ranges; one covering part
+    of the shot says where it holds."""
+    pytest.importorskip("pxr")
+    _rising(tmp_path / "body.usda", np.arange(1001.0, 1025.0))
+    _, scene = _body_collider(tmp_path, "path: body.usda")
+    (w,) = [w for w in scene.warnings if "collider body" in w]
+    assert "1001" in w and "1024" in w and "1-24" in w and "still" in w
+    _rising(tmp_path / "half.usda", np.arange(1.0, 13.0))
+    _, scene = _body_collider(tmp_path, "path: half.usda")
+    (w,) = [w for w in scene.warnings if "collider body" in w]
+    assert "frames 1-12" in w and "holds" in w
+    _rising(tmp_path / "full.usda", np.arange(1.0, 25.0))
+    _, scene = _body_collider(tmp_path, "path: full.usda")
+    assert not [w for w in scene.warnings if "collider body" in w]

@@ -69,9 +69,13 @@ def read_point_cache(path: Path, scale: float = 1.0) -> PointSamples:
 
 
 def read_usd_point_samples(path: Path, prim_path: str | None = None,
-                           scale: float = 1.0) -> PointSamples | None:
+                           scale: float = 1.0, fps: float | None = None) -> PointSamples | None:
     """The time samples of a ``UsdGeom.Mesh``'s points (the prim at ``prim_path``, default the
-    first mesh), in world space, or None where its points are not time-sampled."""
+    first mesh), in world space, or None where its points are not time-sampled.
+
+    Sample times are the time codes; with ``fps`` (the shot's) they are frames at that rate
+    where the stage authors another ``timeCodesPerSecond`` (time code c is c / tcps s, frame
+    f is f / fps s); a stage that authors none keeps time code = frame."""
     from pxr import Usd, UsdGeom
 
     stage = Usd.Stage.Open(str(path))
@@ -95,7 +99,13 @@ def read_usd_point_samples(path: Path, prim_path: str | None = None,
         out.append(homo[:, :3] / homo[:, 3:4])
     if len({len(p) for p in out}) != 1:
         raise MeshError(f"{path}: mesh {prim.GetPath()} changes its point count over time")
-    return PointSamples(np.asarray(times, np.float64), np.stack(out) * scale)
+    frames = np.asarray(times, np.float64)
+    layer = stage.GetRootLayer()
+    if fps is not None and layer.HasTimeCodesPerSecond():
+        tcps = float(layer.timeCodesPerSecond)
+        if tcps > 0 and tcps != float(fps):
+            frames = frames * (float(fps) / tcps)
+    return PointSamples(frames, np.stack(out) * scale)
 
 
 def is_usd(path: Path) -> bool:

@@ -486,9 +486,17 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
         hard, soft, pinned = _pins(g, src, offset, cfg, motions)
         pins += hard
         tethers += soft
-        for att in g.attachments:
+        for a, att in enumerate(g.attachments):
             # pins first: a vertex both pinned and attached follows its pin
-            idx = np.setdiff1d(select_vertices(att, src.selectable), pinned)
+            chosen = select_vertices(att, src.selectable)
+            idx = np.setdiff1d(chosen, pinned)
+            if len(idx) < len(chosen):
+                lost = len(chosen) - len(idx)
+                warnings.append(
+                    f"garment {g.name}: attachments.{a} (to {att.collider}): {lost} of its "
+                    f"{len(chosen)} vertices are pinned, or attached by an entry before it, "
+                    "and follow that instead"
+                    + ("; it attaches nothing" if not len(idx) else ""))
             if not len(idx):
                 continue
             if att.stiffness is None:
@@ -548,6 +556,7 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
                                                             source, meshes, colliders)
         terms.extend(extra)
     model = ClothModel(merged, mass, tuple(terms), pin_set, projections)
+    warnings += list(dict.fromkeys(meshes.notes))
     inside, push = _starts_inside(model, collider_infos)
     for advice in (_implicit_auto_advice(cfg, model), _tether_advice(cfg, model),
                    *(inside_advice(*entry) for entry in inside)):

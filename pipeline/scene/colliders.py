@@ -35,8 +35,13 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.config import ShotConfig
 from pipeline.config.curves import make_translation
-from pipeline.io.animation import is_usd, read_point_cache, read_usd_point_samples
-from pipeline.io.meshes import MeshError
+from pipeline.io.animation import (
+    PointSamples,
+    is_usd,
+    read_point_cache,
+    read_usd_point_samples,
+)
+from pipeline.io.meshes import MeshError, y_up_to_z_up
 from pipeline.scene.info import ColliderInfo
 from pipeline.scene.mesh_files import MeshFiles
 from solvers.colliders import (
@@ -161,7 +166,7 @@ def _collider(cfg: ShotConfig, k: int, meshes: MeshFiles, source: str) -> Collid
         geom = dict(a=a, b=b, radius=c.radius)
     else:
         m = meshes.load(c, key)
-        deforming = _deforming(cfg, k, m, source)
+        deforming = _deforming(cfg, k, m, source, meshes.notes)
         if deforming is not None:
             return deforming
         pivot = 0.5 * (m.vertices.min(axis=0) + m.vertices.max(axis=0))
@@ -171,11 +176,15 @@ def _collider(cfg: ShotConfig, k: int, meshes: MeshFiles, source: str) -> Collid
                transform=_motion(c.motion, pivot, cfg.frames.start, cfg.fps))
 
 
-def _deforming(cfg: ShotConfig, k: int, mesh, source: str) -> DeformingMeshCollider | None:
+def _deforming(cfg: ShotConfig, k: int, mesh, source: str,
+               notes: list | None = None) -> DeformingMeshCollider | None:
     """The animated mesh collider of ``cfg.colliders[k]`` (a PC2 ``cache``, or a USD mesh
     whose points are time-sampled), or None for a rigid one. Positions are interpolated
     linearly between samples at frame ``start + t fps``, so substeps see the motion inside a
-    frame; velocities are the slopes of that interpolation."""
+    frame; velocities are the slopes of that interpolation. The samples are in the mesh's
+    units and turned Z up as it is; a USD stage's time codes are seconds at its
+    ``timeCodesPerSecond``. Samples that miss the shot's frames, or cover only part of
+    them, are a note in ``notes`` (the build's warnings)."""
     c = cfg.colliders[k]
     key = ("colliders", k)
     # the unit the mesh was read in (its scale, else a USD stage's metersPerUnit): its
@@ -186,7 +195,7 @@ def _deforming(cfg: ShotConfig, k: int, mesh, source: str) -> DeformingMeshColli
             samples = read_point_cache(c.cache, scale)
             where = key + ("cache",)
         elif is_usd(c.path):
-            samples = read_usd_point_samples(c.path, c.prim, scale)
+            samples = read_usd_point_samples(c.path, c.prim, scale, cfg.fps)
             where = key + ("path",)
         else:
             return None
@@ -201,9 +210,33 @@ def _deforming(cfg: ShotConfig, k: int, mesh, source: str) -> DeformingMeshColli
     if c.motion is not None:
         raise cfg.error(key + ("motion",), "a deforming mesh collider (time-sampled points or "
                         "a cache) moves with its animation; it takes no rigid motion", source)
+    if getattr(mesh, "up_axis", "Z") == "Y":    # as the mesh's own points
+        samples = PointSamples(samples.frames, y_up_to_z_up(samples.points))
+    if notes is not None:
+        note = _sample_range_note(c.name, samples.frames, cfg.frames.start, cfg.frames.end)
+        if note:
+            notes.append(note)
     start, fps = float(cfg.frames.start), float(cfg.fps)
     return DeformingMeshCollider(mesh.triangles, lambda t: samples.at(start + t * fps),
                                  lambda t: samples.rate(start + t * fps) * fps, name=c.name)
+
+
+def _sample_range_note(name: str, frames: np.ndarray, start: float, end: float) -> str | None:
+    """What to tell a user whose animation misses the shot's frames ``start``-``end``, or
+    leaves more of them than a sample interval uncovered."""
+    first, last = float(frames[0]), float(frames[-1])
+    span = f"frames {first:g}-{last:g}"
+    if last < start or first > end:
+        pose = "last" if last < start else "first"
+        return (f"collider {name}: its animation ({span}) lies outside the shot's frames "
+                f"{start:g}-{end:g}: the body stands still at its {pose} pose all shot (a "
+                "cache at other frame numbers: re-time it, or set frames to match)")
+    spacing = float(np.diff(frames).max()) if len(frames) > 1 else 0.0
+    if max(first - start, end - last) > spacing:   # (a cache every other frame may end
+        # one frame short of the shot: that is not worth a warning)
+        return (f"collider {name}: its animation covers {span} of the shot's {start:g}-{end:g}"
+                " and holds its first or last pose outside them")
+    return None
 
 
 def _spring_stiffness(terms, n: int) -> np.ndarray:

@@ -29,6 +29,7 @@ class MeshFiles:
         self._source = source
         self._read: dict[tuple, LoadedMesh | MeshError] = {}
         self._patterns: dict[tuple, tuple | MeshError] = {}
+        self.notes: list[str] = []   # what reading noticed for the shot's warnings
 
     def load(self, mesh: MeshConfig, key: KeyPath) -> LoadedMesh:
         """The mesh of config entry ``mesh`` (at key path ``key``, e.g. ``("garments", 1,
