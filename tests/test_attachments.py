@@ -197,14 +197,18 @@ def test_binding_offsets_turn_with_their_triangle():
     np.testing.assert_allclose(b.positions(1.0), [[0.2, -0.02, 0.3]], atol=1e-15)
 
 
-def test_a_weighted_attachment_sags_by_weight_over_stiffness(tmp_path):
+@pytest.mark.parametrize("integrator", ["backward_euler", "xpbd"])
+def test_a_weighted_attachment_sags_by_weight_over_stiffness(tmp_path, integrator):
     """Every vertex (equal masses m) on a weighted attachment (k) to a still body: the patch
     settles ``m g / k`` below its anchors, a uniform shift that stretches none of its own
-    springs (it hangs 10 cm over the body, out of contact)."""
+    springs (it hangs 10 cm over the body, out of contact). Under xpbd the attachment is a
+    compliant constraint (explicit, at k h² / m = 87 a step, far past the stability limit's
+    4, it diverged)."""
     k, m = 200.0, 0.001
     path, _ = _shot(tmp_path, z=0.6, sel=f"box: {{min: [-1, -1, 0], max: [1, 1, 1]}}, "
                     f"stiffness: {k}", still=True)
-    text = path.read_text().replace("end: 24", "end: 72")
+    text = path.read_text().replace("end: 24", "end: 72").replace(
+        "name: backward_euler", f"name: {integrator}")
     path.write_text(text.replace("{preset: cotton}", f"{{preset: cotton, vertex_mass: {m}}}"))
     scene, frames = _frames(path)
     spring = next(t for t in scene.model.terms if t.name == "attachment")

@@ -356,3 +356,36 @@ def test_a_pair_joined_by_two_springs_is_one_edge_of_its_shortest_rest_length():
     np.testing.assert_array_equal(vertex, np.arange(1, n))
     np.testing.assert_array_equal(pin, 0)
     np.testing.assert_allclose(longest, 1.1 * 0.2 * np.arange(1, n), rtol=1e-12)
+
+
+# --------------------------------------------------------------------------- zero-length springs
+def _stitched_pair(gap: float = 0.5, m: float = 1e-3):
+    from solvers.mesh import TriMesh
+    from solvers.model import ClothModel, Pins
+    from solvers.tethers import Stitches
+
+    rest = np.array([[0.0, 0.0, 0.0], [gap, 0.0, 0.0]])
+    stitch = Stitches([[0, 1]], 5000.0, 0.5, 2, damping=0.5)
+    return ClothModel(TriMesh(rest, np.array([[0, 1, 1]])), np.array([m, m]), (stitch,),
+                      Pins(rest))
+
+
+def test_an_open_seam_closes_under_xpbd_as_under_backward_euler():
+    """Two free 1 g vertices 0.5 m apart, one stitch (k = 5000 N/m, its pull capped at F =
+    0.5 N, damper c = 0.5 N·s/m) at 96 steps a second: the seam closes at about F / c = 1
+    m/s as under backward Euler (gap within 2 cm of it at 0.25 s) and then stays closed (gap
+    under 0.1 mm at 1 s, never past closed). Explicit (before), one step moved each vertex
+    by up to F h² / m = 5 cm past its partner: the pair flew apart."""
+    model = _stitched_pair()
+    h = 1.0 / 96
+    gaps = {}
+    for name in ("xpbd", "backward_euler"):
+        integ = make_integrator(name, model)
+        s, seen = model.initial_state(), []
+        for _ in range(96):
+            s = integ.step(s, h)
+            seen.append(s.x[1, 0] - s.x[0, 0])
+        gaps[name] = np.array(seen)
+    assert gaps["xpbd"][23] == pytest.approx(gaps["backward_euler"][23], abs=0.02)
+    assert gaps["backward_euler"][23] == pytest.approx(0.5 - 0.25, abs=0.03)
+    assert abs(gaps["xpbd"][-1]) < 1e-4 and gaps["xpbd"].min() > -1e-4

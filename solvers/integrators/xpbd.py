@@ -15,9 +15,11 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from solvers import kernels
+from solvers.attachments import AttachmentSpring
 from solvers.fem import Membrane
 from solvers.forces import AirDrag, Gravity, SpringSet
 from solvers.model import State
+from solvers.tethers import SoftPins, Stitches
 
 from .base import Integrator
 from .explicit import constant_accelerations, spring_arrays
@@ -74,6 +76,13 @@ def _cuts(parts: np.ndarray) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(np.bincount(parts, minlength=3))]).astype(np.int64)
 
 
+def _anchor_constraint(term):
+    """``(indices, k, c, target(t))`` of a zero-length spring set to targets."""
+    if isinstance(term, AttachmentSpring):
+        return term.indices, term.k, np.zeros_like(term.k), term.anchors
+    return term.idx, term.ks, term.kd, term._target
+
+
 class XPBD(Integrator):
     """XPBD: each step kicks the velocities by the explicit forces (every term but the spring
     sets: gravity, drag, wind, contact, bending hinges), predicts ``x̃ = x + h v``, makes
@@ -100,8 +109,10 @@ class XPBD(Integrator):
     and the tethers (``pin_tethers``: each free vertex at most ``1 + strain_limit`` times its
     rest path from its nearest pin), which do nothing to a motion that stays within them.
 
-    Membranes (the continuum model) would be explicit here and are refused; bending hinges,
-    wind and contact are explicit (their own step limits apply). A frame of many steps is
+    Zero-length springs (weighted attachments, soft pins, sewing stitches) are compliant
+    constraints too, after the springs (``_zero_length``). Membranes (the continuum model)
+    would be explicit here and are refused; bending hinges, wind and contact are explicit
+    (their own step limits apply). A frame of many steps is
     one compiled call on sheets of spring sets, gravity and air drag with fixed pins;
     otherwise each step evaluates the explicit forces in numpy. The sweep takes the springs
     of two halves of the mesh (``two_halves``) on two threads, then those between them.
@@ -144,7 +155,17 @@ class XPBD(Integrator):
         self._ei, self._ej, self._l0, self._ks, self._kd = (np.ascontiguousarray(a[order])
                                                             for a in arrays)
         self._w = np.where(model.free, 1.0 / model.mass, 0.0)
-        self._others = tuple(t for t in model.terms if not isinstance(t, SpringSet))
+        zero_length = (AttachmentSpring, SoftPins, Stitches)
+        self._others = tuple(t for t in model.terms
+                             if not isinstance(t, (SpringSet, *zero_length)))
+        self._anchored = tuple(_anchor_constraint(t) for t in model.terms
+                               if isinstance(t, (AttachmentSpring, SoftPins)))
+        self._stitches = tuple(t for t in model.terms if isinstance(t, Stitches))
+        # the anchored vertices' stiffness and damping to their targets (N/m, N·s/m)
+        self._held = (np.zeros(model.n), np.zeros(model.n))
+        for idx, k, c, _ in self._anchored:
+            np.add.at(self._held[0], idx, k)
+            np.add.at(self._held[1], idx, c)
         self._coefficients = (None, None, None, None)
         self._lam = np.zeros(len(self._ei))
         # the strain limit's springs (model.strain_terms' spring sets) and their longest
@@ -173,11 +194,23 @@ class XPBD(Integrator):
         # its explicit accelerations, the same every frame
         self._constant = constant_accelerations(model) if self._frame else None
 
+    def _sweep_weights(self, h):
+        """The inverse masses the springs' sweep moves the vertices by: ``w / (1 + w (k h² +
+        c h))`` where zero-length springs (``k``, ``c``) hold a vertex to a target, the
+        inverse of ``m + k h² + c h`` (its row of backward Euler's matrix, in position
+        units): a vertex held stiffly is heavy to its springs, as a pin (w = 0) is. Without
+        it a stiff weighted attachment, corrected only after the sweep, let the cloth fall
+        away from it (strain over 100 % by frame 6)."""
+        k, c = self._held
+        return self._w / (1.0 + self._w * (k * h * h + c * h))
+
     def _spring_coefficients(self, h):
         """``(ka, kb, kc)`` of every spring at step ``h``: ``k_s h² / D``, ``k_d h / D`` and ``1 /
-        D``, ``D = (k_s h² + k_d h)(w_a + w_b) + 1`` (all 0 between two pinned vertices)."""
+        D``, ``D = (k_s h² + k_d h)(w_a + w_b) + 1`` with the sweep's inverse masses
+        (``_sweep_weights``; all 0 between two pinned vertices)."""
         if self._coefficients[0] != h:
-            ws = self._w[self._ei] + self._w[self._ej]
+            w = self._sweep_weights(h)
+            ws = w[self._ei] + w[self._ej]
             a, b = self._ks * h * h, self._kd * h
             moving = ws > 0
             inv_d = np.where(moving, 1.0 / ((a + b) * ws + 1.0), 0.0)
@@ -200,11 +233,49 @@ class XPBD(Integrator):
         self.model.pins.apply(x, v, t)   # pinned rows: where the pins are at t + h
         iterations = int(self.opts["iterations"])
         kernels.xpbd_project(x, s.x, self._ei, self._ej, self._l0,
-                             *self._spring_coefficients(h), self._w, self._lam, iterations,
+                             *self._spring_coefficients(h), self._sweep_weights(h),
+                             self._lam, iterations,
                              self._limited, self._lmax, *self._tethers, self._cuts,
                              self._lcuts)
+        self._zero_length(s.x, x, s.t, h)
         self.n_iterations += iterations
         return State(x, (x - s.x) / h, t)
+
+    def _zero_length(self, xp, x, t0, h) -> None:
+        """The zero-length springs (weighted attachments, soft pins, stitches) as compliant
+        constraints after the springs' passes: each moves its ends by ``w Δλ`` with ``Δλ =
+        -(k h² C + c h Ċh) / ((k h² + c h) Σw + 1)``, ``C`` the end's offset from its target
+        (the anchor at t + h, or the other end), ``Ċh`` that offset's change over the step:
+        backward Euler on each alone, so their stiffness never limits the step (explicit,
+        k = 1000 N/m on a 0.1 g vertex needed 32 steps a frame). A stitch pulled past its
+        ``max_force`` F pulls with F (its damper implicit: an open seam closes at about F / c,
+        as under backward Euler); stitches sharing a vertex are summed (Jacobi)."""
+        t1 = t0 + h
+        for idx, k, c, target in self._anchored:
+            w = self._w[idx]
+            a0, a1 = target(t0), target(t1)
+            C = x[idx] - a1
+            rate = (x[idx] - xp[idx]) - (a1 - a0)
+            A, B = k * h * h, c * h
+            dl = -(A[:, None] * C + B[:, None] * rate) / ((A + B) * w + 1.0)[:, None]
+            x[idx] += w[:, None] * dl
+        for st in self._stitches:
+            i, j = st._i, st._j
+            wi, wj = self._w[i], self._w[j]
+            C = x[i] - x[j]
+            rate = (x[i] - xp[i]) - (x[j] - xp[j])
+            A, B, W = st.ks * h * h, st.kd * h, wi + wj
+            dl = -(A[:, None] * C + B[:, None] * rate) / ((A + B) * W + 1.0)[:, None]
+            # where the linear spring's solution would end pulling with more than F, the pull
+            # is the constant F along the stitch (the damper still implicit): Δλ = -(F h² n +
+            # c h Ċh) / (c h Σw + 1)
+            r = np.linalg.norm(C, axis=1)
+            over = st.ks * np.linalg.norm(C + W[:, None] * dl, axis=1) > st.fmax
+            if over.any():
+                pull = (st.fmax * h * h / np.where(r > 0, r, 1.0))[over, None] * C[over]
+                dl[over] = -(pull + B[over, None] * rate[over]) / (B * W + 1.0)[over, None]
+            np.add.at(x, i, wi[:, None] * dl)
+            np.add.at(x, j, -wj[:, None] * dl)
 
     def advance(self, state, h, n):
         """``n`` steps in one compiled call on the models the class names; None otherwise."""
