@@ -469,6 +469,8 @@ def golden_record(configs, frames, tolerance, reason, golden_dir, project):
         except ValueError:
             raise click.BadParameter(f"not a comma-separated list of integers: {frames}",
                                      param_hint="--frames") from None
+        if not frame_list:
+            raise click.BadParameter(f"no frame in {frames!r}", param_hint="--frames")
     try:   # usage errors, before any bake: record's own checks
         g.check_tolerance(tolerance or g.DEFAULT_TOLERANCE, reason)
     except ValueError as exc:
@@ -476,7 +478,15 @@ def golden_record(configs, frames, tolerance, reason, golden_dir, project):
     gdir = Path(golden_dir) if golden_dir else Path(project) / g.GOLDEN_SUBDIR
     failed = False
     cfgs = [_load(path, ()) for path in configs]
+    seen: dict[str, str] = {}
     for path, cfg in zip(configs, cfgs, strict=True):
+        if cfg.shot in seen and Path(seen[cfg.shot]).resolve() != Path(path).resolve():
+            click.echo(f"error: {path}: shot {cfg.shot!r} is also the shot of "
+                       f"{seen[cfg.shot]}; both would be recorded as "
+                       f"{g.golden_path(cfg.shot, gdir)} (give each its own shot name)",
+                       err=True)
+            sys.exit(EXIT_INVALID)
+        seen.setdefault(cfg.shot, path)
         try:
             g.check_frames(cfg, frame_list or [])
         except ValueError as exc:

@@ -156,3 +156,39 @@ def test_only_goldens_that_need_it_have_a_larger_tolerance():
         g = golden.load(path)
         assert (g.tolerance > golden.DEFAULT_TOLERANCE) == bool(g.tolerance_reason), path.name
         assert g.tolerance <= 0.01, path.name   # a centimetre at most, and only with a reason
+
+
+@pytest.mark.parametrize("value", ["inf", "nan"])
+def test_a_tolerance_that_is_not_a_finite_length_is_refused(tiny, tmp_path, value):
+    """``--tolerance inf`` would pass every check (a 0.23 m change read "ok"), ``nan`` fail
+    every one: both are usage errors, and a stored one is refused when it is read."""
+    gdir = tmp_path / "golden"
+    r = invoke("golden", "record", tiny, "--tolerance", value, "--reason", "x",
+               "--golden-dir", gdir)
+    assert r.exit_code == 2 and "positive finite length" in r.output
+    assert not (gdir / "tiny.npz").exists()
+    assert invoke("golden", "record", tiny, "--golden-dir", gdir).exit_code == 0
+    g = golden.load(gdir / "tiny.npz")
+    golden.save(golden.Golden(g.shot, g.frames, g.positions, g.config_hash, g.versions,
+                              float(value), "x"), gdir)
+    r = invoke("golden", "check", tiny, "--golden-dir", gdir)
+    assert r.exit_code == 1 and "not a positive finite length" in r.output
+
+
+def test_golden_inputs_that_are_not_goldens_say_so(tiny, tmp_path):
+    """A damaged golden names its file and what it is not (numpy's message spoke of
+    unsafe pickles); an empty ``--frames`` is an error, not the default frames; two configs
+    of one shot name would overwrite one golden: refused before recording."""
+    gdir = tmp_path / "golden"
+    gdir.mkdir()
+    (gdir / "tiny.npz").write_text("garbage\n")
+    r = invoke("golden", "check", tiny, "--golden-dir", gdir)
+    assert r.exit_code == 1
+    assert f"{gdir / 'tiny.npz'} is not a Muslin golden (not a numpy .npz archive)" in r.output
+    r = invoke("golden", "record", tiny, "--frames", ",", "--golden-dir", gdir)
+    assert r.exit_code == 2 and "no frame in" in r.output
+    other = tmp_path / "other.yaml"
+    other.write_text(sheet_shot("tiny", 6))
+    r = invoke("golden", "record", tiny, other, "--golden-dir", tmp_path / "g2")
+    assert r.exit_code == 2 and "is also the shot of" in r.output
+    assert not (tmp_path / "g2").exists()

@@ -155,7 +155,11 @@ def check_frames(cfg: ShotConfig, frames: list[int]) -> None:
 
 
 def check_tolerance(tolerance: float, reason: str) -> None:
-    """ValueError where a tolerance above the default comes without its reason."""
+    """ValueError where a tolerance is not a positive finite length (inf would pass every
+    check, nan fail every one), or is above the default without its reason."""
+    if not (np.isfinite(tolerance) and tolerance > 0):
+        raise ValueError(f"the tolerance must be a positive finite length in m, not "
+                         f"{tolerance:g}")
     if tolerance > DEFAULT_TOLERANCE and not reason.strip():
         raise ValueError(f"--tolerance {tolerance:g} m is above the default "
                          f"{DEFAULT_TOLERANCE:g} m: say why with --reason (why does this "
@@ -195,12 +199,24 @@ def save(golden: Golden, golden_dir: Path) -> Path:
 
 
 def load(path: Path) -> Golden:
-    with np.load(path, allow_pickle=False) as z:
-        tol = float(z["golden_tolerance"]) if "golden_tolerance" in z else DEFAULT_TOLERANCE
-        reason = str(z["tolerance_reason"]) if "tolerance_reason" in z else ""
-        return Golden(str(z["shot"]), tuple(int(f) for f in z["frames"]),
-                      np.array(z["positions"], np.float64), str(z["config_hash"]),
-                      json.loads(str(z["versions"])), tol, reason)
+    """The golden stored at ``path``; ValueError naming the file where it is not one (not
+    an npz, keys missing, a tolerance that is not a positive finite length)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            tol = float(z["golden_tolerance"]) if "golden_tolerance" in z else DEFAULT_TOLERANCE
+            reason = str(z["tolerance_reason"]) if "tolerance_reason" in z else ""
+            gold = Golden(str(z["shot"]), tuple(int(f) for f in z["frames"]),
+                          np.array(z["positions"], np.float64), str(z["config_hash"]),
+                          json.loads(str(z["versions"])), tol, reason)
+    except (OSError, ValueError, KeyError, EOFError) as exc:
+        what = f"no {exc.args[0]}" if isinstance(exc, KeyError) else \
+            "not a numpy .npz archive" if "pickle" in str(exc) else str(exc)
+        raise ValueError(f"{path} is not a Muslin golden ({what}); record it again with "
+                         "`muslin golden record`") from None
+    if not (np.isfinite(gold.tolerance) and gold.tolerance > 0):
+        raise ValueError(f"{path}: its tolerance {gold.tolerance:g} m is not a positive "
+                         "finite length; record it again")
+    return gold
 
 
 def compare(golden: Golden, new: np.ndarray) -> tuple[list[FrameMismatch], float]:
@@ -223,7 +239,11 @@ def check(cfg: ShotConfig, source: str, golden_dir: Path) -> CheckResult:
         res.problems.append(f"missing golden {path} (record it with `muslin golden record "
                             f"{source} --golden-dir {Path(golden_dir)}`)")
         return res
-    gold = res.golden = load(path)
+    try:
+        gold = res.golden = load(path)
+    except ValueError as exc:
+        res.problems.append(str(exc))
+        return res
     res.config_changed = gold.config_hash != config_hash(cfg)
     frames = list(gold.frames)
     try:
