@@ -84,3 +84,15 @@ def test_cli_threads_reach_the_report(tiny_shot, tmp_path, threads):
         assert mkl and all(p["threads"] == threads for p in mkl), rep["threads"]["pools"]
     blas = [p for p in rep["threads"]["pools"] if p["library"] == "openblas"]
     assert all(p["threads"] == 1 for p in blas)
+
+
+def test_thread_pools_are_listed_in_an_order_that_does_not_depend_on_loading():
+    """report.json's ``threads.pools`` came in the order the libraries were loaded, which
+    changed between identical runs (two runs of one config differed there); now sorted,
+    each with its library file and version, so two OpenBLAS copies can be told apart."""
+    from pipeline.run.threads import describe
+
+    pools = describe()["pools"]
+    keys = [tuple(str(p[k]) for k in ("library", "api", "file", "version")) for p in pools]
+    assert keys == sorted(keys)
+    assert all({"file", "version"} <= set(p) for p in pools)

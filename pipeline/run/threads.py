@@ -97,11 +97,15 @@ def configure(threads: int | None = None) -> dict:
 
 def describe() -> dict:
     """The thread counts in force: what :func:`configure` chose, the variables, and each
-    thread pool loaded so far (threadpoolctl: library, API, threads)."""
+    thread pool loaded so far (threadpoolctl: library, API, threads, the library's file
+    name and version), sorted: the order libraries were loaded in varies between runs."""
     from threadpoolctl import threadpool_info
 
     env = {k: os.environ.get(k) for k in ("MKL_NUM_THREADS", "OMP_NUM_THREADS",
                                            "NUMBA_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
     pools = [{"library": p.get("internal_api"), "api": p.get("user_api"),
-              "threads": p.get("num_threads")} for p in threadpool_info()]
+              "threads": p.get("num_threads"),
+              "file": os.path.basename(str(p.get("filepath") or "")),
+              "version": p.get("version")} for p in threadpool_info()]
+    pools.sort(key=lambda p: tuple(str(p[k]) for k in ("library", "api", "file", "version")))
     return {**_CHOSEN, "environment": env, "pools": pools}
