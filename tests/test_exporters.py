@@ -635,3 +635,58 @@ def test_usd_keeps_every_group_and_map_under_its_own_name(shot, tmp_path):
     assert set(loaded.maps) == set(maps)
     for k, v in maps.items():
         np.testing.assert_allclose(loaded.maps[k], v, atol=1e-7)
+
+
+TWO_NAMES = """shot: names
+fps: 24
+frames: {start: 1, end: 4}
+garments:
+  - name: b_sheet
+    grid: {size: [0.4, 0.4], resolution: [5, 5], origin: [0, 0, 1]}
+    material: {preset: cotton}
+    pins: [{indices: [0]}]
+  - name: b.sheet
+    grid: {size: [0.3, 0.3], resolution: [4, 4], origin: [1, 0, 1]}
+    material: {preset: cotton}
+    pins: [{indices: [0]}]
+outputs: [npz, rerun]
+"""
+
+
+def test_rerun_garments_whose_names_sanitize_alike_keep_their_own_entities(tmp_path):
+    """``b_sheet`` and ``b.sheet`` are two garments: each has its own entity (the second
+    ``b_sheet_1``) with its own vertex count, and reviewing the recording against the bake's
+    NPZ compares them garment by garment (before, both wrote /world/b_sheet, one's triangles
+    replacing the other's, and review said the garments differ)."""
+    from click.testing import CliRunner
+
+    from pipeline.api import run_shot
+    from pipeline.cli import main
+
+    (tmp_path / "names.yaml").write_text(TWO_NAMES)
+    assert run_shot(tmp_path / "names.yaml", tmp_path / "out")["status"] == "ok"
+    rrd = tmp_path / "out" / "names" / "names.rrd"
+    for entity, n in (("/world/b_sheet", 25), ("/world/b_sheet_1", 16)):
+        pos = rrd_temporal(rrd, entity, "Mesh3D:vertex_positions")
+        assert sorted(pos) == [1, 2, 3, 4] and all(len(p) == n for p in pos.values())
+    r = CliRunner().invoke(main, ["review", str(rrd), str(rrd.with_suffix(".npz")),
+                                  "--out", str(tmp_path / "rev.rrd")])
+    assert r.exit_code == 0 and "side by side only" not in r.output, r.output
+
+
+def test_rerun_wind_arrow_is_in_the_cache_axes(tmp_path):
+    """A Y-up garment file makes a Y-up recording: the wind, blowing along the simulation's
+    z (up), is logged along y like the positions (it stayed along z, sideways in the view)."""
+    from pipeline.api import run_shot
+
+    (tmp_path / "m.obj").write_text("v 0 1 0\nv 1 1 0\nv 1 1 -1\nv 0 1 -1\nf 1 2 3 4\n")
+    (tmp_path / "w.yaml").write_text(
+        "shot: w\nfps: 24\nframes: {start: 1, end: 3}\n"
+        "garments:\n  - name: sheet\n    mesh: {path: m.obj, up_axis: Y}\n"
+        "    material: {preset: cotton}\n    pins: [{indices: [0, 1]}]\n"
+        "wind: {direction: [0, 0, 1], speed: 5.0}\noutputs: [rerun]\n")
+    assert run_shot(tmp_path / "w.yaml", tmp_path / "out")["status"] == "ok"
+    arrows = rrd_temporal(tmp_path / "out" / "w" / "w.rrd", "/world/wind", "Arrows3D:vectors")
+    assert arrows
+    for v in arrows.values():
+        np.testing.assert_allclose(np.ravel(v), [0.0, 5.0, 0.0], atol=1e-6)

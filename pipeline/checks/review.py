@@ -132,11 +132,16 @@ def _load_npz(path: Path) -> Bake:
         offsets = np.asarray(z["garment_offsets"], np.int64)
         names = [str(n) for n in z["garment_names"]]
         frames = np.asarray(z["frames"], np.int64)
+    from pipeline.exporters.rrd import GARMENT_RESERVED, entity_names
+
+    # named as a recording names them, so that a bake's NPZ and RRD compare garment by garment
+    names = entity_names(names, GARMENT_RESERVED)
     tracks = []
     for g, name in enumerate(names):
         a, b = offsets[g], offsets[g + 1]
         mine = np.all((faces >= a) & (faces < b), axis=1)
         tracks.append(GarmentTrack(name, faces[mine] - a, pos[:, a:b]))
+    tracks.sort(key=lambda tr: tr.name)
     return Bake(path.stem, frames, tuple(tracks))
 
 
@@ -178,7 +183,8 @@ def _load_rrd(path: Path) -> Bake:
                                batch.column("Scalars:scalars")):
                 if cell.is_valid:
                     into[int(f)] = float(cell.as_py()[0])
-    names = [n for n in triangles if positions.get(n)]
+    # by name, as _load_npz orders them (the recording's chunks come in no garment order)
+    names = sorted(n for n in triangles if positions.get(n))
     if not names:
         raise ValueError("no garment meshes with per-frame positions in it")
     frames = sorted(set.intersection(*(set(positions[n]) for n in names)))

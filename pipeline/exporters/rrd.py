@@ -3,7 +3,8 @@
 Entities (timeline ``frame``, a sequence equal to the frame number)::
 
     world                     ViewCoordinates (static): right-handed, the shot's up axis
-    world/<garment>           Mesh3D: triangle indices, UVs and colour static; positions and
+    world/<garment>           (the name as an entity path part, made unique: entity_names)
+                              Mesh3D: triangle indices, UVs and colour static; positions and
                               normals per frame
     world/<garment>/pins      Points3D per frame: the pinned vertices
     world/<garment>/strain    Mesh3D per frame, vertex colours: each vertex's largest edge
@@ -63,6 +64,27 @@ def recording_id(shot: str) -> str:
 def entity_name(name: str) -> str:
     """A garment name as one entity-path part (``/`` would split it, spaces read badly)."""
     return "".join(c if c.isalnum() or c in "_-" else "_" for c in name) or "_"
+
+
+# entity names under world/ that the recording itself uses beside the garments
+GARMENT_RESERVED = ("colliders", "wind")
+
+
+def entity_names(names, reserved=()) -> list[str]:
+    """``entity_name`` of each name, made unique (``b.sheet`` and ``b_sheet`` would share one
+    entity, the second's triangles replacing the first's): a repeat, or a ``reserved`` name,
+    gets ``_1``, ``_2``, ... in order."""
+    out: list[str] = []
+    seen = set(reserved)
+    for name in names:
+        base = ident = entity_name(name)
+        k = 1
+        while ident in seen:
+            ident = f"{base}_{k}"
+            k += 1
+        seen.add(ident)
+        out.append(ident)
+    return out
 
 
 def unique_edges(faces: np.ndarray) -> np.ndarray:
@@ -147,8 +169,11 @@ class RerunExporter(FileExporter):
         self._paths = []
         self._edges = []
         self._series = []
-        for i, g in enumerate(info.garments):
-            path = f"world/{entity_name(g.name)}"
+        garment_ids = entity_names([g.name for g in info.garments], GARMENT_RESERVED)
+        self._collider_paths = [f"world/colliders/{e}"
+                                for e in entity_names([c.name for c in info.colliders])]
+        for i, (g, ident) in enumerate(zip(info.garments, garment_ids, strict=True)):
+            path = f"world/{ident}"
             self._paths.append(path)
             tri = np.asarray(g.faces, np.uint32)
             # Only what never changes is static: a static component hides every temporal value
@@ -169,8 +194,7 @@ class RerunExporter(FileExporter):
             rest = np.asarray(g.rest_positions, np.float64)
             length = np.linalg.norm(rest[edges[:, 1]] - rest[edges[:, 0]], axis=1)
             self._edges.append((edges, np.where(length > 0, length, 1.0)))
-        for c in info.colliders:
-            path = f"world/colliders/{entity_name(c.name)}"
+        for c, path in zip(info.colliders, self._collider_paths, strict=True):
             faces = np.asarray(c.faces, np.uint32)
             if c.points is None:
                 rec.log(path, rr.Mesh3D(vertex_positions=np.asarray(c.vertices, np.float32),
@@ -241,8 +265,7 @@ class RerunExporter(FileExporter):
                 "world/wind",
                 rr.Arrows3D(vectors=[data.wind], origins=[centroid], colors=(60, 160, 230)),
             )
-        for c in info.colliders:
-            path = f"world/colliders/{entity_name(c.name)}"
+        for c, path in zip(info.colliders, self._collider_paths, strict=True):
             if c.transform is not None:
                 R, p = c.pose(t)
                 rec.log(path, rr.Transform3D(translation=p.astype(np.float32),

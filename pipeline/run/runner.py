@@ -299,7 +299,9 @@ def run_shot(cfg: ShotConfig, out_root: Path, source: str = "<config>",
                          potential_energy=stats["potential_energy"],
                          max_strain=stats["max_strain"],
                          solver_iterations=stats["solver_iterations"],
-                         wind=None if wind is None else np.asarray(wind.velocity(t)),
+                         # in the cache axes, as the positions (a rotation: vectors too)
+                         wind=None if wind is None else scene._to_cache(
+                             np.asarray(wind.velocity(t), np.float64)),
                          scalars=series(stats))
         for kind, e in zip(cfg.outputs, exporters):
             t0 = time.perf_counter()
