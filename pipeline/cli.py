@@ -333,6 +333,17 @@ def bench(sizes, frames, integrators, linear_solvers, no_reference, out, project
     if not solver_error:
         from pipeline.checks.work_precision import main as work_precision
 
+        ctx = click.get_current_context()
+        ignored = [f"--{name.replace('_', '-')}" for name in
+                   ("frames", "integrators", "linear_solvers", "no_reference",
+                    "projective_iterations", "newton_iterations")
+                   if ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE]
+        if ignored:   # the work-precision table runs its own fixed set
+            raise click.UsageError(
+                f"{', '.join(ignored).replace('--linear-solvers', '--solvers')} only "
+                "with --solver-error (the work-precision table runs every integrator, "
+                "substeps and tolerance of its own; --sizes and --stiffness choose the sheets)")
+
         work_precision(sizes, Path(out), blender=not no_blender, echo=click.echo,
                        stiffnesses=stiffnesses)
         return

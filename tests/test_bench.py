@@ -108,3 +108,19 @@ def test_cli_sizes_need_a_grid(tmp_path, bad):
     r = CliRunner().invoke(main, ["bench", "--sizes", bad, "--out", str(tmp_path)])
     assert r.exit_code == 2
     assert "--sizes" in r.output and "at least 2 vertices a side" in r.output
+
+
+@pytest.mark.parametrize("option", [["--integrators", "rk4"], ["--solvers", "direct"],
+                                    ["--frames", "3"], ["--no-reference"]])
+def test_cli_solver_error_options_are_refused_without_it(tmp_path, option):
+    """The work-precision table (the default) runs its own fixed set: ``--integrators rk4``
+    there was ignored, and the whole multi-minute table ran; now a usage error, before any
+    run, naming the option."""
+    from click.testing import CliRunner
+
+    from pipeline.cli import main
+
+    r = CliRunner().invoke(main, ["bench", "--sizes", "3", "--no-blender", *option,
+                                  "--out", str(tmp_path)])
+    assert r.exit_code == 2 and f"{option[0]} only with --solver-error" in r.output
+    assert not list(tmp_path.iterdir())

@@ -173,3 +173,22 @@ def test_accuracy_cli_writes_table_and_figure(tmp_path):
     assert ok and all(math.isfinite(float(r["rms_error_m"])) for r in ok)
     assert "nan" not in (tmp_path / "accuracy.md").read_text().lower()
     assert (tmp_path / "accuracy.png").stat().st_size > 1000
+
+
+def test_pins_pulled_3x_reach_3x_at_the_end_of_any_horizon():
+    """The extreme case "pins pulled 3x" pulls the corners apart over the study's horizon:
+    3x their rest distance at its end (at a fixed 0.5 s, --quick's 0.1 s run ended at
+    1.21x)."""
+    from pipeline.checks.stability import extreme_cases
+    from pipeline.config import load_config
+    from pipeline.scene.build import build_scene
+
+    path = ROOT / "configs" / "studies" / "stability.yaml"
+    for horizon in (0.1, 0.5):
+        (case,) = [c for c in extreme_cases(load_config(path), horizon)
+                   if c.name == "pins pulled 3x"]
+        pins = build_scene(load_config(path, list(case.overrides)), str(path)).model.pins
+        a, b = pins.positions(horizon)[:2]
+        a0, b0 = pins.rest[:2]
+        assert np.linalg.norm(a - b) == pytest.approx(3.0 * np.linalg.norm(a0 - b0), rel=1e-9)
+        assert f"{horizon:g} s" in case.description

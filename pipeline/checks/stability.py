@@ -182,13 +182,15 @@ def _obj_with_collapsed_row(folder: Path) -> tuple[str, ...]:
             "garments.0.pins=[{indices: [20, 24]}]")
 
 
-def extreme_cases(cfg: ShotConfig) -> tuple[Case, ...]:
-    """The extreme inputs of the stability study, for a one-garment grid shot."""
+def extreme_cases(cfg: ShotConfig, horizon: float = 0.5) -> tuple[Case, ...]:
+    """The extreme inputs of the stability study, for a one-garment grid shot run for
+    ``horizon`` s (the pins are pulled apart over it)."""
     size = cfg.garments[0].grid.size if cfg.garments[0].grid is not None else (1.0, 1.0)
     w = float(size[0])
     fps, start = cfg.fps, cfg.frames.start
-    # pins at the grid's two y_min corners, moved apart along x to 3x the rest distance
-    end_frame = start + 0.5 * fps
+    # pins at the grid's two y_min corners, moved apart along x to 3x the rest distance by
+    # the end of the run (at a fixed 0.5 s, --quick's 0.1 s pulled them to 1.2x)
+    end_frame = start + horizon * fps
     pulled = (f"garments.0.pins=[{{corner: [x_min, y_min], motion: {{translate: {{keys: "
               f"[[{start}, [0, 0, 0]], [{end_frame:g}, [{-w:g}, 0, 0]]], interpolation: "
               f"smooth}}}}}}, {{corner: [x_max, y_min], motion: {{translate: {{keys: "
@@ -212,7 +214,7 @@ def extreme_cases(cfg: ShotConfig) -> tuple[Case, ...]:
         Case("fast start", prepare=_fast, description="20 m/s initial velocity"),
         Case("pins pulled 3x", (pulled,),
              description="the two pinned corners moved apart to 3x their rest distance in "
-                         "0.5 s"),
+                         f"{horizon:g} s"),
     )
 
 
@@ -250,14 +252,18 @@ def stability_study(path: str | Path, overrides: Sequence[str] = (),
         if on_row is not None:
             on_row(row)
 
+    warmed: set[str] = set()
     for k in stiffness:
         cfg = load_config(path, [*overrides, *_spring_overrides(k)])
         model = build_scene(cfg, str(path)).model
         for name in names:
+            if name not in warmed:   # compiling and loading, untimed (it was the first cell's)
+                warmed.add(name)
+                _warm_up(model, cfg, name, steps[0] if steps else 1 / 24)
             for h in steps:
                 emit(_stability_run("sweep", model, cfg, name, k, h, horizon, None, None,
                                     thresholds))
-    chosen = extreme_cases(base)
+    chosen = extreme_cases(base, horizon)
     if cases is not None:
         chosen = tuple(c for c in chosen if c.name in cases)
     with tempfile.TemporaryDirectory(prefix="muslin_study_") as tmp:
@@ -289,6 +295,17 @@ def stability_study(path: str | Path, overrides: Sequence[str] = (),
                     emit(_stability_run(case.name, model, cfg, name, extreme_stiffness, h,
                                         horizon, x0, v0, thresholds))
     return rows
+
+
+def _warm_up(model, cfg, name, h) -> None:
+    """Two untimed steps of ``name`` (its kernels compiled and its libraries loaded before
+    the first timed run, as ``accuracy.work_precision`` does); a failure is left to the
+    timed runs to report."""
+    try:
+        run_integrator(model, name, integrator_options(cfg, name), h, 2,
+                       StabilityMonitor(model, 1e9, 1e9))
+    except Exception:   # noqa: BLE001 - the timed run reports it
+        pass
 
 
 def _rejection(where: str, message: str) -> str:
