@@ -15,7 +15,7 @@ import numpy as np
 
 from .forces import BlockPattern, ForceTerm
 
-_FD_STEP = 1e-6   # s, central difference of a binding's positions for its velocities
+_FD_STEP = 1e-6   # s, forward difference of a binding's positions for its velocities
 
 
 def triangle_frames(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -58,8 +58,14 @@ class SurfaceBinding:
         return base + np.einsum("kij,kj->ki", triangle_frames(a, b, c), self.offset)
 
     def velocities(self, t: float) -> np.ndarray:
-        """Their velocities (k, 3) m/s, by a central difference of ``positions``."""
-        return (self.positions(t + _FD_STEP) - self.positions(t - _FD_STEP)) / (2 * _FD_STEP)
+        """Their velocities (k, 3) m/s, by a second-order forward difference of
+        ``positions``: at an animation sample, the segment that starts there, as the
+        collider's own surface velocity (``PointSamples.rate``); a central difference
+        averaged the two segments there, and at the first sample (held before it) gave half
+        the body's speed."""
+        h = _FD_STEP
+        return (4.0 * self.positions(t + h) - self.positions(t + 2.0 * h)
+                - 3.0 * self.positions(t)) / (2.0 * h)
 
 
 class AttachmentSpring(ForceTerm):

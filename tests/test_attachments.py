@@ -98,7 +98,10 @@ def test_hard_attachments_move_at_the_surfaces_rate():
     middle of frame f to f + 1 (the first of the two substeps), the slope of ``A p + b``
     between the frames, ``(A(f+1) - A(f)) p + b(f+1) - b(f)`` per frame, times the fps (the
     samples are linear between frames). A pin moving at the wrong rate would drag the
-    cloth beside it in an implicit step even where its positions are right."""
+    cloth beside it in an implicit step even where its positions are right. At a sample
+    (the start, each frame's end) the rate is the segment's that starts there, as the
+    collider's own surface velocity (a central difference averaged two segments, and gave
+    half the body's speed at the start)."""
     import tempfile
     from pathlib import Path
 
@@ -110,14 +113,21 @@ def test_hard_attachments_move_at_the_surfaces_rate():
     foot = scene.model.mesh.rest[idx]
     integ = scene.make_integrator()
     s = scene.model.initial_state()
-    worst, fastest = 0.0, 0.0
+
+    def segment(f):   # m/s of the attached points from frame f to f + 1 (0 after the last)
+        if f >= 24:
+            return np.zeros_like(foot)
+        (A0, b0), (A1, b1) = affine(f), affine(f + 1)
+        return (foot @ (A1 - A0).T + (b1 - b0)) * cfg.fps
+
+    worst = float(np.abs(s.v[idx] - segment(1)).max())
+    fastest = 0.0
     for f in range(1, 24):
         s = integ.step(s, scene.dt)              # to the middle of frame f to f + 1
-        (A0, b0), (A1, b1) = affine(f), affine(f + 1)
-        rate = (foot @ (A1 - A0).T + (b1 - b0)) * cfg.fps
-        worst = max(worst, float(np.abs(s.v[idx] - rate).max()))
-        fastest = max(fastest, float(np.abs(rate).max()))
-        s = integ.step(s, scene.dt)
+        worst = max(worst, float(np.abs(s.v[idx] - segment(f)).max()))
+        fastest = max(fastest, float(np.abs(segment(f)).max()))
+        s = integ.step(s, scene.dt)              # to frame f + 1, a sample
+        worst = max(worst, float(np.abs(s.v[idx] - segment(f + 1)).max()))
     assert fastest > 0.25 and worst < 1e-4 * fastest, (worst, fastest)
 
 
