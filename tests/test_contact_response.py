@@ -182,3 +182,41 @@ def test_friction_on_a_moving_body_acts_on_the_relative_motion(tmp_path):
     a = 9.81 * (np.sin(np.radians(20.0)) - 0.3 * np.cos(np.radians(20.0)))
     fit = np.polyfit(t[late], pos[:, :, 1].mean(axis=1)[late], 2)
     assert -2.0 * fit[0] == pytest.approx(a, rel=0.05)
+
+
+BALL_DROP = """\
+shot: ball_drop
+fps: 24
+frames: {start: 1, end: 36}
+integrator: {name: backward_euler}
+garments:
+  - name: sheet
+    grid: {size: [0.8, 0.8], resolution: [21, 21], origin: [-0.4, -0.4, 0.6], plane: xy}
+    material: {preset: cotton}
+colliders:
+  - {name: ball, type: sphere, center: [0, 0, 0.3], radius: 0.2, friction: 0.3}
+outputs: [npz]
+"""
+
+
+def test_a_sheet_caught_on_a_ball_at_one_step_a_frame_keeps_its_strain_limit(tmp_path):
+    """A cotton sheet dropped on a ball at one step a frame (the default): the continuous
+    check stops each vertex where its straight path meets the ball, which on the ball's
+    slope puts neighbours 1 / cos of the slope apart; the strain limit ran before it, so
+    the springs it stretched stayed stretched (88 % by frame 7, and the bake diverged at
+    frame 8). Now the limit and the check run again on what the check moved: the structural
+    springs stay within the 10 % limit (1 % over at most, the check having the last word)
+    and no vertex is ever inside the ball."""
+    cfg = tmp_path / "ball_drop.yaml"
+    cfg.write_text(BALL_DROP)
+    report = run_shot(cfg, tmp_path / "out")
+    assert report["status"] == "ok"
+    pos = np.load(tmp_path / "out" / "ball_drop" / "ball_drop.npz")["positions"]
+    from pipeline.config import load_config
+    from pipeline.scene.build import build_scene
+
+    scene = build_scene(load_config(cfg), str(cfg))
+    st = next(t for t in scene.model.terms if t.name == "structural")
+    length = np.linalg.norm(pos[:, st.edges[:, 0]] - pos[:, st.edges[:, 1]], axis=2)
+    assert (length / st.l0).max() <= 1.1 * 1.01
+    assert np.linalg.norm(pos - [0.0, 0.0, 0.3], axis=2).min() >= 0.2 - 1e-6

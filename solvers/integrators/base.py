@@ -18,6 +18,9 @@ from solvers.monitor import StabilityMonitor, stiffness_bounds
 
 from .options import Option, defaults
 
+# rounds of strain limit and projections after a step whose projections moved vertices
+_LIMIT_ROUNDS = 2
+
 
 class Integrator:
     """Base class.
@@ -78,8 +81,18 @@ class Integrator:
     def step(self, state: State, h: float) -> State:
         """Advance ``state`` by ``h`` seconds; raises DivergenceError from the monitor."""
         new = self._post_step(self._step_impl(state, float(h)), float(h))
-        for projection in self.model.projections:   # e.g. contact's continuous check
-            new = projection.project(state, new, float(h))
+        for rounds in range(_LIMIT_ROUNDS + 1):
+            limited = new.x
+            for projection in self.model.projections:   # e.g. contact's continuous check
+                new = projection.project(state, new, float(h))
+            if (self.limiter is None or rounds == _LIMIT_ROUNDS or new.x is limited
+                    or np.array_equal(new.x, limited) or not self.limiter.exceeded(new.x)):
+                break
+            # the projections move single vertices and know nothing of the springs (a sheet
+            # falling on a ball at one step a frame, each vertex stopped where its straight
+            # path met the surface: 1 / cos of the slope apart, and the bake diverged): the
+            # strain limit again, then the projections again on what it moved
+            new = self._post_step(new, float(h))
         self.model.pins.apply(new.x, new.v, new.t)
         for term in self._plastic:   # stateful rest shapes (bending plasticity) creep
             term.update_plasticity(new.x, float(h))

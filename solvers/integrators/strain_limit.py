@@ -214,6 +214,10 @@ class StrainLimiter:
         self.n_projections += projected
         return x
 
+    def exceeded(self, x: np.ndarray) -> bool:
+        """Whether an element is beyond the limit (by more than ``project``'s 1e-3)."""
+        return bool(np.any(self._stretches(x) > (1.0 + self.limit) * (1.0 + 1e-3)))
+
     def limit_velocity(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Velocities (n, 3) without the stretching rate of the elements at the limit.
 
