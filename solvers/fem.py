@@ -473,8 +473,13 @@ def dihedral_angles(x: np.ndarray, hinges: np.ndarray, order: int = 0):
         return theta
     N0, N1 = np.cross(e, d2), np.cross(d3, e)
     g = np.empty((len(X), 4, 3))
-    g[:, 2] = (-le / _dot3(N0, N0))[:, None] * N0
-    g[:, 3] = (-le / _dot3(N1, N1))[:, None] * N1
+    # a wing collapsing onto the edge line has no normal: its height floored at 1e-3 |e|
+    # (|N|² at 1e-6 |e|⁴), so that the gradient stays bounded and vanishes with N rather
+    # than going to inf and NaN (a legal state: an inverted triangle passes through it)
+    floor = 1e-6 * ee * ee
+    g[:, 2] = (-le / np.maximum(_dot3(N0, N0), floor))[:, None] * N0
+    g[:, 3] = (-le / np.maximum(_dot3(N1, N1), floor))[:, None] * N1
+    ee = np.where(ee > 0, ee, 1.0)   # (a zero-length edge: its hinge has g = 0 already)
     g[:, 1] = -((_dot3(d2, e) / ee)[:, None] * g[:, 2] + (_dot3(d3, e) / ee)[:, None] * g[:, 3])
     g[:, 0] = -(g[:, 1] + g[:, 2] + g[:, 3])
     return theta, g.reshape(-1, 12)
@@ -600,7 +605,12 @@ class HingeBending(ForceTerm):
             # the outer product runs over 9 contiguous entries, not 3 x 3
             kg = np.repeat(-self.k[:, None, None] * g, 3, axis=2)       # (h, a, 9): g_ai
             return (kg[:, :, None] * np.tile(g, (1, 1, 3))[:, None]).reshape(-1, 3, 3)
-        theta, g, Hth = dihedral_angles(x, self.hinges, order=2)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            theta, g, Hth = dihedral_angles(x, self.hinges, order=2)
+        # a wing collapsed onto its edge has no second derivative either: left out
+        bad = ~(np.isfinite(g).all(axis=1) & np.isfinite(Hth).all(axis=(1, 2)))
+        if bad.any():
+            g, Hth = np.where(bad[:, None], 0.0, g), np.where(bad[:, None, None], 0.0, Hth)
         s = theta - self.rest_angle
         H = self.k[:, None, None] * (g[:, :, None] * g[:, None, :] + s[:, None, None] * Hth)
         if self.beta > 0:

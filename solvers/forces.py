@@ -217,9 +217,11 @@ class SpringSet(ForceTerm):
                    limit_strain)
 
     def _geometry(self, x):
+        """Unit directions (0 for a spring whose ends coincide: it has none, and gets no
+        force) and lengths."""
         x12 = x[self._i] - x[self._j]
         length = np.sqrt(np.einsum("ij,ij->i", x12, x12))
-        return x12 / length[:, None], length
+        return x12 / np.where(length > 0, length, 1.0)[:, None], length
 
     def strain(self, x: np.ndarray) -> np.ndarray:
         """Engineering strain ``(l - l0) / l0`` of each spring (k,)."""
@@ -260,7 +262,7 @@ class SpringSet(ForceTerm):
         d, length = self._geometry(x)
         ddT = d[:, :, None] * d[:, None, :]
         P = _EYE - ddT
-        geo = 1.0 - self.l0 / length
+        geo = np.where(length > 0, 1.0 - self.l0 / np.where(length > 0, length, 1.0), 0.0)
         if not exact:
             geo = np.maximum(geo, 0.0)
         J = -self.ks[:, None, None] * (ddT + geo[:, None, None] * P)
@@ -268,7 +270,7 @@ class SpringSet(ForceTerm):
             v12 = v[self._i] - v[self._j]
             rate = np.einsum("ij,ij->i", v12, d)
             v12P = np.einsum("ij,ijk->ik", v12, P)
-            J -= (self.kd / length)[:, None, None] * (
+            J -= (self.kd / np.where(length > 0, length, np.inf))[:, None, None] * (
                 d[:, :, None] * v12P[:, None, :] + rate[:, None, None] * P)
         return J
 

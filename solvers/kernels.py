@@ -138,6 +138,8 @@ def _spring_jacobians(x, v, ei, ej, l0, ks, kd, pos, K, D, with_d):
         i = ei[s]
         j = ej[s]
         e0, e1, e2, length = _edge(x, i, j)
+        if length == 0.0:   # coincident ends: no direction (as in _spring_forces)
+            continue
         d = (e0 / length, e1 / length, e2 / length)
         geo = 1.0 - l0[s] / length
         if geo < 0.0:
@@ -283,6 +285,8 @@ def _spring_forces(x, v, ei, ej, l0, ks, kd, with_d, out):
         i = ei[s]
         j = ej[s]
         e0, e1, e2, length = _edge(x, i, j)
+        if length == 0.0:   # coincident ends: no direction, no force (not a crash)
+            continue
         d0 = e0 / length
         d1 = e1 / length
         d2 = e2 / length
@@ -327,7 +331,7 @@ def _spring_coefficient(s, x, v, ei, ej, l0, ks, kd, with_d, coef, inv_l):
     i = ei[s]
     j = ej[s]
     e0, e1, e2, length = _edge(x, i, j)
-    inv = 1.0 / length
+    inv = 1.0 / length if length > 0.0 else 0.0   # coincident ends: no force
     c = ks[s] * (length - l0[s])
     if with_d:
         c += kd[s] * ((v[i, 0] - v[j, 0]) * e0 + (v[i, 1] - v[j, 1]) * e1

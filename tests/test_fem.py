@@ -391,3 +391,40 @@ def test_configs_give_continuum_parameters(name):
         assert (params["warp"], params["weft"], params["yield_angle"]) == (1200.0, 800.0, 0.6)
     else:
         assert params["warp"] == params["weft"] == m.moduli.stretch
+
+
+def test_a_hinge_whose_wing_collapses_onto_its_edge_stays_finite():
+    """A wing vertex moved onto the hinge's edge (a triangle passing through collinear, as
+    an inverted one does) gave NaN forces and Jacobians, and 4908 N a hair's breadth off the
+    edge for k = 1e-5 N·m: the wing's height is floored at 1e-3 of the edge, so the force
+    stays finite and bounded, and vanishes on the edge."""
+    from solvers.fem import HingeBending
+
+    rest = np.array([[0.0, 0, 0], [1, 0, 0], [0.5, 0.8, 0], [0.5, -0.8, 0]])
+    term = HingeBending(np.array([[0, 1, 2, 3]]), rest, 1e-5)
+    for wing in ([0.5, 0.0, 0.0], [0.5, 1e-9, 1e-9], [0.5, 1e-4, 1e-4]):
+        x = rest.copy()
+        x[2] = wing
+        f = term.forces(x, np.zeros_like(x))
+        assert np.all(np.isfinite(f)) and np.abs(f).max() < 1.0
+        for exact in (False, True):
+            assert np.all(np.isfinite(term.jacobian_x(x, np.zeros_like(x), exact=exact)))
+    x = rest.copy()
+    x[2] = [0.5, 0.0, 0.0]
+    np.testing.assert_array_equal(term.forces(x, np.zeros_like(x))[2], 0.0)
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_a_spring_whose_ends_coincide_has_no_force_and_no_crash(compiled):
+    """Two ends at one point (a collapsed row of a crumpled start): the spring has no
+    direction, so no force, and its Jacobian is finite (the compiled kernel raised
+    ZeroDivisionError, numpy gave NaN)."""
+    from solvers.forces import SpringSet
+
+    x = np.array([[0.0, 0, 0], [0.0, 0, 0], [1.0, 0, 0]])
+    s = SpringSet("structural", [[0, 1], [1, 2]], [0.5, 1.0], 100.0, 0.1, 3, compiled=compiled)
+    f = s.forces(x, np.ones_like(x))
+    assert np.all(np.isfinite(f))
+    np.testing.assert_array_equal(f[0], 0.0)
+    for exact in (False, True):
+        assert np.all(np.isfinite(s.jacobian_x(x, np.ones_like(x), exact=exact)))
