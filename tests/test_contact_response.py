@@ -220,3 +220,38 @@ def test_a_sheet_caught_on_a_ball_at_one_step_a_frame_keeps_its_strain_limit(tmp
     length = np.linalg.norm(pos[:, st.edges[:, 0]] - pos[:, st.edges[:, 1]], axis=2)
     assert (length / st.l0).max() <= 1.1 * 1.01
     assert np.linalg.norm(pos - [0.0, 0.0, 0.3], axis=2).min() >= 0.2 - 1e-6
+
+
+AUTO_BALL = """\
+shot: auto_ball
+fps: 24
+frames: {start: 1, end: 9}
+substeps: auto
+garments:
+  - name: sheet
+    grid: {size: [1, 1], resolution: [9, 9], origin: [-0.5, -0.5, 0.6]}
+    material:
+      density: 0.1
+      springs: {structural: {stiffness: 1000}, shear: {stiffness: 1000}, bend: {stiffness: 100}}
+colliders:
+  - {name: ball, type: sphere, center: [0, 0, 0.3], radius: 0.25, thickness: 0.008}
+outputs: [npz]
+"""
+
+
+@pytest.mark.parametrize("integrator", ["auto", "leapfrog"])
+def test_substeps_auto_with_a_collider_sizes_contact_for_the_steps_it_takes(tmp_path,
+                                                                          integrator):
+    """``substeps: auto`` and a collider: with the default integrator ``auto`` the build
+    crashed (KeyError 'auto' sizing the contact); with leapfrog the penalty was sized for a
+    whole frame, 5,000x too soft for the ~80 substeps taken, and the sheet lay on the bare
+    ball (0.2500 m from its centre), its 8 mm contact layer lost. Now sized for the step at
+    the stability limit: the sheet rests in the layer, as at fixed substeps (0.257 m)."""
+    cfg = tmp_path / "auto_ball.yaml"
+    cfg.write_text(AUTO_BALL.replace("substeps: auto", f"substeps: auto\nintegrator: {{name: "
+                                     f"{integrator}}}"))
+    report = run_shot(cfg, tmp_path / "out")
+    assert report["status"] == "ok"
+    pos = np.load(tmp_path / "out" / "auto_ball" / "auto_ball.npz")["positions"]
+    gap = np.linalg.norm(pos - [0.0, 0.0, 0.3], axis=2).min(axis=1) - 0.25
+    assert gap[5:9].min() > 0.5 * 0.008

@@ -262,7 +262,9 @@ def test_cloth_that_starts_inside_a_collider_is_a_warning_before_the_bake(tmp_pa
     warning says how many and how deep. Why it warns: the first step puts them back on the
     surface however short it is. As the step shrinks, the strain after it tends to that of
     the push alone (each inside vertex moved radially onto the sphere: 0.90), not to 0, so
-    no substep count avoids it. A ball clear of the sheet gives no warning."""
+    no substep count avoids it: so under leapfrog; backward Euler's strain limit runs again
+    on what the check moved and spreads some of it (0.52 after a 10 µs step), still five
+    times its 10 % limit. A ball clear of the sheet gives no warning."""
     from solvers.integrators import make_integrator
 
     path = tmp_path / "inside.yaml"
@@ -280,9 +282,10 @@ def test_cloth_that_starts_inside_a_collider_is_a_warning_before_the_bake(tmp_pa
     pushed[inside] = centre + radius * d[inside] / r[inside, None]
     push = model.max_strain(pushed)
     assert push > 0.85
-    for name in ("backward_euler", "leapfrog"):
-        s = make_integrator(name, model).step(model.initial_state(), 1e-5)
-        assert abs(model.max_strain(s.x) - push) < 1e-3 * push, name
+    s = make_integrator("leapfrog", model).step(model.initial_state(), 1e-5)
+    assert abs(model.max_strain(s.x) - push) < 1e-3 * push
+    s = make_integrator("backward_euler", model).step(model.initial_state(), 1e-5)
+    assert 0.4 < model.max_strain(s.x) < push
     path.write_text(INSIDE.format(z=0.2))
     assert not any("inside collider" in w for w in build_scene(load_config(path),
                                                                  str(path)).warnings)

@@ -39,6 +39,7 @@ from solvers.integrators import (
     Integrator,
     choose_integrator,
     make_integrator,
+    stability_steps,
 )
 from solvers.integrators.adaptive import SubstepController
 from solvers.integrators.xpbd import tethers_asked
@@ -552,8 +553,10 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
 
         free = np.ones(n, bool)
         free[pin_set.indices] = False
+        name, step = _contact_method(cfg, ClothModel(merged, mass, tuple(terms), pin_set))
         extra, projections, collider_infos = contact_setup(cfg, merged, mass, free, terms,
-                                                            source, meshes, colliders)
+                                                            source, meshes, colliders,
+                                                            integrator=name, step=step)
         terms.extend(extra)
     model = ClothModel(merged, mass, tuple(terms), pin_set, projections)
     warnings += list(dict.fromkeys(meshes.notes))
@@ -564,6 +567,24 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
             warnings.append(advice)
     return Scene(cfg, model, tuple(parts), wind, collider_infos, str(source),
                  tuple(warnings), up_axis, mpu, inside, push)
+
+
+def _contact_method(cfg: ShotConfig, cloth: ClothModel) -> tuple[str, float]:
+    """(the method, the step) contact is sized for: the config's at ``cfg.dt``; under
+    ``substeps: auto`` ``auto`` resolved on the cloth alone (contact adds nothing at rest)
+    and, for an explicit method, the step at its stability limit, which the controller
+    never exceeds (sized for the whole frame, leapfrog's penalty was 5,000x too soft and
+    the cloth lay on the bare surface, its contact layer lost)."""
+    name = cfg.integrator.name
+    if cfg.substeps != "auto":
+        return name, cfg.dt
+    frame = 1.0 / cfg.fps
+    if name == AUTO:
+        name, _ = choose_integrator(cloth, frame, cfg.integrator.tolerance_or_default)
+    cls = INTEGRATORS[name]
+    if cls.implicit or cls.stability_extent is None:
+        return name, frame
+    return name, frame / max(1.0, np.ceil(stability_steps(cloth, frame, name)))
 
 
 def _implicit_auto_advice(cfg: ShotConfig, model: ClothModel) -> str | None:

@@ -262,16 +262,21 @@ CONTACT_DAMPING_RATIO = 0.5
 
 def contact_setup(cfg: ShotConfig, mesh: TriMesh, mass: np.ndarray, free: np.ndarray,
                   terms_so_far=(), source: str = "<config>", meshes: MeshFiles | None = None,
-                  colliders: list[Collider] | None = None):
+                  colliders: list[Collider] | None = None, integrator: str | None = None,
+                  step: float | None = None):
     """(terms, projections, collider infos) for a shot with colliders or self-collision;
     ``terms_so_far`` are the cloth's own terms (their springs set the default stiffness).
     Mesh colliders are read through ``meshes``, the build's ``MeshFiles`` (a new one if
-    None), unless ``colliders`` (``make_colliders``) are given."""
-    h = cfg.dt
+    None), unless ``colliders`` (``make_colliders``) are given. ``integrator`` is the method
+    the shot runs (default its config's; ``auto`` must be resolved first) and ``step`` the
+    step the penalty and dampers are sized for (default ``cfg.dt``; under ``substeps: auto``
+    the build gives the step the controller will take)."""
+    h = cfg.dt if step is None else float(step)
+    name = cfg.integrator.name if integrator is None else integrator
     # projective dynamics folds contact into its step explicitly: it takes the explicit
     # methods' m/h² scale (the implicit one, m/h² + 10 Σ k_s, threw a sheet to 834 m)
-    explicit = (not INTEGRATORS[cfg.integrator.name].implicit
-                or getattr(INTEGRATORS[cfg.integrator.name], "explicit_contact", False))
+    explicit = (not INTEGRATORS[name].implicit
+                or getattr(INTEGRATORS[name], "explicit_contact", False))
     ct = cfg.contact
     n = len(mass)
     terms, projections, infos = [], [], []

@@ -39,11 +39,10 @@ IMPLICIT_STEP_COST = 400          # compiled leapfrog steps
 IMPLICIT_STEPS_AT_1CM = 1000      # backward-Euler steps a frame for a 1 cm tolerance
 
 
-def choose_integrator(model: ClothModel, frame_dt: float, tolerance: float) -> tuple[str, str]:
-    """The registered method that keeps ``tolerance`` (m) on ``model`` over frames of
-    ``frame_dt`` s at the least cost, and why: ``leapfrog`` (one compiled pass a step) while
-    the substeps its stability limit needs at the fastest mode cost less than the implicit
-    steps the tolerance needs, else ``backward_euler`` (unconditionally stable)."""
+def stability_steps(model: ClothModel, frame_dt: float, name: str = "leapfrog") -> float:
+    """About how many steps a frame of ``frame_dt`` s the explicit method ``name`` needs at
+    its stability limit on ``model`` at rest (the fastest mode, shrunk by its damping, at
+    ``substeps: auto``'s margin): what its controller will not go below."""
     import numpy as np
 
     from solvers.monitor import damped_extent, fastest_frequency, mode_damping
@@ -53,8 +52,16 @@ def choose_integrator(model: ClothModel, frame_dt: float, tolerance: float) -> t
     x = model.mesh.rest
     omega, mode = fastest_frequency(model, x)
     zeta = mode_damping(model, x, np.zeros_like(x), 0.0, mode, omega)
-    explicit = frame_dt * omega / (STABILITY_MARGIN * Leapfrog.stability_extent
-                                   * damped_extent(zeta))
+    return frame_dt * omega / (STABILITY_MARGIN * _registered(name).stability_extent
+                               * damped_extent(zeta))
+
+
+def choose_integrator(model: ClothModel, frame_dt: float, tolerance: float) -> tuple[str, str]:
+    """The registered method that keeps ``tolerance`` (m) on ``model`` over frames of
+    ``frame_dt`` s at the least cost, and why: ``leapfrog`` (one compiled pass a step) while
+    the substeps its stability limit needs at the fastest mode cost less than the implicit
+    steps the tolerance needs, else ``backward_euler`` (unconditionally stable)."""
+    explicit = stability_steps(model, frame_dt, "leapfrog")
     implicit_steps = IMPLICIT_STEPS_AT_1CM * (0.01 / tolerance)
     implicit = IMPLICIT_STEP_COST * implicit_steps
     cost = (f"about {implicit_steps:.0f} implicit steps a frame for {tolerance:g} m, each "
@@ -102,4 +109,5 @@ def options_for(name: str, options: Mapping[str, Any]) -> dict[str, Any]:
 __all__ = ["AUTO", "BDF2", "INTEGRATORS", "RK4", "BackwardEuler", "ExplicitEuler",
            "ImplicitEulerNewton", "ImplicitIntegrator", "Integrator", "Leapfrog", "Option",
            "Projective",
-           "SymplecticEuler", "Verlet", "choose_integrator", "make_integrator", "options_for"]
+           "SymplecticEuler", "Verlet", "choose_integrator", "make_integrator", "options_for",
+           "stability_steps"]
