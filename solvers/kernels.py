@@ -468,8 +468,10 @@ def _leapfrog_steps(x, v, a, ad, steps, h, nb, kl, ks, kd, with_d, inv_m, base, 
     from its own springs (``nb``/``kl``/``ks``/``kd``: per-vertex slots, padding slots point
     at the vertex itself with zero stiffness) and kicks and drifts it (``v½ ← v½ + h a``,
     ``x ← x + h v½``) into the other buffer; the last pass only half-kicks, so the frame ends
-    with the synchronized velocity. The dampers (springs' and air's) see the velocity half a
-    step old. ``ad`` carries the dampers' share of ``a``; ``est[k]`` is step k's local error
+    with the synchronized velocity. The springs' dampers see the velocity half a step old;
+    air drag (``drag``: b A/m per vertex, diagonal) is taken at the end velocity, solved
+    exactly (``a' = a(x', v½) / (1 + ½h drag)``), so that it adds no first-order error.
+    ``ad`` carries the springs' dampers' share of ``a``; ``est[k]`` is step k's local error
     estimate of the positions (m, RMS over the vertices): ``h²/6 |Δa|`` (the leading
     ``h³ x⁽³⁾/6``) plus ``h²/2 |Δa_d|`` (the dampers' half-step lag).
     """
@@ -532,12 +534,14 @@ def _leapfrog_steps(x, v, a, ad, steps, h, nb, kl, ks, kd, with_d, inv_m, base, 
                     f1 -= c * e1
                     f2 -= c * e2
             w = inv_m[i]
-            d0 = w * g0 - drag[i] * vi0
-            d1 = w * g1 - drag[i] * vi1
-            d2 = w * g2 - drag[i] * vi2
-            a0 = base[i, 0] + w * f0 + d0
-            a1 = base[i, 1] + w * f1 + d1
-            a2 = base[i, 2] + w * f2 + d2
+            d0 = w * g0
+            d1 = w * g1
+            d2 = w * g2
+            # air drag at the end velocity v' = v½ + ½h a' (solved: one division)
+            s = 1.0 / (1.0 + half * drag[i])
+            a0 = (base[i, 0] + w * f0 + d0 - drag[i] * vi0) * s
+            a1 = (base[i, 1] + w * f1 + d1 - drag[i] * vi1) * s
+            a2 = (base[i, 2] + w * f2 + d2 - drag[i] * vi2) * s
             err_a += ((a0 - a[i, 0]) ** 2 + (a1 - a[i, 1]) ** 2 + (a2 - a[i, 2]) ** 2)
             err_d += ((d0 - ad[i, 0]) ** 2 + (d1 - ad[i, 1]) ** 2 + (d2 - ad[i, 2]) ** 2)
             a[i, 0] = a0

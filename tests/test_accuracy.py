@@ -235,9 +235,12 @@ def test_compiled_leapfrog_frames_match_its_steps_and_resume_from_a_checkpoint()
 
 
 def test_leapfrog_is_second_order_without_dampers_and_first_order_with_them():
-    """Its declared order is 1: the dampers lag half a step. Undamped, it is velocity Verlet
-    (order 2); with the reference sheet's light damping the first-order term is so small that
-    its error at the stability limit equals Verlet's."""
+    """Its declared order is 1: the springs' dampers lag half a step. Undamped, it is
+    velocity Verlet (order 2); air drag, taken at the step's end velocity, keeps order 2
+    (taken half a step late it was first order and 60x the error: 0.79 mm from the truth at
+    1 mm asked on a soft sheet with drag, est. 0.11 mm; now 0.013 mm); with the reference
+    sheet's light damping the first-order term is so small that its error at the stability
+    limit equals Verlet's."""
     def slope(model, ns, t_end=0.25):
         ref_model = model
         ref = make_integrator("verlet", ref_model)
@@ -253,8 +256,10 @@ def test_leapfrog_is_second_order_without_dampers_and_first_order_with_them():
 
     undamped, _ = slope(hanging(5, kd=0.0), (400, 800, 1600))
     assert abs(undamped - 2.0) < 0.1
-    damped_order, _ = slope(hanging(5, kd=0.05, drag=2.0), (1600, 3200, 6400))
-    assert abs(damped_order - 1.0) < 0.2
+    dragged, _ = slope(hanging(5, kd=0.0, drag=2.0), (400, 800, 1600))
+    assert abs(dragged - 2.0) < 0.1
+    damped_order, _ = slope(hanging(5, kd=0.05), (1600, 3200, 6400))
+    assert abs(damped_order - 1.0) < 0.1
     truth = true_motion(hanging(9), FPS, 10)
     limit = stability_substeps(hanging(9), FPS)
     errors = [truth.errors(bake(hanging(9), name, truth.window, substeps=limit)[0])["worst"]

@@ -213,9 +213,11 @@ class Leapfrog(Integrator):
     """Leapfrog (Störmer–Verlet, kick–drift–kick) with the dampers half a step behind:
     ``v½ = v + ½h a``, ``x' = x + h v½``, ``a' = a(x', v½)``, ``v' = v½ + ½h a'``, and ``a'``
     carried into the next step (one evaluation a step). Without velocity-dependent forces
-    this is velocity Verlet exactly (second order, symplectic). The dampers (springs' ``k_d``,
-    air drag), seen at the half-step velocity, add an error term of first order, proportional
-    to the damping: the declared order is 1, which a damped oscillator shows; on lightly
+    this is velocity Verlet exactly (second order, symplectic). Air drag (per vertex, linear)
+    is taken at the end velocity ``v' = v½ + ½h a'``, solved exactly by one division, and
+    keeps the order 2. The other dampers (springs' ``k_d``, wind's relative velocity), seen
+    at the half-step velocity, add an error term of first order, proportional to the
+    damping: the declared order is 1, which a damped oscillator shows; on lightly
     damped cloth that term is far below the second-order one (the reference sheet: the same
     error as ``verlet`` at the same step, README, Accuracy). It is stable to the same step as
     the undamped method (a damper at the predicted ``v + h a``, without ``verlet``'s
@@ -228,8 +230,8 @@ class Leapfrog(Integrator):
     second evaluation a step for the dampers' share of the error estimate.
 
     ``error_estimate`` after a step: ``h²/6 · rms|a' - a|`` (the leading term of the
-    positions' local error) plus ``h²/2 · rms|a'_d - a_d|`` (the dampers' lag, ``a_d`` their
-    share of the acceleration), in m.
+    positions' local error) plus ``h²/2 · rms|a'_d - a_d|`` (the lagging dampers' share,
+    ``a_d`` their part of the acceleration), in m.
     """
 
     name, order = "leapfrog", 1
@@ -244,6 +246,7 @@ class Leapfrog(Integrator):
     def __init__(self, model, monitor=None, **options):
         super().__init__(model, monitor, **options)
         self._gather = _SpringGather.of(model)
+        self._drag = constant_accelerations(model)[1]   # air drag's rate b A_i / m_i, 1/s
         self._carry = None     # (a, a_d) at the state in self._last
         self._last = None
         self._pending = None
@@ -252,15 +255,17 @@ class Leapfrog(Integrator):
         last = self._last
         return last is not None and s.x is last.x and s.v is last.v
 
-    def _damper_share(self, x, v, t, a):
-        """The velocity-dependent part of ``a = a(x, v)`` (linear in v for the dampers)."""
-        return a - self._acc(x, np.zeros_like(v), t)
+    def _lagging_share(self, x, v, t, a):
+        """The part of ``a = a(x, v)`` that the step takes at the half-step velocity: the
+        velocity-dependent forces (linear in v) but air drag, which it takes at the step's
+        end velocity."""
+        return a - self._acc(x, np.zeros_like(v), t) + self._drag[:, None] * v
 
     def _opening(self, s):
         if self._continues(s):
             return self._carry
         a = self._acc(s.x, s.v, s.t)
-        return a, self._damper_share(s.x, s.v, s.t, a)
+        return a, self._lagging_share(s.x, s.v, s.t, a)
 
     def _step_impl(self, s, h):
         a, ad = self._opening(s)
@@ -268,8 +273,10 @@ class Leapfrog(Integrator):
         x = s.x + h * v_half
         t = s.t + h
         self.model.pins.apply(x, v_half, t)
-        a1 = self._acc(x, v_half, t)
-        ad1 = self._damper_share(x, v_half, t, a1)
+        raw = self._acc(x, v_half, t)
+        ad1 = self._lagging_share(x, v_half, t, raw)
+        # air drag at the end velocity v' = v½ + ½h a': a' = a(x', v½) / (1 + ½h b A/m)
+        a1 = raw / (1.0 + 0.5 * h * self._drag)[:, None]
         self.error_estimate = h * h * (float(np.sqrt(np.mean(np.sum((a1 - a) ** 2, 1)))) / 6.0
                                        + 0.5 * float(np.sqrt(np.mean(np.sum((ad1 - ad) ** 2,
                                                                              1)))))
@@ -297,7 +304,8 @@ class Leapfrog(Integrator):
         else:
             self.n_force_evals += 2
             a = g.acceleration(state.x, state.v)
-            ad = a - g.acceleration(state.x, np.zeros_like(state.v))
+            ad = (a - g.acceleration(state.x, np.zeros_like(state.v))
+                  + g.drag[:, None] * state.v)
         x, v = state.x.copy(), state.v.copy()
         est = np.zeros(n)
         kernels.leapfrog_steps(x, v, a, ad, n, float(h), *g.slots(), g.with_d, g.inv_m,
