@@ -134,6 +134,69 @@ def test_moduli_bending_rigidity_holds_for_a_flat_sheet(tmp_path):
     assert model.potential_energy(x) == pytest.approx(expected, rel=1e-3, abs=0)
 
 
+@pytest.mark.parametrize("resolution", [[6, 11], [11, 11], [11, 6]])
+def test_moduli_give_the_stretch_and_shear_moduli_on_cells_of_any_aspect(tmp_path,
+                                                                         resolution):
+    """Springs from moduli on a 1 x 0.4 m grid (cells 5x, 2.5x and 1.25x as wide as tall): a
+    small uniaxial stretch along either axis stores ½ stretch ε² A, a small shear ½ shear
+    γ² A (the lattice's plane moduli, exact on the whole grid: its boundary edges carry half
+    a row). The square-cell constants gave the 5x cells 0.385x the material's shear modulus
+    and 1.23x its stretch across the cells' length (the 2.5x cells 0.69x and 1.09x)."""
+    from pipeline.config.presets import PRESETS
+
+    p = tmp_path / "cells.yaml"
+    p.write_text(SMALL)
+    cfg = load_config(p, ["garments.0.material=cotton", "gravity=[0, 0, 0]",
+                          "garments.0.grid.size=[1.0, 0.4]",
+                          f"garments.0.grid.resolution={resolution}"])
+    model = build_scene(cfg).model
+    rest = model.mesh.rest
+    mod = PRESETS["cotton"]
+    area, eps = 0.4, 1e-5
+    for axis in (0, 1):
+        x = rest.copy()
+        x[:, axis] *= 1 + eps
+        assert model.potential_energy(x) == pytest.approx(0.5 * mod.stretch * eps**2 * area,
+                                                          rel=1e-3), axis
+    x = rest.copy()
+    x[:, 0] += eps * rest[:, 1]
+    assert model.potential_energy(x) == pytest.approx(0.5 * mod.shear * eps**2 * area,
+                                                      rel=1e-3)
+
+
+def test_springs_from_moduli_on_triangles_only_warn_of_their_shear(tmp_path):
+    """A mesh of triangles (no quads) has no shear springs: its edge springs shear at about
+    3/8 of what they give in stretch, the isotropic mean the warning quotes (cotton: 14x
+    its shear) and names the continuum model, which does not warn. This mesh, a grid with
+    one diagonal a cell, is sheared along its axes by the diagonals alone (k = (stretch -
+    shear)/2 each): C44 = (stretch - shear)/4 exactly, still 9x cotton's."""
+    from pipeline.config.presets import PRESETS
+
+    n = 6
+    lines = [f"v {i / (n - 1)} {j / (n - 1)} 0" for j in range(n) for i in range(n)]
+    for j in range(n - 1):
+        for i in range(n - 1):
+            a = j * n + i + 1
+            lines += [f"f {a} {a + 1} {a + n + 1}", f"f {a} {a + n + 1} {a + n}"]
+    (tmp_path / "tri.obj").write_text("\n".join(lines) + "\n")
+    p = tmp_path / "tri.yaml"
+    p.write_text(SMALL)
+    cfg = load_config(p, ["garments.0={name: tri, mesh: {path: tri.obj}, material: cotton}",
+                          "gravity=[0, 0, 0]"])
+    scene = build_scene(cfg, str(p))
+    (warning,) = [w for w in scene.warnings if "shear" in w]
+    mod = PRESETS["cotton"]
+    own = 0.375 * (mod.stretch - mod.shear)
+    assert f"{own / mod.shear:.0f}x the material's shear" in warning and "continuum" in warning
+    x = scene.model.mesh.rest.copy()
+    x[:, 0] += 1e-5 * x[:, 1]
+    shear = scene.model.potential_energy(x) / (0.5 * 1e-10)
+    assert shear == pytest.approx(0.25 * (mod.stretch - mod.shear), rel=1e-3)
+    cfg = load_config(p, ["garments.0={name: tri, mesh: {path: tri.obj}, "
+                          "material: {preset: cotton, model: continuum}}"])
+    assert not [w for w in build_scene(cfg, str(p)).warnings if "shear" in w]
+
+
 def test_reference_scene_hangs_below_its_pins(tmp_path):
     cfg = load_config(ROOT / "configs" / "hanging_sheet.yaml", ["outputs=[npz]"])
     res = run_shot(cfg, tmp_path)

@@ -380,28 +380,78 @@ def _unmapped_spring_constants(g: GarmentConfig, mesh: TriMesh, edges: dict[str,
                 out[name] = (np.full(k, s.stiffness), np.full(k, s.damping))
         return out
     mod = mat.moduli
-    tri_area = mesh.triangle_areas()
-    t = mesh.triangles
-    # area of the triangles incident to each structural edge
-    e_all = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
     n = mesh.n_vertices
+    x = mesh.rest
+    t = mesh.triangles
+    # each triangle's share of the structural edges it borders: A_t/l0² (stretch - shear
+    # (l0/w)²), w = 2 A_t / l0 the cell's width across the edge. On a grid of hx x hy cells
+    # (both diagonals shear springs of D² shear / (2 hx hy) each) this gives C11 = stretch and
+    # C44 = shear: k_x = (stretch - shear hx²/hy²) hy/hx; a square cell's is stretch - shear
+    e_all = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
+    a_t = np.tile(mesh.triangle_areas(), 3)
+    l2 = np.sum((x[e_all[:, 0]] - x[e_all[:, 1]]) ** 2, axis=1)
+    with_shear = len(edges["shear"]) > 0
+    share = mod.stretch - (mod.shear * l2**2 / (4.0 * a_t**2) if with_shear else mod.shear)
+    share = np.maximum(share, 0.05 * mod.stretch) * a_t / l2
     keys, inv = np.unique(e_all[:, 0] * n + e_all[:, 1], return_inverse=True)
-    inc_area = np.bincount(inv, np.tile(tri_area, 3))
+    edge_k = np.bincount(inv, share)
     for name in ("structural", "shear"):
         e = edges[name]
         if not len(e):
             continue
-        l0 = np.linalg.norm(mesh.rest[e[:, 0]] - mesh.rest[e[:, 1]], axis=1)
+        key = np.sort(e, axis=1)
+        key = key[:, 0] * n + key[:, 1]
         if name == "structural":
-            key = np.sort(e, axis=1)
-            pos = np.searchsorted(keys, key[:, 0] * n + key[:, 1])
-            scale = inc_area[np.clip(pos, 0, len(keys) - 1)] / l0**2
-            k = max(mod.stretch - mod.shear, 0.05 * mod.stretch) * scale
+            pos = np.clip(np.searchsorted(keys, key), 0, len(keys) - 1)
+            k = edge_k[pos]
         else:
-            k = np.full(len(e), mod.shear)
+            k = mod.shear * _quad_shear_scale(mesh, key, e)
         m_pair = 0.5 * (mass[e[:, 0]] + mass[e[:, 1]])
         out[name] = (k, mod.damping * 2.0 * np.sqrt(k * m_pair))
     return out
+
+
+TRIANGLE_SHEAR_WARNING = 2.0   # a spring mesh's own shear over the material's, warned above
+
+
+def _triangle_shear_warning(g: GarmentConfig, edges: dict[str, np.ndarray]) -> str | None:
+    """A warning for springs from moduli on a mesh with no quads (a pattern, a triangulated
+    OBJ): there are no shear springs, and a network of springs along the triangles' edges
+    shears as any spring network does, isotropically about 3/8 of what its springs give in
+    stretch, C44 ~ 3/8 (stretch - shear) (Cauchy's relation, the springs' directions
+    averaged), whatever the material's shear."""
+    mod = g.material.moduli
+    if mod is None or len(edges["shear"]) or not len(edges["structural"]):
+        return None
+    own = 0.375 * max(mod.stretch - mod.shear, 0.05 * mod.stretch)
+    if own <= TRIANGLE_SHEAR_WARNING * mod.shear:
+        return None
+    return (f"garment {g.name}: a mesh of triangles without quads has no shear springs; its "
+            f"edge springs shear at about {own:.3g} N/m, {own / mod.shear:.0f}x the material's "
+            f"shear ({mod.shear:g} N/m), so it drapes stiffer than the material: "
+            f"material.model: continuum gives the material's shear (or give the mesh quads)")
+
+
+def _quad_shear_scale(mesh: TriMesh, key: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """Each shear spring's stiffness over the material's shear modulus: ``D² / (2 A)``, D its
+    rest length and A the area of the quad it is a diagonal of (1 on a square cell, where
+    the two diagonals carry C44 = shear)."""
+    n = mesh.n_vertices
+    x = mesh.rest
+    q = mesh.quads
+    d = x[e[:, 0]] - x[e[:, 1]]
+    if not len(q):
+        return np.ones(len(e))
+    area = 0.5 * np.linalg.norm(np.cross(x[q[:, 2]] - x[q[:, 0]], x[q[:, 3]] - x[q[:, 1]]),
+                                axis=1)
+    diag = np.sort(np.concatenate([q[:, [0, 2]], q[:, [1, 3]]]), axis=1)
+    dkey = diag[:, 0] * n + diag[:, 1]
+    order = np.argsort(dkey, kind="stable")
+    pos = np.clip(np.searchsorted(dkey[order], key), 0, len(dkey) - 1)
+    found = dkey[order][pos] == key
+    a = np.tile(area, 2)[order][pos]
+    return np.where(found & (a > 0), np.sum(d * d, axis=1) / (2.0 * np.where(a > 0, a, 1.0)),
+                    1.0)
 
 
 def _moduli_bending(g: GarmentConfig, src: GarmentSource, offset: int) -> list[ForceTerm]:
@@ -510,6 +560,9 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
             for name, (k, kd) in _spring_constants(g, src, edges, mass).items():
                 springs[name].append((edges[name] + offset, k, kd))
             continuum.extend(_moduli_bending(g, src, offset))
+            warning = _triangle_shear_warning(g, edges)
+            if warning:
+                warnings.append(warning)
         tethers += _sewing(g, src, offset, n_total)
         parts.append(GarmentPart(g.name, offset, mesh, pinned, src.loaded, src.selectable))
         rests.append(mesh.rest)
