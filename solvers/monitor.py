@@ -22,7 +22,8 @@ class DivergenceError(RuntimeError):
         on undamped springs).
     advice : one sentence for the user.
     cause : None where the step is to blame, else what is (``"starts_inside"``: cloth that
-        starts inside a collider, which no step helps).
+        starts inside a collider, ``"pins"``: pins pulled farther apart than the cloth
+        between them can stretch; no step helps either).
     """
 
     def __init__(self, step: int, time: float, kind: str, reason: str, max_strain: float,
@@ -67,6 +68,42 @@ def stiffness_bounds(model: ClothModel) -> tuple[float, float]:
     return float(w2[i]), float(gamma[i])
 
 
+PIN_SAMPLE = 200   # pinned vertices compared pairwise at most (evenly chosen)
+
+
+def pins_pulled_apart(model: ClothModel, t: float, max_strain: float):
+    """Two pinned vertices farther apart at time ``t`` than ``1 + max_strain / 2`` times the
+    shortest rest path between them along the mesh's edges, the farthest so, as ``(i, j,
+    distance, path)``; None if there are none. The cloth between them must then stretch by
+    half the monitor's limit on average whatever the step, and more where it is pulled: the
+    pins' motion is to blame (as cloth that starts inside a collider is, where pushing it
+    out alone strains it by half the limit)."""
+    idx = np.asarray(model.pins.indices, np.int64)
+    if len(idx) < 2:
+        return None
+    at = model.pins.positions(t)
+    if len(idx) > PIN_SAMPLE:
+        chosen = np.linspace(0, len(idx) - 1, PIN_SAMPLE).astype(np.int64)
+        idx, at = idx[chosen], at[chosen]
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    t = model.mesh.triangles
+    e = np.unique(np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), 1),
+                  axis=0)
+    rest = model.mesh.rest
+    length = np.linalg.norm(rest[e[:, 0]] - rest[e[:, 1]], axis=1)
+    graph = coo_matrix((length, (e[:, 0], e[:, 1])), shape=(model.n, model.n)).tocsr()
+    path = dijkstra(graph, directed=False, indices=idx)[:, idx]
+    d = np.linalg.norm(at[:, None] - at[None], axis=2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(np.isfinite(path) & (path > 0), d / path, 0.0)
+    a, b = np.unravel_index(np.argmax(ratio), ratio.shape)
+    if ratio[a, b] <= 1.0 + 0.5 * max_strain:
+        return None
+    return int(idx[a]), int(idx[b]), float(d[a, b]), float(path[a, b])
+
+
 class StabilityMonitor:
     """Checks a state after a step: finite numbers, structural strain below ``max_strain``,
     kinetic energy below ``½ M max_speed²``.
@@ -96,11 +133,20 @@ class StabilityMonitor:
         if reason is None:
             return
         suggested, advice = integrator.suggest_step(dt)
+        cause = None
+        pulled = pins_pulled_apart(model, state.t, self.max_strain)
+        if pulled is not None:
+            # a smaller step cannot help: the cloth is stretched by where its pins are
+            i, j, d, path = pulled
+            suggested, cause = None, "pins"
+            advice = (f"the pins pull the cloth apart: pinned vertices {i} and {j} are "
+                      f"{d:.3g} m apart, {d / path:.3g}x the {path:.3g} m of cloth between "
+                      f"them, so no step holds it; check the pins' motion")
         raise DivergenceError(step, state.t, reason, {
             "nan": "positions or velocities are not finite",
             "strain": f"strain {strain:.3g} beyond the limit {self.max_strain:.3g}",
             "energy": f"kinetic energy beyond {self.energy_limit:.3g} J",
-        }[reason], strain, dt, suggested, advice)
+        }[reason], strain, dt, suggested, advice, cause)
 
 
 def fastest_frequency(model: ClothModel, x: np.ndarray, t: float = 0.0,

@@ -239,6 +239,34 @@ def test_newton_solves_implicit_euler():
     np.testing.assert_allclose(new.x, s.x + h * v_solve, rtol=0, atol=1e-14)  # x' = x + h v'
 
 
+def test_newton_tolerance_is_relative_to_the_balancing_terms_and_reported():
+    """Converged means |g_F| <= tol (|M Δv|_F + Σ |h f_term|_F) at the last iterate (not
+    relative to the largest residual seen in the step, which one large intermediate
+    residual inflated), and ``last_residual`` is that ratio (it was the last linear solve's
+    residual). Tolerance 0 runs exactly max_newton_iterations and is not "unconverged"."""
+    model = pinned_sheet()
+    s = perturbed(model, dx=0.03, dv=0.5, seed=6)
+    h = 0.02
+    integ = make_integrator("implicit_euler_newton", model, newton_tolerance=1e-6)
+    new = integ.step(s, h)
+    v_solve = new.v.copy()
+    idx = model.pins.indices
+    v_solve[idx] = (new.x[idx] - s.x[idx]) / h
+    free = model.free
+    inertia = model.mass[:, None] * (v_solve - s.v)
+    hf = [h * t.forces(new.x, v_solve, new.t) for t in model.terms]
+    g = inertia - sum(hf)
+    scale = np.linalg.norm(inertia[free]) + sum(np.linalg.norm(f[free]) for f in hf)
+    ratio = np.linalg.norm(g[free]) / scale
+    assert integ.n_unconverged == 0 and ratio <= 1e-6
+    assert integ.last_residual == pytest.approx(ratio, rel=1e-6, abs=1e-15)
+    fixed = make_integrator("implicit_euler_newton", model, newton_tolerance=0.0,
+                            max_newton_iterations=3)
+    for _ in range(2):
+        fixed.step(s, h)
+    assert fixed.n_newton == 6 and fixed.n_unconverged == 0
+
+
 # ------------------------------------------------------ energy and momentum
 
 def _energy_run(name, n_steps=10_000):

@@ -231,6 +231,37 @@ def test_diverged_shot_exits_nonzero_with_diagnostic_and_no_cache(small, tmp_pat
     assert not (out / "small" / "small.npz").exists()
 
 
+@pytest.mark.parametrize("substeps", ["1", "auto"])
+def test_pins_pulled_apart_are_blamed_not_the_step(tmp_path, substeps):
+    """A corner pin pulled 3 m away from the other over 2 s stretches the 1 m of cloth
+    between them past the monitor's limit (100 %) whatever the step: the diagnostic names
+    the two pins and the ratio and suggests no step (it suggested a quarter step), and
+    substeps: auto does not redo the frame with more substeps (it doubled them up to its
+    cap, 79 s). Pins are blamed where they force half the limit on average (1.5x the cloth
+    between them), not below."""
+    text = sheet_shot("pulled", 9, end=48, integrator="leapfrog" if substeps == "auto"
+                      else "backward_euler").replace(
+        "      - corner: [x_max, y_min]\n",
+        "      - corner: [x_max, y_min]\n        motion: {translate: {keys: [[1, [0, 0, 0]], "
+        "[48, [3, 0, 0]]], interpolation: linear}}\n") + f"substeps: {substeps}\n"
+    path = tmp_path / "pulled.yaml"
+    path.write_text(text)
+    run_shot(load_config(path), tmp_path / "out")
+    result = json.loads((tmp_path / "out" / "pulled" / "report.json").read_text())
+    d = result["divergence"]
+    assert result["status"] == "diverged" and d["cause"] == "pins" and d["suggested_dt"] is None
+    assert "pinned vertices 0 and 8 are" in d["advice"] and "check the pins' motion" in d["advice"]
+    ratio = float(d["advice"].split(" apart, ")[1].split("x the ")[0])
+    assert 1.5 < ratio < 2.5
+    assert not any("redone at" in w for w in result["warnings"])
+    from solvers.monitor import pins_pulled_apart
+
+    model = build_scene(load_config(path)).model
+    # the pin is 1 + 3 (t fps) / 47 m from the other at t: 1.49x at 0.318 s, 1.54x at 0.352 s
+    assert pins_pulled_apart(model, 0.318, 1.0) is None
+    assert pins_pulled_apart(model, 0.352, 1.0)[:2] == (0, 8)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
 def test_interrupted_run_leaves_no_final_file(tmp_path, sig):
     cfg = tmp_path / "long.yaml"

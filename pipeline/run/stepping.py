@@ -163,7 +163,10 @@ def step_frames(integ: Integrator, state: State, h: float, frames: Iterable[int]
                 else:
                     new = _frame(integ, state, step, n, work)
             except DivergenceError as exc:
-                if controller is not None and not controller.diverged(frame, n, str(exc.kind)):
+                # a divergence with a cause other than the step (pins pulled apart) is
+                # not redone with more substeps: no step helps
+                if (controller is not None and exc.cause is None
+                        and not controller.diverged(frame, n, str(exc.kind))):
                     continue
                 exc.frame = frame
                 return Stepped(state, done, seconds + work.seconds, exc)

@@ -267,8 +267,11 @@ class ImplicitEulerNewton(ImplicitIntegrator):
     (U the potential energy, R the Rayleigh dissipation of springs and drag, f_w the forces
     with neither, such as wind, lagged at the current iterate). Φ's gradient is g up to the
     dependence of the damping directions on x, so where the Newton direction is not a descent
-    direction of Φ the full step is taken. Converged when ``|g_F| <= newton_tolerance · max|g_F|``
-    (relative to the largest residual seen in the step) or when the update is below round-off.
+    direction of Φ the full step is taken. Converged when ``|g_F| <= newton_tolerance · S``,
+    ``S = |M (v' - v)|_F + Σ_terms |h f_term|_F`` the size of the terms whose balance g is
+    (F the free rows), or when the update is below round-off; with ``newton_tolerance`` 0 it
+    runs ``max_newton_iterations`` and that is not counted as unconverged. ``last_residual``
+    is the step's final ``|g_F| / S``.
     """
 
     name, order = "implicit_euler_newton", 1
@@ -276,16 +279,26 @@ class ImplicitEulerNewton(ImplicitIntegrator):
     options = declare(
         *ImplicitIntegrator.options.values(),
         Option("newton_tolerance", float, "dimensionless", 1e-6,
-               "Newton stops once the residual norm is below this fraction of the largest "
-               "residual of the step; 0 runs max_newton_iterations (or to round-off).",
+               "Newton stops once the residual norm is below this fraction of the size of "
+               "the terms it balances (|M dv| + the sum of |h f| over the force terms); 0 "
+               "runs max_newton_iterations (or to round-off).",
                minimum=0.0),
         Option("max_newton_iterations", int, "count", 50, "Newton iteration cap per step.",
                minimum=1))
 
     def _residual(self, x, v, t, h, v_new):
+        """``g(v')`` and its scale ``S`` (see the class)."""
         self.n_force_evals += 1
         x_new = x + h * v_new
-        return self.model.mass[:, None] * (v_new - v) - h * self.model.forces(x_new, v_new, t + h)
+        free = self.model.free
+        inertia = self.model.mass[:, None] * (v_new - v)
+        g = inertia.copy()
+        scale = float(np.linalg.norm(inertia[free]))
+        for term in self.model.terms:
+            hf = h * term.forces(x_new, v_new, t + h)
+            g -= hf
+            scale += float(np.linalg.norm(hf[free]))
+        return g, scale
 
     def _merit(self, x, v, h, v_new, t_new, f_lag):
         m = self.model
@@ -311,14 +324,13 @@ class ImplicitEulerNewton(ImplicitIntegrator):
         if len(m.pins):
             v_new[m.pins.indices] = self._pinned_velocity(x, t_new, h)
         fdof = self.model.free
-        g = self._residual(x, v, t, h, v_new)
-        g0 = np.linalg.norm(g[fdof])
+        g, g_scale = self._residual(x, v, t, h, v_new)
+        g_norm = np.linalg.norm(g[fdof])
         tol = self.opts["newton_tolerance"]
         iters = 0
-        converged = g0 == 0.0
-        # relative to the largest residual of the step: a step from rest starts from a tiny
-        # residual (h m g) while the intermediate ones are orders of magnitude larger
-        g_scale = g0
+        # relative to the size of the terms that balance (not to the residual seen so far:
+        # one large intermediate residual made any later one pass)
+        converged = g_norm == 0.0
         lin_iters = 0
         while not converged and iters < self.opts["max_newton_iterations"]:
             iters += 1
@@ -340,13 +352,13 @@ class ImplicitEulerNewton(ImplicitIntegrator):
                 else:
                     alpha = 1.0
             v_new = v_new + alpha * delta
-            g = self._residual(x, v, t, h, v_new)
+            g, g_scale = self._residual(x, v, t, h, v_new)
             small_update = alpha * np.max(np.abs(delta)) <= 1e-14 * (1.0 + np.max(np.abs(v_new)))
             g_norm = np.linalg.norm(g[fdof])
-            g_scale = max(g_scale, g_norm)
             converged = g_norm <= tol * g_scale or small_update
         self.n_newton += iters
-        if not converged:
+        if not converged and tol > 0:
             self.n_unconverged += 1
         self.last_iterations = lin_iters
+        self.last_residual = float(g_norm / g_scale) if g_scale > 0 else 0.0
         return State(x + h * v_new, v_new, t_new)
