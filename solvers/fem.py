@@ -196,11 +196,8 @@ class Membrane(ForceTerm):
             # [d1 d2] = [T_u T_v] [du1 du2]: T_u is the first column of [d1 d2] [du1 du2]⁻¹
             t_u = (d1 * du2[:, 1:2] - d2 * du1[:, 1:2]) / np.where(ok, det, 1.0)[:, None]
             axis[ok] = t_u[ok]
-        axis -= np.einsum("ij,ij->i", axis, normal)[:, None] * normal
-        length = np.linalg.norm(axis, axis=1)
-        bad = length <= 1e-9 * np.sqrt(np.einsum("ij,ij->i", d1, d1))
-        axis[bad], length[bad] = d1[bad], np.linalg.norm(d1[bad], axis=1)
-        e1 = axis / length[:, None]
+        axis = self._in_plane(axis, normal, ~ok if uvs is not None else None)
+        e1 = axis / np.linalg.norm(axis, axis=1)[:, None]
         e2 = np.cross(normal, e1)
         E12 = np.stack([e1, e2], axis=1)                       # (m, 2, 3)
         Dm = np.einsum("mki,mci->mkc", E12, np.stack([d1, d2], axis=1))
@@ -214,6 +211,33 @@ class Membrane(ForceTerm):
         self._B_t_scaled = self._B_t * np.sqrt(self.area)
         self.pattern_x = _element_pattern(self.tris)
         self.pattern_v = self.pattern_x if self.beta > 0 else None
+
+    FACING = 0.1   # a warp direction whose in-plane part is below this is facing the triangle
+
+    def _in_plane(self, axis, normal, fallback):
+        """``axis`` (m, 3) projected into each triangle's plane. Where a triangle has no UVs
+        (``fallback``: those rows, or all where None) and faces ``warp_direction`` (its
+        in-plane part under ``FACING`` of it), the next world axis after it that does not
+        (x, y, z in turn), so that a flat panel facing it still has one warp throughout
+        (it took each triangle's first edge: a warp turning from triangle to triangle).
+        ``warp_fallbacks`` counts those triangles."""
+        m = len(axis)
+        fallback = np.ones(m, bool) if fallback is None else fallback
+        norm0 = np.linalg.norm(axis, axis=1)
+        out = axis - np.einsum("ij,ij->i", axis, normal)[:, None] * normal
+        facing = fallback & (np.linalg.norm(out, axis=1) < self.FACING * norm0)
+        self.warp_fallbacks = int(facing.sum())
+        for k in (0, 1, 2):
+            if not facing.any():
+                break
+            e = np.zeros(3)
+            e[k] = 1.0
+            trial = e - (normal[facing] @ e)[:, None] * normal[facing]
+            take = np.linalg.norm(trial, axis=1) >= 0.5
+            rows = np.flatnonzero(facing)[take]
+            out[rows] = trial[take]
+            facing[rows] = False
+        return out
 
     # kinematics -------------------------------------------------------------------------
     def deformation_gradient(self, x: np.ndarray) -> np.ndarray:

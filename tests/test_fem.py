@@ -253,6 +253,27 @@ def test_warp_follows_uvs():
     assert stiff_x.energy(x) == pytest.approx(100.0 * stiff_y.energy(x), rel=1e-12)
 
 
+def test_a_panel_facing_the_warp_direction_has_one_warp():
+    """Without UVs the warp is ``warp_direction`` (x) in each triangle's plane; a panel in
+    the y-z plane faces it, and every triangle takes the next world axis, y: stretched along
+    y it stores the warp's ½ C11 ε² A, along z the weft's (the first-edge fallback turned
+    the warp from triangle to triangle: stretch along y gave 0.63x the warp's energy, along
+    z 13x the weft's)."""
+    mesh = grid((1.0, 1.0), (4, 4))
+    rest = mesh.rest[:, [2, 0, 1]]          # the grid's x, y onto y, z: the panel faces x
+    warp, weft, eps = 1000.0, 10.0, 1e-4
+    t = Membrane(mesh.triangles, rest, warp, weft, 5.0)
+    assert t.warp_fallbacks == len(mesh.triangles)
+    for axis, modulus in ((1, warp), (2, weft)):
+        x = rest.copy()
+        x[:, axis] *= 1 + eps
+        # Green strain of a stretch 1 + ε: ε + ε²/2
+        e = eps + 0.5 * eps**2
+        assert t.energy(x) == pytest.approx(0.5 * modulus * e**2, rel=1e-9), axis
+    # a panel the warp direction lies in is left as it was
+    assert Membrane(mesh.triangles, mesh.rest, warp, weft, 5.0).warp_fallbacks == 0
+
+
 def test_dihedral_angle_of_a_hinge():
     # edge along x; wings at +y (flat) and folded up by 0.7 rad out of the plane
     a = 0.7

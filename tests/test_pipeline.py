@@ -197,6 +197,25 @@ def test_springs_from_moduli_on_triangles_only_warn_of_their_shear(tmp_path):
     assert not [w for w in build_scene(cfg, str(p)).warnings if "shear" in w]
 
 
+def test_an_anisotropic_panel_without_uvs_facing_x_is_a_warning(tmp_path):
+    """A continuum panel in the y-z plane with no UVs: its warp cannot be x; it is y, which
+    the build says (an isotropic material needs no warp and gets no warning)."""
+    n = 4
+    lines = [f"v 0 {i / (n - 1)} {j / (n - 1)}" for j in range(n) for i in range(n)]
+    lines += [f"f {a} {a + 1} {a + n + 1} {a + n}" for j in range(n - 1) for i in range(n - 1)
+              for a in [j * n + i + 1]]
+    (tmp_path / "panel.obj").write_text("\n".join(lines) + "\n")
+    p = tmp_path / "panel.yaml"
+    p.write_text(SMALL)
+    garment = ("garments.0={name: panel, mesh: {path: panel.obj}, material: {preset: cotton, "
+               "model: continuum%s}}")
+    cfg = load_config(p, [garment % ", continuum: {warp: 4000, weft: 1000}"])
+    (warning,) = [w for w in build_scene(cfg, str(p)).warnings if "UVs" in w]
+    assert warning.startswith("garment panel: 18 triangles have no UVs and face the x axis")
+    cfg = load_config(p, [garment % ""])
+    assert not [w for w in build_scene(cfg, str(p)).warnings if "UVs" in w]
+
+
 def test_reference_scene_hangs_below_its_pins(tmp_path):
     cfg = load_config(ROOT / "configs" / "hanging_sheet.yaml", ["outputs=[npz]"])
     res = run_shot(cfg, tmp_path)

@@ -483,6 +483,18 @@ def _continuum(g: GarmentConfig, src: GarmentSource, offset: int) -> list[ForceT
     return continuum_terms(src.mesh, **params, offset=offset, **scales)
 
 
+def _warp_warning(g: GarmentConfig, terms: list[ForceTerm]) -> str | None:
+    """A warning where an anisotropic membrane's triangles have no UVs and face the x axis
+    (the default warp direction): their warp is along the next world axis instead."""
+    params = (g.material.continuum or ContinuumConfig()).parameters(g.material.moduli)
+    facing = sum(getattr(t, "warp_fallbacks", 0) for t in terms)
+    if not facing or params["warp"] == params["weft"]:
+        return None
+    return (f"garment {g.name}: {facing} triangles have no UVs and face the x axis, the warp "
+            f"direction without UVs; their warp is along y (or z): give the mesh UVs to "
+            f"orient the weave")
+
+
 def _cache_frame(cfg: ShotConfig, sources: list[GarmentSource]) -> tuple[str, float, list[str]]:
     """(up axis, m per unit, warnings) of the caches: those of the garments' mesh files when
     they agree (a cache then applies to the artist's mesh unchanged); metres, z up for grids
@@ -554,7 +566,11 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
                 pinned = np.union1d(pinned, idx)
             attach.append((idx + offset, att))
         if g.material.model == "continuum":
-            continuum.extend(_continuum(g, src, offset))
+            own = _continuum(g, src, offset)
+            continuum.extend(own)
+            warning = _warp_warning(g, own)
+            if warning:
+                warnings.append(warning)
         else:
             edges = mesh_springs(mesh)
             for name, (k, kd) in _spring_constants(g, src, edges, mass).items():
