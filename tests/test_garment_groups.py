@@ -169,14 +169,15 @@ def test_membrane_maps_scale_stretch_and_shear_per_triangle():
 
 @pytest.mark.parametrize("entry, material_extra, sewing, key, listed", [
     ("group: waistband", "", "", "garments.0.pins.0.group",
-     "no vertex group 'waistband' in the garment's mesh (the mesh has: hem, top)"),
+     "no vertex group 'waistband' in the garment's mesh "
+     "(the mesh has: hem, pin_weight, stiff, top)"),
     ("{group: top, weights: pinw, stiffness: 10.0}", "", "", "garments.0.pins.0.weights",
      "no weight map 'pinw' in the garment's mesh (the mesh has: pin_weight, stiff)"),
     ("group: top", "      maps: {bend: softness}\n", "", "garments.0.material.maps.bend",
      "no weight map 'softness' in the garment's mesh (the mesh has: pin_weight, stiff)"),
     ("group: top", "", "    sewing: {seams: [{groups: [top, side]}]}\n",
      "garments.0.sewing.seams.0.groups.1",
-     "no vertex group 'side' in the garment's mesh (the mesh has: hem, top)"),
+     "no vertex group 'side' in the garment's mesh (the mesh has: hem, pin_weight, stiff, top)"),
 ])
 def test_names_the_mesh_lacks_are_config_errors(tmp_path, entry, material_extra, sewing,
                                                 key, listed):
