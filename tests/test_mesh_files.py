@@ -204,6 +204,43 @@ def test_obj_materials_come_back_on_their_faces(tmp_path):
         {"Red Silk": [1], "lining": [2]}
 
 
+def test_a_material_bound_to_the_usd_mesh_is_bound_in_the_cache(tmp_path):
+    """Blender binds a one-material mesh at the mesh prim: the faces no bound subset covers
+    become a materialBind face set bound to that material, so the cache binds them as the
+    artist did (it dropped the binding: the cached skirt came back without its Denim)."""
+    pytest.importorskip("pxr")
+    from pxr import Usd, UsdGeom, UsdShade
+
+    path = tmp_path / "m.usda"
+    _usd(path)
+    stage = Usd.Stage.Open(str(path))
+    cloth = stage.GetPrimAtPath("/Cloth")
+    denim = UsdShade.Material.Define(stage, "/Looks/Denim")
+    UsdShade.MaterialBindingAPI.Apply(cloth).Bind(denim)
+    stage.GetRootLayer().Save()
+    loaded = load_mesh(path)
+    assert {n: (list(fs.faces), fs.family, fs.material) for n, fs in loaded.face_sets.items()} \
+        == {"Denim": ([0, 1], "materialBind", "/Looks/Denim")}
+    # a bound subset keeps its faces: the mesh's material takes the others
+    velvet = UsdShade.Material.Define(stage, "/Looks/Velvet")
+    trim = UsdGeom.Subset.CreateGeomSubset(UsdGeom.Mesh(cloth), "trim", UsdGeom.Tokens.face,
+                                           [1], "materialBind")
+    UsdShade.MaterialBindingAPI.Apply(trim.GetPrim()).Bind(velvet)
+    stage.GetRootLayer().Save()
+    sets = load_mesh(path).face_sets
+    assert list(sets["Denim"].faces) == [0] and list(sets["trim"].faces) == [1]
+    report = run_shot(shot(tmp_path, "m.usda", pin="group: trim", outputs="[usd]"),
+                      tmp_path / "out")
+    assert report["status"] == "ok"
+    out = Usd.Stage.Open(str(tmp_path / "out" / "files" / "files.usdc"))
+    mesh = UsdGeom.Mesh(out.GetPrimAtPath("/files/cloth"))
+    bound = {str(UsdShade.MaterialBindingAPI(s.GetPrim()).GetDirectBindingRel().GetTargets()[0]):
+             list(s.GetIndicesAttr().Get())
+             for s in UsdGeom.Subset.GetGeomSubsets(mesh, UsdGeom.Tokens.face, "materialBind")}
+    assert bound == {"/Looks/Denim": [0], "/Looks/Velvet": [1]}
+    assert UsdGeom.Subset.GetFamilyType(mesh, "materialBind") == UsdGeom.Tokens.nonOverlapping
+
+
 def test_usd_face_subsets_keep_their_family_and_material_binding(tmp_path):
     """A USD mesh with a ``materialBind`` face subset bound to ``/Looks/Velvet`` and a face
     subset of another family: the cache keeps both as face subsets with the artist's face

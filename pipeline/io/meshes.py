@@ -399,6 +399,7 @@ def _read_usd(path: Path, prim_path: str | None) -> _Raw:
                                       or [np.zeros(0, np.int64)])
         name = sub.GetCustomDataByKey("muslin:group") or sub.GetName()
         raw.groups[str(name)] = np.unique(elements)
+    _mesh_binding(raw, prim, len(counts))
     for primvar in UsdGeom.PrimvarsAPI(prim).GetPrimvars():
         type_name = str(primvar.GetTypeName())
         interp = primvar.GetInterpolation()
@@ -422,6 +423,27 @@ def _read_usd(path: Path, prim_path: str | None) -> _Raw:
     if stage.HasAuthoredMetadata(UsdGeom.Tokens.upAxis):
         raw.up_axis = "Y" if UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.y else "Z"
     return raw
+
+
+def _mesh_binding(raw: _Raw, prim, n_faces: int) -> None:
+    """A material bound to the mesh prim itself (as Blender binds a one-material mesh) as a
+    ``materialBind`` face set of the faces no bound subset of that family covers, named
+    after the material prim, so that the cache binds them to it as the artist did (the
+    binding was dropped)."""
+    from pxr import Sdf, UsdShade
+
+    targets = UsdShade.MaterialBindingAPI(prim).GetDirectBindingRel().GetTargets()
+    if not targets:
+        return
+    covered = [fs.faces for fs in raw.face_sets.values()
+               if fs.family == "materialBind" and fs.material]
+    rest = np.setdiff1d(np.arange(n_faces), np.concatenate(covered) if covered else [])
+    if not len(rest):
+        return
+    name = Sdf.Path(str(targets[0])).name or "material"
+    while name in raw.face_sets:
+        name += "_mesh"
+    raw.face_sets[name] = FaceSet(rest.astype(np.int64), "materialBind", str(targets[0]))
 
 
 def _usd_uvs(mesh, time, n_points: int, indices: np.ndarray):
