@@ -142,6 +142,23 @@ def test_dask_cluster_matches_local_pool(shots, tmp_path):
         (tmp_path / "pool/good/good.npz").read_bytes()
 
 
+def test_an_unreachable_dask_scheduler_is_an_error_before_any_shot(shots, tmp_path,
+                                                                  monkeypatch):
+    """Nothing listens at the address: the batch stops before baking with a message naming
+    the address and what to give instead, and writes no report or shot folder."""
+    pytest.importorskip("distributed")
+    from pipeline.run import batch
+
+    monkeypatch.setattr(batch, "SCHEDULER_TIMEOUT", 1)
+    out = tmp_path / "out"
+    r = CliRunner().invoke(main, ["batch", str(shots / "good.yaml"), "--scheduler",
+                                  "tcp://127.0.0.1:1", "--out", str(out)])
+    assert r.exit_code not in (0, 1), r.output
+    assert "cannot connect to the Dask scheduler 'tcp://127.0.0.1:1'" in r.output
+    assert "or 'local'" in r.output
+    assert not (out / "batch_report.json").exists() and not (out / "good").exists()
+
+
 def test_dask_local_cluster_sets_thread_env(shots, tmp_path):
     pytest.importorskip("distributed")
     report = run_batch([str(shots / "good.yaml")], tmp_path, jobs=1, scheduler="local")
