@@ -167,17 +167,41 @@ def test_membrane_maps_scale_stretch_and_shear_per_triangle():
     assert both.energy(y) == pytest.approx(want, rel=1e-10)
 
 
+def test_a_weight_map_serves_as_the_group_of_its_weighted_vertices(tmp_path):
+    """Blender writes a vertex group to USD as a float vertex primvar of weights, no subset:
+    ``group: pin_weight`` takes the vertices it weighs above 0 (it was "no vertex group"),
+    and says so where some weigh less than 1 (pinned fully: ``weights:`` pins them softly).
+    A map of other values (a 0.5-2 stiffness map) is no group; the mesh's groups and the
+    cache are as before (no subset is added for a map)."""
+    w = np.zeros(N * N)
+    w[[0, 1, 5]] = [1.0, 0.4, 1.0]
+    _usd_sheet(tmp_path / "sheet.usda", w, np.linspace(0.5, 2.0, N * N))
+    path = _sheet_config(tmp_path, "group: pin_weight")
+    scene = build_scene(load_config(path), str(path))
+    np.testing.assert_array_equal(np.sort(scene.model.pins.indices), [0, 1, 5])
+    (note,) = [x for x in scene.warnings if "pin_weight" in x]
+    assert "1 of its 3 vertices weigh less than 1" in note and "weights: pin_weight" in note
+    path = _sheet_config(tmp_path, "{group: pin_weight, weights: pin_weight, stiffness: 50.0}")
+    assert not [x for x in build_scene(load_config(path), str(path)).warnings
+                if "pin_weight" in x]
+    path = _sheet_config(tmp_path, "group: stiff")
+    with pytest.raises(ConfigError, match=r"no vertex group 'stiff' .*\(the mesh has: hem, "
+                                          r"pin_weight \(weights\), top\)"):
+        build_scene(load_config(path), str(path))
+
+
 @pytest.mark.parametrize("entry, material_extra, sewing, key, listed", [
     ("group: waistband", "", "", "garments.0.pins.0.group",
      "no vertex group 'waistband' in the garment's mesh "
-     "(the mesh has: hem, pin_weight, stiff, top)"),
+     "(the mesh has: hem, pin_weight (weights), stiff (weights), top)"),
     ("{group: top, weights: pinw, stiffness: 10.0}", "", "", "garments.0.pins.0.weights",
      "no weight map 'pinw' in the garment's mesh (the mesh has: pin_weight, stiff)"),
     ("group: top", "      maps: {bend: softness}\n", "", "garments.0.material.maps.bend",
      "no weight map 'softness' in the garment's mesh (the mesh has: pin_weight, stiff)"),
     ("group: top", "", "    sewing: {seams: [{groups: [top, side]}]}\n",
      "garments.0.sewing.seams.0.groups.1",
-     "no vertex group 'side' in the garment's mesh (the mesh has: hem, pin_weight, stiff, top)"),
+     "no vertex group 'side' in the garment's mesh "
+     "(the mesh has: hem, pin_weight (weights), stiff (weights), top)"),
 ])
 def test_names_the_mesh_lacks_are_config_errors(tmp_path, entry, material_extra, sewing,
                                                 key, listed):

@@ -98,26 +98,6 @@ def test_primvars_of_the_wrong_length_are_a_warning(tmp_path):
     assert "primvar stiff has 3 values for 6 points" in note
 
 
-def test_a_weight_primvar_is_also_the_vertex_group_of_its_weighted_vertices(tmp_path):
-    """Blender writes a vertex group to USD as a float vertex primvar of weights, no subset:
-    ``group: waist`` must find it (it was "the mesh has no vertex groups"). A point subset of
-    the same name stays the group."""
-    pytest.importorskip("pxr")
-    from pxr import Usd, UsdGeom, Vt
-
-    _usd(tmp_path / "m.usda", waist=[1.0, 0.0, 0.0, 0.5, 0.0, 0.0], pin=[0, 0, 0, 0, 1, 1],
-         stiff=[0.5, 1.0, 2.0, 2.0, 1.0, 1.0])
-    mesh = load_mesh(tmp_path / "m.usda")
-    assert list(mesh.groups["waist"]) == [0, 3] and list(mesh.groups["pin"]) == [4, 5]
-    assert "stiff" not in mesh.groups     # not weights: a stiffness map only
-    np.testing.assert_array_equal(mesh.maps["waist"], [1.0, 0.0, 0.0, 0.5, 0.0, 0.0])
-    stage = Usd.Stage.Open(str(tmp_path / "m.usda"))
-    UsdGeom.Subset.CreateGeomSubset(UsdGeom.Mesh(stage.GetPrimAtPath("/Cloth")), "waist",
-                                    UsdGeom.Tokens.point, Vt.IntArray([1, 2]))
-    stage.GetRootLayer().Save()
-    assert list(load_mesh(tmp_path / "m.usda").groups["waist"]) == [1, 2]
-
-
 def test_a_missing_usd_prim_is_an_error_at_the_prim_key(tmp_path):
     pytest.importorskip("pxr")
     _usd(tmp_path / "m.usda")

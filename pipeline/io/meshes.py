@@ -322,10 +322,9 @@ def _read_obj(path: Path) -> _Raw:
 def _read_usd(path: Path, prim_path: str | None) -> _Raw:
     """A ``UsdGeom.Mesh`` at default time (its first time sample where its points have only
     time samples): points (world space, stage units), faces, ``st``,
-    point and face ``GeomSubset``s as vertex groups, float primvars as maps (a map of
-    weights in [0, 1] also as the group of its vertices weighted above 0 where no subset has
-    the name: Blender's vertex groups), and the stage's authored ``metersPerUnit`` and
-    ``upAxis``."""
+    point and face ``GeomSubset``s as vertex groups, float primvars as maps (which selections
+    also take as groups: ``pipeline.scene.selectors``), and the stage's authored
+    ``metersPerUnit`` and ``upAxis``."""
     from pxr import Usd, UsdGeom, UsdShade
 
     try:
@@ -412,12 +411,6 @@ def _read_usd(path: Path, prim_path: str | None) -> _Raw:
             elif values is not None:
                 name = primvar.GetAttr().GetCustomDataByKey("muslin:map")
                 raw.maps[str(name or primvar.GetPrimvarName())] = np.asarray(values, np.float64)
-    # Blender (5.0) writes each vertex group as a float vertex primvar of its weights, no
-    # subset: a map of weights (all in [0, 1]) is also the vertex group of its vertices
-    # weighted above 0, where no subset has its name
-    for name, values in raw.maps.items():
-        if name not in raw.groups and values.size and values.min() >= 0 and values.max() <= 1:
-            raw.groups[name] = np.flatnonzero(values > 0)
     if UsdGeom.StageHasAuthoredMetersPerUnit(stage):
         raw.meters_per_unit = float(UsdGeom.GetStageMetersPerUnit(stage))
     if stage.HasAuthoredMetadata(UsdGeom.Tokens.upAxis):

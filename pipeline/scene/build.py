@@ -29,7 +29,12 @@ from pipeline.scene.garments import (
 )
 from pipeline.scene.info import ColliderInfo, GarmentTopology, ShotInfo
 from pipeline.scene.mesh_files import MeshFiles
-from pipeline.scene.selectors import GarmentSelectable, select_vertices, weight_map
+from pipeline.scene.selectors import (
+    GarmentSelectable,
+    partly_weighted,
+    select_vertices,
+    weight_map,
+)
 from solvers.fem import HingeBending
 from solvers.forces import AirDrag, ForceTerm, Gravity, SpringSet, Wind
 from solvers.integrators import (
@@ -274,15 +279,23 @@ def _map_factor(g: GarmentConfig, src: GarmentSource, prop: str, elements: np.nd
 
 
 def _pins(g: GarmentConfig, src: GarmentSource, offset: int, cfg: ShotConfig,
-          motions: list):
-    """(hard PinGroups, soft-pin terms, hard local indices) of one garment. A vertex named
+          motions: list, warnings: list):
+    """(hard PinGroups, soft-pin terms, hard local indices) of one garment (a group taken
+    from a partly weighted map is a warning, appended to ``warnings``). A vertex named
     by two pin entries follows the first that pins it exactly, else the first soft one.
     ``motions``: (motion config, Translation) pairs of the shot so far; entries with equal
     motions share one Translation, so that the solver sees the pins move as one (XPBD's
     tethers need that)."""
     hard_groups, soft_terms, hard_all, soft_seen = [], [], [], []
-    for pin in g.pins:
+    for p, pin in enumerate(g.pins):
         idx = select_vertices(pin, src.selectable)   # not empty, in range: checked
+        partly = partly_weighted(pin.group, src.selectable) if pin.group else 0
+        if partly and pin.weights is None:
+            warnings.append(
+                f"garment {g.name}: pins.{p}: group '{pin.group}' is the mesh's weight map of "
+                f"that name (its vertices weighted above 0), and {partly} of its "
+                f"{len(idx)} vertices weigh less than 1: all are pinned fully; give "
+                f"weights: {pin.group} (and a stiffness) to pin those softly, as painted")
         soft, k = np.zeros(0, np.int64), np.zeros(0)
         if pin.weights is not None:
             w = weight_map(pin.weights, src.selectable)[idx]
@@ -546,7 +559,7 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
         if src.loaded is not None:
             warnings += [f"garment {g.name}: {note}" for note in src.loaded.notes]
         mass = _vertex_masses(g, src)
-        hard, soft, pinned = _pins(g, src, offset, cfg, motions)
+        hard, soft, pinned = _pins(g, src, offset, cfg, motions, warnings)
         pins += hard
         tethers += soft
         for a, att in enumerate(g.attachments):

@@ -15,6 +15,7 @@ from pipeline.io.meshes import LoadedMesh
 from pipeline.scene.mesh_files import MeshFiles
 from pipeline.scene.selectors import (
     GarmentSelectable,
+    group_vertices,
     missing_group,
     missing_map,
     select_vertices,
@@ -146,7 +147,7 @@ def garment_problems(g: GarmentConfig, src: GarmentSource) -> list[tuple[KeyPath
                        if (msg := missing_group(name, sel))]
             out += [(where + ("groups", i), msg) for i, msg in missing]
             if not missing:
-                a, b = (sel.groups[name] for name in seam.groups)
+                a, b = (group_vertices(name, sel) for name in seam.groups)
                 if len(a) != len(b):
                     out.append((where + ("groups",), f"seam groups '{seam.groups[0]}' "
                                 f"({len(a)} vertices) and '{seam.groups[1]}' ({len(b)}) "
@@ -171,7 +172,7 @@ def seam_pairs(g: GarmentConfig, src: GarmentSource) -> np.ndarray:
         if seam.loose_edges:
             pairs.append(src.loaded.loose_edges)
             continue
-        a, b = (boundary_chain(src.mesh.triangles, src.selectable.groups[name])
+        a, b = (boundary_chain(src.mesh.triangles, group_vertices(name, src.selectable))
                 for name in seam.groups)
         rest = src.mesh.rest
         # sew along the direction that brings the two chains closest at rest

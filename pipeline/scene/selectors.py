@@ -44,11 +44,39 @@ def _listing(kind: str, names) -> str:
     return f"the mesh has: {', '.join(names)}"
 
 
+def _is_weights(values) -> bool:
+    values = np.asarray(values)
+    return bool(values.size) and values.min() >= 0.0 and values.max() <= 1.0
+
+
+def group_vertices(name: str, garment: GarmentSelectable) -> np.ndarray | None:
+    """The vertex group ``name`` (sorted local indices), or, where the mesh has no group of
+    that name, the vertices weighted above 0 by a weight map of that name whose values all
+    lie in [0, 1]: Blender (5.0) exports each vertex group to USD as such a map, without a
+    subset. None if neither exists."""
+    if name in garment.groups:
+        return np.asarray(garment.groups[name], np.int64)
+    values = garment.maps.get(name)
+    if values is None or not _is_weights(values):
+        return None
+    return np.flatnonzero(np.asarray(values) > 0).astype(np.int64)
+
+
+def partly_weighted(name: str, garment: GarmentSelectable) -> int:
+    """How many vertices of the group ``name`` taken from a weight map (``group_vertices``)
+    have a weight below 1 (0 for a group of the mesh's own)."""
+    if name in garment.groups or name not in garment.maps:
+        return 0
+    w = np.asarray(garment.maps[name])
+    return int(np.count_nonzero((w > 0) & (w < 1)))
+
+
 def missing_group(name: str, garment: GarmentSelectable) -> str | None:
     """The message for a vertex group the mesh lacks (None if it has it)."""
-    if name in garment.groups:
+    if group_vertices(name, garment) is not None:
         return None
-    listing = _listing("vertex group", garment.groups)
+    weights = [m for m, v in garment.maps.items() if _is_weights(v)]
+    listing = _listing("vertex group", [*garment.groups, *(f"{m} (weights)" for m in weights)])
     return f"no vertex group '{name}' in the garment's mesh ({listing})"
 
 
@@ -66,7 +94,7 @@ def selection_problems(selection: VertexSelector, garment: GarmentSelectable
     message): an unknown or empty group, or the geometric problems of ``pin_problems``."""
     if selection.group is not None:
         message = missing_group(selection.group, garment)
-        if message is None and not len(garment.groups[selection.group]):
+        if message is None and not len(group_vertices(selection.group, garment)):
             message = f"vertex group '{selection.group}' is empty"
         return [] if message is None else [(("group",), message)]
     return [(where[1:], message) for where, message in pin_problems([selection], garment.mesh)]
@@ -76,7 +104,7 @@ def select_vertices(selection: VertexSelector, garment: GarmentSelectable) -> np
     """The selected local vertex indices, sorted, int64 (k,); call ``selection_problems``
     first (a missing group is a KeyError here)."""
     if selection.group is not None:
-        return np.asarray(garment.groups[selection.group], np.int64)
+        return group_vertices(selection.group, garment)
     return selection.vertex_indices(garment.mesh)
 
 
@@ -85,5 +113,5 @@ def weight_map(name: str, garment: GarmentSelectable) -> np.ndarray:
     return np.asarray(garment.maps[name], np.float64)
 
 
-__all__ = ["GarmentSelectable", "missing_group", "missing_map", "select_vertices",
-           "selection_problems", "weight_map"]
+__all__ = ["GarmentSelectable", "group_vertices", "missing_group", "missing_map",
+           "partly_weighted", "select_vertices", "selection_problems", "weight_map"]
