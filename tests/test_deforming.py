@@ -359,3 +359,33 @@ def test_an_animation_outside_the_shot_is_a_warning(tmp_path):
     _rising(tmp_path / "full.usda", np.arange(1.0, 25.0))
     _, scene = _body_collider(tmp_path, "path: full.usda")
     assert not [w for w in scene.warnings if "collider body" in w]
+
+
+def test_a_body_whose_object_transform_is_keyed_moves_with_it(tmp_path):
+    """Blender exports an animated object as keyed transform ops on an Xform above a mesh
+    with static points (no default value): the body was read as static, at the identity
+    (50 cm below where the animation starts: the cloth never met it). Its samples are now
+    the transform's, its rest the first pose."""
+    pytest.importorskip("pxr")
+    from pxr import Gf, Usd, UsdGeom
+
+    from pipeline.io.meshes import load_mesh
+
+    path = tmp_path / "body.usda"
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+    xf = UsdGeom.Xform.Define(stage, "/Body")
+    op = xf.AddTranslateOp()
+    op.Set(Gf.Vec3d(0, 0, 0.5), 1.0)
+    op.Set(Gf.Vec3d(0, 1.0, 0.5), 25.0)
+    mesh = UsdGeom.Mesh.Define(stage, "/Body/geom")
+    mesh.CreatePointsAttr([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)])
+    mesh.CreateFaceVertexCountsAttr([4])
+    mesh.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+    stage.GetRootLayer().Save()
+    samples = read_usd_point_samples(path)
+    np.testing.assert_array_equal(samples.frames, [1.0, 25.0])
+    np.testing.assert_allclose(samples.points[0, :, 2], 0.5)
+    np.testing.assert_allclose(samples.points[1] - samples.points[0],
+                               np.broadcast_to([0, 1.0, 0], (4, 3)))
+    np.testing.assert_allclose(load_mesh(path).vertices[:, 2], 0.5)

@@ -178,6 +178,9 @@ def test_centimetre_mesh_read_as_metres_warns(tmp_path):
                   pin="box: {min: [-1, -1, 0.0119], max: [1, 1, 0.0121]}")
     (warning,) = load_shot(path).scene.warnings
     assert warning.startswith("garment panel is 0.005 m across") and "scale" in warning
+    # the scale that fixes it, from the one it was read at (it said 0.01 whatever the scale,
+    # so a Blender cm export whose root also scales by 100 stayed 60 m with 0.01 set)
+    assert "read at 0.0001 m per unit; mesh.scale: 0.01 makes it 0.5 m" in warning
     assert load_shot(_write(tmp_path)).scene.warnings == ()      # 50 cm: no warning
 
 

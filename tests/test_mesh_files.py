@@ -259,3 +259,41 @@ def test_usd_face_subsets_keep_their_family_and_material_binding(tmp_path):
     assert {n: (list(fs.faces), fs.family, fs.material) for n, fs in back.face_sets.items()} \
         == {"trim": ([1], "materialBind", "/Looks/Velvet"), "hem": ([0], "hems", None)}
     assert sorted(back.groups) == sorted([*loaded.groups, "pinned"])
+
+
+def test_a_stage_of_several_meshes_needs_the_prim(tmp_path):
+    """A whole scene exported from Blender (the body and the skirt): without ``prim`` the
+    first mesh in traversal order was taken, the body simulated as cloth without a word.
+    Now an error at the ``prim`` key naming the meshes; with the prim it loads."""
+    pytest.importorskip("pxr")
+    from pxr import Usd, UsdGeom
+
+    path = tmp_path / "scene.usda"
+    _usd(path)
+    stage = Usd.Stage.Open(str(path))
+    body = UsdGeom.Mesh.Define(stage, "/Body")
+    body.CreatePointsAttr([(0, 0, 0), (1, 0, 0), (0, 1, 0)])
+    body.CreateFaceVertexCountsAttr([3])
+    body.CreateFaceVertexIndicesAttr([0, 1, 2])
+    stage.GetRootLayer().Save()
+    with pytest.raises(MeshError, match=r"the stage has 2 meshes \(/Cloth, /Body\): give the "
+                                        r"prim to use") as info:
+        load_mesh(path)
+    assert info.value.key == "prim"
+    assert len(load_mesh(path, prim="/Cloth").vertices) == 6
+
+
+def test_a_skinned_or_blend_shaped_mesh_is_a_note(tmp_path):
+    """UsdSkel deformation (Blender's default export of shape keys and armatures) is not
+    evaluated: the mesh is read at rest, with a note saying how to bake it (the body stood
+    still without a word)."""
+    pytest.importorskip("pxr")
+    from pxr import Usd, UsdSkel
+
+    path = tmp_path / "m.usda"
+    _usd(path)
+    stage = Usd.Stage.Open(str(path))
+    UsdSkel.BindingAPI.Apply(stage.GetPrimAtPath("/Cloth"))
+    stage.GetRootLayer().Save()
+    (note,) = load_mesh(path).notes
+    assert "deformed by UsdSkel" in note and "time-sampled points" in note

@@ -216,6 +216,19 @@ def test_an_anisotropic_panel_without_uvs_facing_x_is_a_warning(tmp_path):
     assert not [w for w in build_scene(cfg, str(p)).warnings if "UVs" in w]
 
 
+def test_a_body_in_the_wrong_units_is_a_warning(tmp_path):
+    """A body mesh in cm read as m (110 m tall) was taken silently, as garments were not:
+    the warning names the collider and the scale that fixes it."""
+    (tmp_path / "body.obj").write_text("v 0 0 0\nv 40 0 0\nv 0 40 0\nv 0 0 110\n"
+                                       "f 1 3 2\nf 1 2 4\nf 2 3 4\nf 3 1 4\n")
+    p = tmp_path / "shot.yaml"
+    p.write_text(SMALL)
+    cfg = load_config(p, ["colliders=[{name: body, type: mesh, path: body.obj}]"])
+    (warning,) = [w for w in build_scene(cfg, str(p)).warnings if "collider body" in w]
+    assert warning == ("collider body is 110 m across: a file in cm read as m? it is read at "
+                       "1 m per unit; scale: 0.01 makes it 1.1 m")
+
+
 def test_reference_scene_hangs_below_its_pins(tmp_path):
     cfg = load_config(ROOT / "configs" / "hanging_sheet.yaml", ["outputs=[npz]"])
     res = run_shot(cfg, tmp_path)

@@ -284,7 +284,8 @@ class MeshConfig(_Model):
         "the config file's directory."
     )
     prim: str | None = Field(
-        None, description="USD only: path of the UsdGeom.Mesh prim (default: the first mesh)."
+        None, description="USD only: path of the UsdGeom.Mesh prim (default: the stage's only "
+        "mesh; a stage with several needs it)."
     )
     scale: PositiveFloat | None = Field(
         None, description="Size of the file unit in m, e.g. 0.01 for a file in cm; default the "

@@ -71,7 +71,8 @@ def read_point_cache(path: Path, scale: float = 1.0) -> PointSamples:
 def read_usd_point_samples(path: Path, prim_path: str | None = None,
                            scale: float = 1.0, fps: float | None = None) -> PointSamples | None:
     """The time samples of a ``UsdGeom.Mesh``'s points (the prim at ``prim_path``, default the
-    first mesh), in world space, or None where its points are not time-sampled.
+    only mesh), in world space, at the time samples of its points and of the transforms of
+    it and its ancestors; None where neither is time-sampled.
 
     Sample times are the time codes; with ``fps`` (the shot's) they are frames at that rate
     where the stage authors another ``timeCodesPerSecond`` (time code c is c / tcps s, frame
@@ -81,12 +82,17 @@ def read_usd_point_samples(path: Path, prim_path: str | None = None,
     stage = Usd.Stage.Open(str(path))
     if stage is None:
         raise MeshError(f"cannot open USD stage {path}")
-    prim = stage.GetPrimAtPath(prim_path) if prim_path is not None else \
-        next((p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)), None)
+    from pipeline.io.meshes import only_mesh
+
+    prim = stage.GetPrimAtPath(prim_path) if prim_path is not None else only_mesh(stage, path)
     if prim is None or not prim.IsValid() or not prim.IsA(UsdGeom.Mesh):
         raise MeshError(f"{path}: no mesh prim {prim_path or ''}".rstrip())
+    from pipeline.io.meshes import transform_samples
+
     attr = UsdGeom.Mesh(prim).GetPointsAttr()
-    times = attr.GetTimeSamples()
+    # the points' samples and those of the transforms above them: a body whose object
+    # transform is keyed (Blender's export of an animated object) moves too
+    times = sorted(set(attr.GetTimeSamples()) | set(transform_samples(prim)))
     if not times:
         return None
     xf = UsdGeom.Xformable(prim)

@@ -178,8 +178,8 @@ def load_mesh(path: Path, prim: str | None = None, scale: float | None = None,
         An OBJ (or any other polygon format meshio reads) or USD file (``.usd``, ``.usda``,
         ``.usdc``, ``.usdz``).
     prim : str, optional
-        USD only: path of the ``UsdGeom.Mesh`` prim; default the first mesh prim in traversal
-        order.
+        USD only: path of the ``UsdGeom.Mesh`` prim; default the stage's only mesh (a stage
+        with several is an error naming them).
     scale : float, optional
         Size of the file unit in m, e.g. 0.01 for a file authored in cm. Default: the USD
         stage's authored ``metersPerUnit`` (a stage without one is taken as metres, as Muslin
@@ -325,7 +325,7 @@ def _read_usd(path: Path, prim_path: str | None) -> _Raw:
     point and face ``GeomSubset``s as vertex groups, float primvars as maps (which selections
     also take as groups: ``pipeline.scene.selectors``), and the stage's authored
     ``metersPerUnit`` and ``upAxis``."""
-    from pxr import Usd, UsdGeom, UsdShade
+    from pxr import Usd, UsdGeom, UsdShade, UsdSkel
 
     try:
         stage = Usd.Stage.Open(str(path))
@@ -341,14 +341,16 @@ def _read_usd(path: Path, prim_path: str | None) -> _Raw:
             raise MeshError(f"{path}: prim {prim_path} is a {prim.GetTypeName()}, not a Mesh",
                             key="prim")
     else:
-        prim = next((p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)), None)
-        if prim is None:
-            raise MeshError(f"{path}: the stage contains no UsdGeom.Mesh prim")
+        prim = only_mesh(stage, path)
     mesh = UsdGeom.Mesh(prim)
     time = Usd.TimeCode.Default()
     samples = mesh.GetPointsAttr().GetTimeSamples()
     if mesh.GetPointsAttr().Get(time) is None and samples:
         time = Usd.TimeCode(samples[0])   # animated points without a default: the first sample
+    elif transform_samples(prim):
+        # a keyed transform (an animated object from Blender: its ops have samples, no
+        # default value, so at the default time it would be the identity): its first pose
+        time = Usd.TimeCode(transform_samples(prim)[0])
     points = mesh.GetPointsAttr().Get(time)
     counts = mesh.GetFaceVertexCountsAttr().Get(time)
     indices = mesh.GetFaceVertexIndicesAttr().Get(time)
@@ -366,6 +368,12 @@ def _read_usd(path: Path, prim_path: str | None) -> _Raw:
                         "singular; only invertible affine transforms are supported")
     points = points @ m[:3, :3] + m[3, :3]
     raw = _Raw(points, counts, indices)
+    if prim.HasAPI(UsdSkel.BindingAPI) or prim.GetRelationship("skel:skeleton") \
+            or prim.GetAttribute("skel:blendShapes"):
+        raw.notes.append(f"{path}: mesh {prim.GetPath()} is deformed by UsdSkel (skinning or "
+                         "blend shapes), which is not evaluated: it is read at its rest "
+                         "points and does not move; bake the deformation into time-sampled "
+                         "points (Blender: export with shape keys and armatures off)")
     if not np.allclose(m, np.eye(4), rtol=0.0, atol=1e-12):
         raw.to_world = m
     raw.left_handed = mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded
@@ -416,6 +424,36 @@ def _read_usd(path: Path, prim_path: str | None) -> _Raw:
     if stage.HasAuthoredMetadata(UsdGeom.Tokens.upAxis):
         raw.up_axis = "Y" if UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.y else "Z"
     return raw
+
+
+def only_mesh(stage, path: Path):
+    """The stage's one ``UsdGeom.Mesh`` prim; a MeshError (key ``prim``) where it has none or
+    several (a whole scene: the first in traversal order may be the body, simulated as cloth),
+    listing them."""
+    from pxr import UsdGeom
+
+    meshes = [p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)]
+    if not meshes:
+        raise MeshError(f"{path}: the stage contains no UsdGeom.Mesh prim")
+    if len(meshes) > 1:
+        listed = ", ".join(str(p.GetPath()) for p in meshes[:6])
+        more = f" and {len(meshes) - 6} more" if len(meshes) > 6 else ""
+        raise MeshError(f"{path}: the stage has {len(meshes)} meshes ({listed}{more}): give "
+                        "the prim to use", key="prim")
+    return meshes[0]
+
+
+def transform_samples(prim) -> list[float]:
+    """The sorted time samples of the transforms of ``prim`` and its ancestors (empty where
+    none is animated)."""
+    from pxr import UsdGeom
+
+    times: set[float] = set()
+    while prim and prim.IsValid() and not prim.IsPseudoRoot():
+        if prim.IsA(UsdGeom.Xformable):
+            times.update(UsdGeom.Xformable(prim).GetTimeSamples())
+        prim = prim.GetParent()
+    return sorted(times)
 
 
 def _mesh_binding(raw: _Raw, prim, n_faces: int) -> None:

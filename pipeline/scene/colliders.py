@@ -166,6 +166,14 @@ def _collider(cfg: ShotConfig, k: int, meshes: MeshFiles, source: str) -> Collid
         geom = dict(a=a, b=b, radius=c.radius)
     else:
         m = meshes.load(c, key)
+        meshes.notes.extend(f"collider {c.name}: {note}" for note in m.notes)
+        size = float(np.ptp(m.vertices, axis=0).max())
+        lo, hi = COLLIDER_SIZE_RANGE
+        if size > 0 and not lo <= size <= hi:
+            from pipeline.scene.garments import scale_hint
+
+            meshes.notes.append(f"collider {c.name} is {size:.3g} m across: "
+                                + scale_hint(size, m.meters_per_unit, "scale"))
         deforming = _deforming(cfg, k, m, source, meshes.notes)
         if deforming is not None:
             return deforming
@@ -174,6 +182,9 @@ def _collider(cfg: ShotConfig, k: int, meshes: MeshFiles, source: str) -> Collid
         geom = dict(vertices=m.vertices, triangles=m.triangles)
     return cls(**geom, name=c.name,
                transform=_motion(c.motion, pivot, cfg.frames.start, cfg.fps))
+
+
+COLLIDER_SIZE_RANGE = (0.01, 30.0)   # m across; a mesh collider outside it is a warning
 
 
 def _deforming(cfg: ShotConfig, k: int, mesh, source: str,

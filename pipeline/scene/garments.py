@@ -5,6 +5,7 @@ checks of what the config names in it; and the seams' vertex pairs.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -186,6 +187,16 @@ def seam_pairs(g: GarmentConfig, src: GarmentSource) -> np.ndarray:
     return np.concatenate(pairs).astype(np.int64)[np.sort(first)]
 
 
+def scale_hint(size: float, meters_per_unit: float, key: str) -> str:
+    """What to set ``key`` (a mesh's ``scale``) to for a mesh ``size`` m across read at
+    ``meters_per_unit``: the power of ten that brings it nearest 1 m (a Blender cm export
+    whose root also scales by 100 needs 0.0001, not the 0.01 a cm file would)."""
+    factor = 10.0 ** -round(math.log10(size))
+    return (f"{'a file in cm read as m' if factor < 1 else 'a file in m read as cm or mm'}? "
+            f"it is read at {meters_per_unit:g} m per unit; {key}: {meters_per_unit * factor:g} "
+            f"makes it {size * factor:.3g} m")
+
+
 def size_warning(g: GarmentConfig, src: GarmentSource) -> str | None:
     """A warning naming the likely unit mistake when a garment is smaller than 1 cm or
     larger than 10 m across, else None."""
@@ -193,15 +204,13 @@ def size_warning(g: GarmentConfig, src: GarmentSource) -> str | None:
     lo, hi = SIZE_RANGE
     if lo <= size <= hi:
         return None
-    where = "mesh" if g.mesh is not None else "pattern" if g.pattern is not None else "grid"
-    if size > hi:
-        hint = (f"a file in cm read as m? set {where}.scale: 0.01 (mm: 0.001)"
-                if g.mesh is not None else "check the sizes")
+    if g.mesh is not None and size > 0:
+        mpu = src.loaded.meters_per_unit if src.loaded is not None else 1.0
+        hint = scale_hint(size, mpu, "mesh.scale")
     else:
-        hint = (f"a file in m read with a cm or mm scale? check {where}.scale"
-                if g.mesh is not None else "check the sizes")
+        hint = "check the sizes"
     return f"garment {g.name} is {size:.3g} m across: {hint}"
 
 
-__all__ = ["GarmentSource", "garment_problems", "garment_source", "seam_pairs",
+__all__ = ["GarmentSource", "garment_problems", "garment_source", "scale_hint", "seam_pairs",
            "size_warning"]
