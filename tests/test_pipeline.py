@@ -197,6 +197,42 @@ def test_springs_from_moduli_on_triangles_only_warn_of_their_shear(tmp_path):
     assert not [w for w in build_scene(cfg, str(p)).warnings if "shear" in w]
 
 
+def test_springs_from_moduli_warn_where_the_cells_cannot_give_them(tmp_path):
+    """One quad in a triangle mesh no longer silences the shear warning (the check looked
+    at the whole mesh's shear springs); leather on 8:1 cells would need negative side
+    springs (floored: stiffer than the material, silently); skewed quads couple shear and
+    stretch. Each is a warning naming the continuum model; cotton on square cells has none."""
+    n = 6
+    v = [f"v {i / (n - 1)} {j / (n - 1)} 0" for j in range(n) for i in range(n)]
+    faces = []
+    for j in range(n - 1):
+        for i in range(n - 1):
+            a = j * n + i + 1
+            faces += ([f"f {a} {a + 1} {a + n + 1} {a + n}"] if (i, j) == (0, 0) else
+                      [f"f {a} {a + 1} {a + n + 1}", f"f {a} {a + n + 1} {a + n}"])
+    (tmp_path / "mixed.obj").write_text("\n".join(v + faces) + "\n")
+    skew = [f"v {i / (n - 1) + 0.6 * j / (n - 1)} {j / (n - 1)} 0" for j in range(n)
+            for i in range(n)]
+    quads = [f"f {j * n + i + 1} {j * n + i + 2} {j * n + i + n + 2} {j * n + i + n + 1}"
+             for j in range(n - 1) for i in range(n - 1)]
+    (tmp_path / "skew.obj").write_text("\n".join(skew + quads) + "\n")
+    p = tmp_path / "cells.yaml"
+    p.write_text(SMALL)
+
+    def warned(garment):
+        cfg = load_config(p, [f"garments.0={garment}", "gravity=[0, 0, 0]"])
+        return [w for w in build_scene(cfg, str(p)).warnings if "continuum" in w]
+
+    (w,) = warned("{name: m, mesh: {path: mixed.obj}, material: cotton}")
+    assert "48 of its 50 triangles are in no quad" in w
+    (w,) = warned("{name: l, grid: {size: [1.0, 0.4], resolution: [4, 11]}, material: leather}")
+    assert "too long for springs" in w
+    (w,) = warned("{name: s, mesh: {path: skew.obj}, material: cotton}")
+    assert "25 of its 25 quads are skewed" in w
+    assert warned("{name: c, grid: {size: [1.0, 1.0], resolution: [9, 9]}, material: cotton}") \
+        == []
+
+
 def test_an_anisotropic_panel_without_uvs_facing_x_is_a_warning(tmp_path):
     """A continuum panel in the y-z plane with no UVs: its warp cannot be x; it is y, which
     the build says (an isotropic material needs no warp and gets no warning)."""

@@ -394,17 +394,11 @@ def _unmapped_spring_constants(g: GarmentConfig, mesh: TriMesh, edges: dict[str,
         return out
     mod = mat.moduli
     n = mesh.n_vertices
-    x = mesh.rest
-    t = mesh.triangles
     # each triangle's share of the structural edges it borders: A_t/l0² (stretch - shear
     # (l0/w)²), w = 2 A_t / l0 the cell's width across the edge. On a grid of hx x hy cells
     # (both diagonals shear springs of D² shear / (2 hx hy) each) this gives C11 = stretch and
     # C44 = shear: k_x = (stretch - shear hx²/hy²) hy/hx; a square cell's is stretch - shear
-    e_all = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
-    a_t = np.tile(mesh.triangle_areas(), 3)
-    l2 = np.sum((x[e_all[:, 0]] - x[e_all[:, 1]]) ** 2, axis=1)
-    with_shear = len(edges["shear"]) > 0
-    share = mod.stretch - (mod.shear * l2**2 / (4.0 * a_t**2) if with_shear else mod.shear)
+    e_all, a_t, l2, share = _edge_shares(mesh, mod, len(edges["shear"]) > 0)
     share = np.maximum(share, 0.05 * mod.stretch) * a_t / l2
     keys, inv = np.unique(e_all[:, 0] * n + e_all[:, 1], return_inverse=True)
     edge_k = np.bincount(inv, share)
@@ -424,25 +418,87 @@ def _unmapped_spring_constants(g: GarmentConfig, mesh: TriMesh, edges: dict[str,
     return out
 
 
+def _in_quads(mesh: TriMesh) -> np.ndarray:
+    """(m,) bool: each triangle is half of one of the mesh's quads (either diagonal)."""
+    t, q = mesh.triangles, mesh.quads
+    if not len(q):
+        return np.zeros(len(t), bool)
+    n = np.int64(mesh.n_vertices)
+
+    def code(tri):
+        tri = np.sort(tri, axis=1).astype(np.int64)
+        return (tri[:, 0] * n + tri[:, 1]) * n + tri[:, 2]
+
+    halves = np.concatenate([code(q[:, list(c)]) for c in ((0, 1, 2), (0, 2, 3), (0, 1, 3),
+                                                            (1, 2, 3))])
+    return np.isin(code(t), halves)
+
+
+def _edge_shares(mesh: TriMesh, mod, with_shear: bool):
+    """(edge of each triangle side (3m, 2), the triangle's area, the side's l0², and the
+    modulus the triangle gives it before scaling by A/l0²): ``stretch - shear (l0/w)²`` in a
+    quad cell (its diagonals carry the shear), ``stretch - shear`` in a triangle of no quad."""
+    x, t = mesh.rest, mesh.triangles
+    e_all = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
+    a_t = np.tile(mesh.triangle_areas(), 3)
+    l2 = np.sum((x[e_all[:, 0]] - x[e_all[:, 1]]) ** 2, axis=1)
+    quad = np.tile(_in_quads(mesh), 3) & with_shear
+    share = mod.stretch - np.where(quad, mod.shear * l2**2 / (4.0 * a_t**2), mod.shear)
+    return e_all, a_t, l2, share
+
+
 TRIANGLE_SHEAR_WARNING = 2.0   # a spring mesh's own shear over the material's, warned above
+LOOSE_TRIANGLES = 0.1          # share of the area in triangles of no quad, warned above
+SKEW_WARNING = 0.26            # |cos| of a quad's corner angle (15 degrees off square)
 
 
-def _triangle_shear_warning(g: GarmentConfig, edges: dict[str, np.ndarray]) -> str | None:
-    """A warning for springs from moduli on a mesh with no quads (a pattern, a triangulated
-    OBJ): there are no shear springs, and a network of springs along the triangles' edges
-    shears as any spring network does, isotropically about 3/8 of what its springs give in
-    stretch, C44 ~ 3/8 (stretch - shear) (Cauchy's relation, the springs' directions
-    averaged), whatever the material's shear."""
+def _spring_model_warnings(g: GarmentConfig, mesh: TriMesh,
+                           edges: dict[str, np.ndarray]) -> list[str]:
+    """What springs from moduli cannot give on this mesh, as warnings naming the continuum
+    model: (1) triangles of no quad (a pattern, a triangulated OBJ) have no shear springs, and
+    springs along triangle edges shear as any spring network does, isotropically about 3/8
+    of what they give in stretch (Cauchy's relation, directions averaged), whatever the
+    material's shear; (2) cells so long for their shear that a side's spring would need a
+    negative stiffness (floored at 5 % of the stretch: the diagonals alone then overshoot the
+    stretch, leather and rubber past about 1.6:1); (3) skewed cells, where the diagonals
+    couple shear and stretch (the formulas hold on rectangular cells)."""
     mod = g.material.moduli
-    if mod is None or len(edges["shear"]) or not len(edges["structural"]):
-        return None
+    if mod is None or not len(edges["structural"]):
+        return []
+    out = []
+    area = mesh.triangle_areas()
+    loose = ~_in_quads(mesh) if len(edges["shear"]) else np.ones(len(area), bool)
     own = 0.375 * max(mod.stretch - mod.shear, 0.05 * mod.stretch)
-    if own <= TRIANGLE_SHEAR_WARNING * mod.shear:
-        return None
-    return (f"garment {g.name}: a mesh of triangles without quads has no shear springs; its "
-            f"edge springs shear at about {own:.3g} N/m, {own / mod.shear:.0f}x the material's "
-            f"shear ({mod.shear:g} N/m), so it drapes stiffer than the material: "
-            f"material.model: continuum gives the material's shear (or give the mesh quads)")
+    if (area[loose].sum() > LOOSE_TRIANGLES * area.sum()
+            and own > TRIANGLE_SHEAR_WARNING * mod.shear):
+        what = ("a mesh of triangles without quads has" if loose.all() else
+                f"{loose.sum()} of its {len(loose)} triangles are in no quad and have")
+        out.append(f"garment {g.name}: {what} no shear springs; its edge springs shear at "
+                   f"about {own:.3g} N/m, {own / mod.shear:.0f}x the material's shear "
+                   f"({mod.shear:g} N/m), so it drapes stiffer than the material: "
+                   f"material.model: continuum gives the material's shear (or give the mesh "
+                   f"quads)")
+    if len(edges["shear"]):
+        _, _, _, share = _edge_shares(mesh, mod, True)
+        floored = np.count_nonzero(share < 0.05 * mod.stretch)
+        if floored:
+            out.append(f"garment {g.name}: its cells are too long for springs to give both "
+                       f"its stretch ({mod.stretch:g} N/m) and its shear ({mod.shear:g} N/m): "
+                       f"{floored} cell sides would need a negative stiffness and are floored, "
+                       f"so it is stiffer in stretch along them than the material: "
+                       f"material.model: continuum (or squarer cells)")
+        q, x = mesh.quads, mesh.rest
+        if len(q):
+            a, b = x[q[:, 1]] - x[q[:, 0]], x[q[:, 3]] - x[q[:, 0]]
+            cos = np.abs(np.einsum("ij,ij->i", a, b)) / np.maximum(
+                np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-300)
+            skewed = np.count_nonzero(cos > SKEW_WARNING)
+            if skewed > LOOSE_TRIANGLES * len(q):
+                out.append(f"garment {g.name}: {skewed} of its {len(q)} quads are skewed more "
+                           f"than 15 degrees from square; springs from moduli hold on "
+                           f"rectangular cells (skewed diagonals couple shear and stretch): "
+                           f"material.model: continuum gives the material's moduli")
+    return out
 
 
 def _quad_shear_scale(mesh: TriMesh, key: np.ndarray, e: np.ndarray) -> np.ndarray:
@@ -589,9 +645,7 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
             for name, (k, kd) in _spring_constants(g, src, edges, mass).items():
                 springs[name].append((edges[name] + offset, k, kd))
             continuum.extend(_moduli_bending(g, src, offset))
-            warning = _triangle_shear_warning(g, edges)
-            if warning:
-                warnings.append(warning)
+            warnings += _spring_model_warnings(g, mesh, edges)
         tethers += _sewing(g, src, offset, n_total)
         parts.append(GarmentPart(g.name, offset, mesh, pinned, src.loaded, src.selectable))
         rests.append(mesh.rest)
