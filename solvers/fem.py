@@ -212,7 +212,9 @@ class Membrane(ForceTerm):
         self.pattern_x = _element_pattern(self.tris)
         self.pattern_v = self.pattern_x if self.beta > 0 else None
 
-    FACING = 0.1   # a warp direction whose in-plane part is below this is facing the triangle
+    # a warp direction whose in-plane part is below this is facing the triangle (only then
+    # is its projection undefined: 0.1 turned the warp in a band of a tube around y)
+    FACING = 1e-6
 
     def _in_plane(self, axis, normal, fallback):
         """``axis`` (m, 3) projected into each triangle's plane. Where a triangle has no UVs

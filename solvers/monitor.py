@@ -83,14 +83,23 @@ def pins_pulled_apart(model: ClothModel, t: float, max_strain: float):
         return None
     at = model.pins.positions(t)
     if len(idx) > PIN_SAMPLE:
-        chosen = np.linspace(0, len(idx) - 1, PIN_SAMPLE).astype(np.int64)
+        # the pins moved farthest from rest, and the others evenly (a pin dragged among
+        # hundreds of fixed ones must be among those compared)
+        moved = np.linalg.norm(at - model.mesh.rest[idx], axis=1)
+        far = np.argsort(-moved, kind="stable")[:PIN_SAMPLE // 2]
+        even = np.linspace(0, len(idx) - 1, PIN_SAMPLE - len(far)).astype(np.int64)
+        chosen = np.unique(np.concatenate([far, even]))
         idx, at = idx[chosen], at[chosen]
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import dijkstra
 
-    t = model.mesh.triangles
-    e = np.unique(np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), 1),
-                  axis=0)
+    # the triangles' edges and the quads' other diagonals: paths along them are at most
+    # 8 % longer than the cloth's straight line on a grid (the triangle edges alone: √2)
+    tri, q = model.mesh.triangles, model.mesh.quads
+    pairs = [tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]
+    if len(q):
+        pairs += [q[:, [0, 2]], q[:, [1, 3]]]
+    e = np.unique(np.sort(np.concatenate(pairs), 1), axis=0)
     rest = model.mesh.rest
     length = np.linalg.norm(rest[e[:, 0]] - rest[e[:, 1]], axis=1)
     graph = coo_matrix((length, (e[:, 0], e[:, 1])), shape=(model.n, model.n)).tocsr()

@@ -274,6 +274,27 @@ def test_a_panel_facing_the_warp_direction_has_one_warp():
     assert Membrane(mesh.triangles, mesh.rest, warp, weft, 5.0).warp_fallbacks == 0
 
 
+def test_a_tube_around_y_keeps_its_warp_round_it():
+    """A tube around y without UVs: x projected into each triangle is the hoop direction,
+    also where the tube nearly faces x (a 0.1 threshold sent a band of triangles to y, the
+    hoop stretch storing 0.95x the warp's energy and the axial 5.6x the weft's)."""
+    nu, nv = 65, 5
+    g = grid((1.0, 1.0), (nu, nv))
+    u, v = g.rest[:, 0], g.rest[:, 1]
+    th = 2 * np.pi * u * (nu - 1) / nu + 0.3 * 2 * np.pi / nu
+    rest = np.stack([0.2 * np.cos(th), v, 0.2 * np.sin(th)], 1)
+    warp, weft, eps = 1000.0, 10.0, 1e-4
+    t = Membrane(g.triangles, rest, warp, weft, 5.0)
+    assert t.warp_fallbacks == 0
+    e, area = eps + 0.5 * eps**2, t.area.sum()
+    x = rest.copy()
+    x[:, [0, 2]] *= 1 + eps
+    assert t.energy(x) == pytest.approx(0.5 * warp * e**2 * area, rel=1e-3)
+    x = rest.copy()
+    x[:, 1] *= 1 + eps
+    assert t.energy(x) == pytest.approx(0.5 * weft * e**2 * area, rel=1e-3)
+
+
 def test_dihedral_angle_of_a_hinge():
     # edge along x; wings at +y (flat) and folded up by 0.7 rad out of the plane
     a = 0.7

@@ -207,3 +207,21 @@ def test_continuum_with_strain_limit_stays_below_5_percent(stiff_continuum, name
     assert s.x[:, 2].min() < -0.5                     # it falls and hangs below the pins
     assert integ.limiter.n_projections > 0
     assert strains[-1] < 0.005                        # and settles to the static stretch
+
+
+def test_one_pin_dragged_among_hundreds_is_found():
+    """Pins are compared pairwise on a sample: one dragged 30 m among 300 fixed ones was not
+    in the evenly spaced sample and went unblamed; the farthest-moved pins are always in."""
+    from models import sheet
+
+    from solvers.model import PinGroup
+    from solvers.monitor import pins_pulled_apart
+
+    fixed = np.arange(300)                  # the first 12 rows of a 25² sheet
+    dragged = np.array([612])               # 152nd of the 301 pins: not in an even sample
+    model = sheet(25, pins=[PinGroup(fixed[:151]),
+                            PinGroup(dragged, lambda t: np.array([30.0 * t, 0, 0])),
+                            PinGroup(fixed[151:])])
+    found = pins_pulled_apart(model, 1.0, 1.0)
+    assert found is not None and 612 in found[:2]
+    assert pins_pulled_apart(model, 0.0, 1.0) is None

@@ -458,7 +458,8 @@ def transform_samples(prim) -> list[float]:
 
 def _mesh_binding(raw: _Raw, prim, n_faces: int) -> None:
     """A material bound to the mesh prim itself (as Blender binds a one-material mesh) as a
-    ``materialBind`` face set of the faces no bound subset of that family covers, named
+    ``materialBind`` face set of the faces no subset of that family covers (bound or not:
+    the family stays non-overlapping), named
     after the material prim, so that the cache binds them to it as the artist did (the
     binding was dropped)."""
     from pxr import Sdf, UsdShade
@@ -466,8 +467,7 @@ def _mesh_binding(raw: _Raw, prim, n_faces: int) -> None:
     targets = UsdShade.MaterialBindingAPI(prim).GetDirectBindingRel().GetTargets()
     if not targets:
         return
-    covered = [fs.faces for fs in raw.face_sets.values()
-               if fs.family == "materialBind" and fs.material]
+    covered = [fs.faces for fs in raw.face_sets.values() if fs.family == "materialBind"]
     rest = np.setdiff1d(np.arange(n_faces), np.concatenate(covered) if covered else [])
     if not len(rest):
         return
