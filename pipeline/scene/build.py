@@ -479,12 +479,14 @@ def _spring_model_warnings(g: GarmentConfig, mesh: TriMesh,
                    f"material.model: continuum gives the material's shear (or give the mesh "
                    f"quads)")
     if len(edges["shear"]):
-        _, _, _, share = _edge_shares(mesh, mod, True)
-        floored = np.count_nonzero(share < 0.05 * mod.stretch)
+        e_all, _, _, share = _edge_shares(mesh, mod, True)
+        low = e_all[share < 0.05 * mod.stretch]
+        floored = len(np.unique(low, axis=0)) if len(low) else 0
         if floored:
             out.append(f"garment {g.name}: its cells are too long for springs to give both "
                        f"its stretch ({mod.stretch:g} N/m) and its shear ({mod.shear:g} N/m): "
-                       f"{floored} cell sides would need a negative stiffness and are floored, "
+                       f"{floored} of its {len(edges['structural'])} cell sides would need a "
+                       f"negative stiffness and are floored, "
                        f"so it is stiffer in stretch along them than the material: "
                        f"material.model: continuum (or squarer cells)")
         q, x = mesh.quads, mesh.rest
