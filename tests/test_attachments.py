@@ -259,3 +259,17 @@ def test_an_attachment_that_loses_vertices_to_pins_says_so(tmp_path):
     assert w1.startswith("garment patch: attachments.1 (to ball): 1 of its 2 vertices")
     assert "attaches nothing" not in w1
     assert sorted(scene.model.pins.indices) == [0, 1, 4]
+
+
+def test_an_attachment_far_from_its_surface_is_a_warning(tmp_path):
+    """The binding keeps each vertex's offset from the surface at the first frame, so a patch
+    placed 0.3 m above the body is carried 0.3 m above it: a warning saying how many and how
+    far (there was none). 1 cm over the surface is an attachment, and gets none."""
+    path, _ = _shot(tmp_path, z=0.8)
+    (warning,) = [w for w in build_scene(load_config(path), str(path)).warnings
+                  if "attachment to" in w]
+    assert "18 of its 18 vertices are over 0.05 m from the surface" in warning
+    assert "up to 0.3 m" in warning
+    path, _ = _shot(tmp_path, z=0.51)
+    assert not [w for w in build_scene(load_config(path), str(path)).warnings
+                if "attachment to" in w]

@@ -224,6 +224,27 @@ def _garment_sources(cfg: ShotConfig, meshes: MeshFiles, source: str) -> list[Ga
     return out
 
 
+ATTACH_FAR = 0.05   # m: an attachment binding cloth farther than this from its surface warns
+
+
+def _far_attachments(cfg: ShotConfig, requests, rest: np.ndarray, colliders) -> list[str]:
+    """Warnings for attachments that bind cloth far from the collider's surface at the first
+    frame (more than ``ATTACH_FAR``, or ten contact layers): the binding holds the offset, so a
+    body placed wrongly carries the cloth where it is, e.g. 0.65 m off, without a word."""
+    by_name = {c.name: (c, col) for c, col in zip(cfg.colliders, colliders, strict=True)}
+    out = []
+    for idx, att in requests:
+        c, col = by_name[att.collider]
+        d = np.abs(col.signed_distance(rest[idx], 0.0))
+        far = max(ATTACH_FAR, 10.0 * float(c.thickness or 0.0))
+        if len(d) and d.max() > far:
+            out.append(f"attachment to {att.collider}: {np.count_nonzero(d > far)} of its "
+                       f"{len(idx)} vertices are over {far:g} m from the surface at the first "
+                       f"frame (up to {d.max():.3g} m); they are carried at that offset: check "
+                       f"where the body and the garment start")
+    return out
+
+
 def _attachments(cfg: ShotConfig, requests, rest: np.ndarray, n: int, meshes: MeshFiles,
                  source: str):
     """Pin groups (hard attachments), spring terms (weighted ones) and the solver colliders,
@@ -682,6 +703,7 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
     colliders = None
     if attach:
         attached, springs_to, colliders = _attachments(cfg, attach, rest, n, meshes, source)
+        warnings += _far_attachments(cfg, attach, rest, colliders)
         pins.extend(attached)
         terms.extend(springs_to)
     pin_set = Pins(rest, pins)
