@@ -226,3 +226,15 @@ def test_scene_pins_are_the_validated_selection(tmp_path):
     assert cape.pinned.tolist() == [0, 2, 3]     # indices [0, 2] and the box around (0, 1, 0)
     assert sheet.pinned.tolist() == [6, 7, 8]    # y_max of the 3 x 3 grid
     assert scene.model.pins.indices.tolist() == [0, 2, 3, 12, 13, 14]
+
+
+def test_up_axis_is_read_in_either_case():
+    """'y' as Blender's and Maya's menus write it is Y (it was refused); 'x' is still no up
+    axis."""
+    from pipeline.config import ConfigError, load_config
+
+    path = Path(__file__).parent.parent / "configs" / "character_turn.yaml"
+    cfg = load_config(path, ["garments.0.mesh.up_axis=y"])
+    assert cfg.garments[0].mesh.up_axis == "Y"
+    with pytest.raises(ConfigError, match="garments.0.mesh.up_axis"):
+        load_config(path, ["garments.0.mesh.up_axis=x"])

@@ -184,6 +184,10 @@ def test_a_weight_map_serves_as_the_group_of_its_weighted_vertices(tmp_path):
     path = _sheet_config(tmp_path, "{group: pin_weight, weights: pin_weight, stiffness: 50.0}")
     assert not [x for x in build_scene(load_config(path), str(path)).warnings
                 if "pin_weight" in x]
+    path = _sheet_config(tmp_path, "group: pin_wieght")      # a typo gets the nearest name
+    with pytest.raises(ConfigError, match=r"no vertex group 'pin_wieght' in the garment's mesh "
+                                          r"\(did you mean 'pin_weight'\?\)"):
+        build_scene(load_config(path), str(path))
     path = _sheet_config(tmp_path, "group: stiff")
     with pytest.raises(ConfigError, match=r"no vertex group 'stiff' .*\(the mesh has: hem, "
                                           r"pin_weight \(weights\), top\)"):

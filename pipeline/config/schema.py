@@ -301,6 +301,12 @@ class MeshConfig(_Model):
     def _exists(cls, path: Path, info: ValidationInfo) -> Path:
         return _existing_file(path, info, "mesh")
 
+    @field_validator("up_axis", mode="before")
+    @classmethod
+    def _axis_any_case(cls, value):
+        # 'y' as Blender's and Maya's menus write it is the same axis
+        return value.upper() if isinstance(value, str) else value
+
     @model_validator(mode="after")
     def _prim_needs_usd(self) -> MeshConfig:
         if self.prim is not None and self.path.suffix.lower() not in USD_SUFFIXES:

@@ -44,6 +44,14 @@ def _listing(kind: str, names) -> str:
     return f"the mesh has: {', '.join(names)}"
 
 
+def _close(name: str, names) -> str:
+    """`` (did you mean 'x'?)`` for the nearest of ``names``, or nothing."""
+    import difflib
+
+    close = difflib.get_close_matches(name, list(names), n=1)
+    return f" (did you mean '{close[0]}'?)" if close else ""
+
+
 def _is_weights(values) -> bool:
     values = np.asarray(values)
     return bool(values.size) and values.min() >= 0.0 and values.max() <= 1.0
@@ -77,7 +85,8 @@ def missing_group(name: str, garment: GarmentSelectable) -> str | None:
         return None
     weights = [m for m, v in garment.maps.items() if _is_weights(v)]
     listing = _listing("vertex group", [*garment.groups, *(f"{m} (weights)" for m in weights)])
-    return f"no vertex group '{name}' in the garment's mesh ({listing})"
+    hint = _close(name, [*garment.groups, *weights])
+    return f"no vertex group '{name}' in the garment's mesh{hint} ({listing})"
 
 
 def missing_map(name: str, garment: GarmentSelectable) -> str | None:
@@ -85,7 +94,7 @@ def missing_map(name: str, garment: GarmentSelectable) -> str | None:
     if name in garment.maps:
         return None
     listing = _listing("weight map", garment.maps)
-    return f"no weight map '{name}' in the garment's mesh ({listing})"
+    return f"no weight map '{name}' in the garment's mesh{_close(name, garment.maps)} ({listing})"
 
 
 def selection_problems(selection: VertexSelector, garment: GarmentSelectable
