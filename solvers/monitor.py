@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from .forces import AirDrag
+from .mesh import _unique_edges
 from .model import ClothModel, State
 
 
@@ -68,7 +69,7 @@ def stiffness_bounds(model: ClothModel) -> tuple[float, float]:
     return float(w2[i]), float(gamma[i])
 
 
-PIN_SAMPLE = 200   # pinned vertices compared pairwise at most (evenly chosen)
+PIN_SAMPLE = 200   # pinned vertices compared pairwise at most (the most moved, and evenly)
 
 
 def pins_pulled_apart(model: ClothModel, t: float, max_strain: float):
@@ -99,7 +100,7 @@ def pins_pulled_apart(model: ClothModel, t: float, max_strain: float):
     pairs = [tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]
     if len(q):
         pairs += [q[:, [0, 2]], q[:, [1, 3]]]
-    e = np.unique(np.sort(np.concatenate(pairs), 1), axis=0)
+    e = _unique_edges(np.concatenate(pairs))
     rest = model.mesh.rest
     length = np.linalg.norm(rest[e[:, 0]] - rest[e[:, 1]], axis=1)
     graph = coo_matrix((length, (e[:, 0], e[:, 1])), shape=(model.n, model.n)).tocsr()

@@ -117,6 +117,26 @@ class MergedTopology:
     pinned: np.ndarray
 
 
+def unique_names(names, sanitize, reserved=(), prefix: str = "") -> list[str]:
+    """``sanitize`` each of ``names`` and make the results unique (``a-b`` and ``a_b`` must not
+    share a prim or an entity): a repeat gets ``_1``, ``_2``, ... in order; a name that
+    sanitizes to one of ``reserved`` (what the exporter itself writes beside them) first gets
+    ``prefix`` in front. None of the results is reserved."""
+    out: list[str] = []
+    seen = set(reserved)
+    for name in names:
+        base = ident = sanitize(name)
+        if ident in seen and ident in reserved and prefix:
+            base = ident = sanitize(prefix + ident)
+        k = 1
+        while ident in seen:
+            ident = f"{base}_{k}"
+            k += 1
+        seen.add(ident)
+        out.append(ident)
+    return out
+
+
 def merge_topology(garments: tuple[GarmentTopology, ...]) -> MergedTopology:
     """Concatenate garment topologies, offsetting face and pin indices."""
     counts = [len(g.rest_positions) for g in garments]

@@ -39,7 +39,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pipeline.exporters.base import FileExporter, FrameData, vertex_normals
+from pipeline.exporters.base import FileExporter, FrameData, unique_names, vertex_normals
 from pipeline.scene.info import ShotInfo
 
 if TYPE_CHECKING:
@@ -74,17 +74,7 @@ def entity_names(names, reserved=()) -> list[str]:
     """``entity_name`` of each name, made unique (``b.sheet`` and ``b_sheet`` would share one
     entity, the second's triangles replacing the first's): a repeat, or a ``reserved`` name,
     gets ``_1``, ``_2``, ... in order."""
-    out: list[str] = []
-    seen = set(reserved)
-    for name in names:
-        base = ident = entity_name(name)
-        k = 1
-        while ident in seen:
-            ident = f"{base}_{k}"
-            k += 1
-        seen.add(ident)
-        out.append(ident)
-    return out
+    return unique_names(names, entity_name, reserved)
 
 
 def unique_edges(faces: np.ndarray) -> np.ndarray:

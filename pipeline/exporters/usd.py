@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pipeline.exporters.base import FileExporter, FrameData, vertex_normals
+from pipeline.exporters.base import FileExporter, FrameData, unique_names, vertex_normals
 from pipeline.scene.info import ShotInfo
 
 if TYPE_CHECKING:
@@ -65,19 +65,7 @@ def unique_identifiers(names: list[str], reserved: tuple[str, ...] = (),
 
     A name whose identifier is one of ``reserved`` (what the exporter itself writes beside
     them) gets ``prefix`` in front; none of the results is reserved."""
-    out: list[str] = []
-    seen: set[str] = set(reserved)
-    for name in names:
-        base = ident = usd_identifier(name)
-        if ident in seen and ident in reserved:
-            base = ident = usd_identifier(prefix + ident)
-        k = 1
-        while ident in seen:
-            ident = f"{base}_{k}"
-            k += 1
-        seen.add(ident)
-        out.append(ident)
-    return out
+    return unique_names(names, usd_identifier, reserved, prefix)
 
 
 class UsdExporter(FileExporter):

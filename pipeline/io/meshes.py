@@ -345,12 +345,13 @@ def _read_usd(path: Path, prim_path: str | None) -> _Raw:
     mesh = UsdGeom.Mesh(prim)
     time = Usd.TimeCode.Default()
     samples = mesh.GetPointsAttr().GetTimeSamples()
+    keyed = transform_samples(prim)
     if mesh.GetPointsAttr().Get(time) is None and samples:
         time = Usd.TimeCode(samples[0])   # animated points without a default: the first sample
-    elif transform_samples(prim):
+    elif keyed:
         # a keyed transform (an animated object from Blender: its ops have samples, no
         # default value, so at the default time it would be the identity): its first pose
-        time = Usd.TimeCode(transform_samples(prim)[0])
+        time = Usd.TimeCode(keyed[0])
     points = mesh.GetPointsAttr().Get(time)
     counts = mesh.GetFaceVertexCountsAttr().Get(time)
     indices = mesh.GetFaceVertexIndicesAttr().Get(time)
