@@ -574,6 +574,164 @@ leapfrog_steps = numba.njit(cache=True, fastmath=_LEAPFROG_MATH, nogil=True, par
     _leapfrog_steps) if HAVE_NUMBA else None
 
 
+def _leapfrog_family_steps(X, V, A, AD, steps, h, off, kl, ks, kd, with_d, w_free, free_f,
+                           base, drag, E, C, est, pad, block):
+    """``_leapfrog_steps`` for springs that fall into a few *offset families*: family ``q``
+    holds the springs from vertex ``i`` to ``i + off[q]`` (``off``: a tuple, so that the
+    loop over the families unrolls; ``kl``/``ks``/``kd``: (F, n), zero where vertex ``i``
+    has no such spring), as a structured grid's springs do (six families: the two
+    structural, two shear and two bend directions). The same step and estimate, laid out so
+    that every loop runs over consecutive vertices and vectorizes (no gathers); each spring
+    is computed once, not once from each end.
+
+    Structure of arrays: ``X``, ``V`` (3, n + 2 pad), vertex ``i`` at column ``pad + i``
+    (``pad`` ≥ the largest offset; the padding columns are never moved); ``A``, ``AD``,
+    ``base`` (3, n); ``w_free`` = 1/m at free vertices, 0 at pins; ``free_f`` 1.0 / 0.0.
+    A step is two passes over blocks of ``block`` vertices (one a thread): (1) every
+    family's spring from its lower vertex: the vector ``e`` into ``E`` (3, F (n + pad)), the
+    spring's coefficient ``k_s - k_s l0 / |e|`` and the damper's ``k_d (Δv·e) / |e|²`` into
+    ``C`` (2, F (n + pad), zeros: the dampers' row stays zero without dampers); (2) each
+    vertex sums ``c e`` at ``i`` minus ``c e`` at ``i - off[q]`` over the families, kicks
+    and drifts. Indices are unsigned so that numba adds no
+    negative-index wraparound (which would turn the loads into gathers).
+    """
+    n = w_free.shape[0]
+    width = n + pad
+    half = 0.5 * h
+    nblk = (n + block - 1) // block
+    x0, x1, x2 = X[0], X[1], X[2]
+    v0, v1, v2 = V[0], V[1], V[2]
+    a0_, a1_, a2_ = A[0], A[1], A[2]
+    d0_, d1_, d2_ = AD[0], AD[1], AD[2]
+    e0_, e1_, e2_ = E[0], E[1], E[2]
+    cs_, cd_ = C[0], C[1]
+    b0_, b1_, b2_ = base[0], base[1], base[2]
+    klf, ksf, kdf = kl.ravel(), ks.ravel(), kd.ravel()
+    part_a = np.zeros(nblk)
+    part_d = np.zeros(nblk)
+    for i in prange(n):
+        p = pad + i
+        v0[p] += half * a0_[i]
+        v1[p] += half * a1_[i]
+        v2[p] += half * a2_[i]
+        x0[p] += h * v0[p]
+        x1[p] += h * v1[p]
+        x2[p] += h * v2[p]
+    for k in range(steps):
+        last = k == steps - 1
+        kick = half if last else h
+        drift = 0.0 if last else h
+        for bk in prange(nblk):
+            lo = bk * block
+            m = np.uint64(min(n, lo + block) - lo)
+            for q in range(len(off)):
+                ia = np.uint64(pad + lo)
+                ib = np.uint64(pad + lo + off[q])
+                kq = np.uint64(q * n + lo)
+                sq = np.uint64(q * width + pad + lo)
+                if with_d:
+                    for t in range(m):
+                        e0 = x0[ib + t] - x0[ia + t]
+                        e1 = x1[ib + t] - x1[ia + t]
+                        e2 = x2[ib + t] - x2[ia + t]
+                        inv = 1.0 / np.sqrt(e0 * e0 + e1 * e1 + e2 * e2 + _TINY)
+                        e0_[sq + t] = e0
+                        e1_[sq + t] = e1
+                        e2_[sq + t] = e2
+                        cs_[sq + t] = ksf[kq + t] - klf[kq + t] * inv
+                        cd_[sq + t] = kdf[kq + t] * ((v0[ib + t] - v0[ia + t]) * e0
+                                                     + (v1[ib + t] - v1[ia + t]) * e1
+                                                     + (v2[ib + t] - v2[ia + t]) * e2) * (inv * inv)
+                else:
+                    for t in range(m):
+                        e0 = x0[ib + t] - x0[ia + t]
+                        e1 = x1[ib + t] - x1[ia + t]
+                        e2 = x2[ib + t] - x2[ia + t]
+                        e0_[sq + t] = e0
+                        e1_[sq + t] = e1
+                        e2_[sq + t] = e2
+                        cs_[sq + t] = ksf[kq + t] - klf[kq + t] / np.sqrt(e0 * e0 + e1 * e1
+                                                                          + e2 * e2 + _TINY)
+        for bk in prange(nblk):
+            lo = bk * block
+            m = np.uint64(min(n, lo + block) - lo)
+            u = np.uint64(lo)
+            p0 = np.uint64(pad + lo)
+            ea = 0.0
+            ed = 0.0
+            for t in range(m):
+                i = u + t
+                p = p0 + t
+                f0 = 0.0
+                f1 = 0.0
+                f2 = 0.0
+                g0 = 0.0
+                g1 = 0.0
+                g2 = 0.0
+                for q in range(len(off)):
+                    sa = np.uint64(q * width) + p
+                    sb = sa - np.uint64(off[q])
+                    ca = cs_[sa]
+                    cb = cs_[sb]
+                    ea0 = e0_[sa]
+                    ea1 = e1_[sa]
+                    ea2 = e2_[sa]
+                    eb0 = e0_[sb]
+                    eb1 = e1_[sb]
+                    eb2 = e2_[sb]
+                    f0 += ca * ea0 - cb * eb0
+                    f1 += ca * ea1 - cb * eb1
+                    f2 += ca * ea2 - cb * eb2
+                    da = cd_[sa]       # zero without dampers (never written)
+                    db = cd_[sb]
+                    g0 += da * ea0 - db * eb0
+                    g1 += da * ea1 - db * eb1
+                    g2 += da * ea2 - db * eb2
+                w = w_free[i]
+                d0 = w * g0
+                d1 = w * g1
+                d2 = w * g2
+                # air drag at the end velocity v' = v½ + ½h a' (solved: one division)
+                sc = 1.0 / (1.0 + half * drag[i])
+                va0 = v0[p]
+                va1 = v1[p]
+                va2 = v2[p]
+                a0 = (b0_[i] + w * f0 + d0 - drag[i] * va0) * sc
+                a1 = (b1_[i] + w * f1 + d1 - drag[i] * va1) * sc
+                a2 = (b2_[i] + w * f2 + d2 - drag[i] * va2) * sc
+                ea += (a0 - a0_[i]) ** 2 + (a1 - a1_[i]) ** 2 + (a2 - a2_[i]) ** 2
+                ed += (d0 - d0_[i]) ** 2 + (d1 - d1_[i]) ** 2 + (d2 - d2_[i]) ** 2
+                a0_[i] = a0
+                a1_[i] = a1
+                a2_[i] = a2
+                d0_[i] = d0
+                d1_[i] = d1
+                d2_[i] = d2
+                fr = free_f[i]
+                u0 = (va0 + kick * a0) * fr
+                u1 = (va1 + kick * a1) * fr
+                u2 = (va2 + kick * a2) * fr
+                v0[p] = u0
+                v1[p] = u1
+                v2[p] = u2
+                x0[p] += drift * u0
+                x1[p] += drift * u1
+                x2[p] += drift * u2
+            part_a[bk] = ea
+            part_d[bk] = ed
+        err_a = 0.0
+        err_d = 0.0
+        for bk in range(nblk):     # in block order: the estimate does not depend on threads'
+            err_a += part_a[bk]    # scheduling
+            err_d += part_d[bk]
+        est[k] = h * h * (np.sqrt(err_a / n) / 6.0 + 0.5 * np.sqrt(err_d / n))
+
+
+leapfrog_family_steps = numba.njit(cache=True, fastmath=_LEAPFROG_MATH, error_model="numpy",
+                                   nogil=True, parallel=True)(_leapfrog_family_steps) \
+    if HAVE_NUMBA else None
+
+
 def _move_ends(x, a, b, wa, wb, d0, d1, d2):
     """``x_a += wa d``, ``x_b -= wb d``: a constraint's correction of its two ends."""
     x[a, 0] += wa * d0

@@ -234,6 +234,67 @@ def test_compiled_leapfrog_frames_match_its_steps_and_resume_from_a_checkpoint()
     assert np.array_equal(a.x, b.x) and np.array_equal(a.v, b.v)
 
 
+def test_a_grids_springs_fall_into_six_offset_families_and_a_shuffled_mesh_has_none():
+    """The family kernel's layout: a 7 x 7 grid's springs sit at offsets 1, 2 (along a row),
+    6, 7, 8 (shear and structural across rows) and 14 (bend across two rows), each spring in
+    one slot with its constants; two springs on one pair take two families of one offset;
+    the same springs on shuffled vertex numbers scatter over many offsets (None: the
+    per-vertex kernel takes them)."""
+    from solvers.integrators.explicit import offset_families
+
+    g = make_integrator("leapfrog", hanging(7, kd=0.01))._gather
+    off, kl, ks, kd = g.families()
+    assert sorted(off.tolist()) == [1, 2, 6, 7, 8, 14]
+    assert np.count_nonzero(ks) == len(g.ei)
+    assert kl.sum() == pytest.approx(float(np.sum(g.ks * g.l0)), rel=1e-14)
+    assert kd.sum() == pytest.approx(float(np.sum(g.kd)), rel=1e-14)
+    one = np.ones(3)
+    twice = offset_families(np.array([0, 1, 1]), np.array([1, 0, 2]), one, one * [1, 2, 3],
+                            one, 3)
+    assert twice[0].tolist() == [1, 1] and twice[2].tolist() == [[1, 3, 0], [2, 0, 0]]
+    perm = np.random.default_rng(0).permutation(len(g.inv_m))
+    assert offset_families(perm[g.ei], perm[g.ej], g.l0, g.ks, g.kd, len(perm)) is None
+
+
+def test_family_kernel_takes_the_per_vertex_kernels_and_the_numpy_steps_path():
+    """On a damped, dragged 9 x 9 sheet in motion the family kernel (structure of arrays,
+    each spring once) gives the per-vertex kernel's and the numpy steps' positions and
+    estimates to round-off, and the same bytes on one thread as on two."""
+    from models import perturbed
+
+    model = hanging(9, kd=0.05, drag=0.5)
+    start = perturbed(model, dx=0.002, dv=0.3)
+    h, n = 1 / (FPS * 300), 300
+    runs = {}
+    for path in ("families", "slots"):
+        integ = make_integrator("leapfrog", model)
+        if path == "slots":
+            integ._gather._families = ()
+        else:
+            assert integ._gather.families() is not None
+        s = integ.advance(start, h, n)
+        runs[path] = (integ.advance(s, h, n), integ.frame_error)
+    slow = make_integrator("leapfrog", model)
+    s, estimated = start, 0.0
+    for k in range(2 * n):
+        s = slow.step(s, h)
+        estimated += slow.error_estimate if k >= n else 0.0
+    for path, (end, frame_error) in runs.items():
+        assert np.abs(end.x - s.x).max() < 1e-12, path
+        assert np.abs(end.v - s.v).max() < 1e-9, path
+        assert frame_error == pytest.approx(estimated, rel=1e-6), path
+    numba = pytest.importorskip("numba")
+    threads = numba.get_num_threads()
+    ends = []
+    try:
+        for count in sorted({1, min(2, numba.config.NUMBA_NUM_THREADS)}):
+            numba.set_num_threads(count)
+            ends.append(make_integrator("leapfrog", model).advance(start, h, n).x)
+    finally:
+        numba.set_num_threads(threads)
+    assert all(np.array_equal(ends[0], e) for e in ends)
+
+
 def test_leapfrog_is_second_order_without_dampers_and_first_order_with_them():
     """Its declared order is 1: the springs' dampers lag half a step. Undamped, it is
     velocity Verlet (order 2); air drag, taken at the step's end velocity, keeps order 2

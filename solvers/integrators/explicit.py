@@ -60,6 +60,39 @@ def constant_accelerations(model):
     return base, drag
 
 
+MAX_FAMILIES = 32   # a structured grid's springs: 6 (structural, shear, bend; 2 each)
+
+
+def offset_families(ei, ej, l0, ks, kd, n):
+    """The springs ``(ei, ej, l0, ks, kd)`` on ``n`` vertices grouped by index offset: each
+    spring is taken from its lower vertex ``a`` to ``a + o``; family ``q`` holds one spring
+    per ``a`` at offset ``off[q]`` (a second spring on the same pair goes to a second family
+    of that offset). Returns ``(off, kl, ks, kd)``, the last three (F, n) with ``k_s l0``,
+    ``k_s``, ``k_d`` at the lower vertices and zero elsewhere, or None where the families
+    would hold more than twice as many slots as there are springs, or exceed
+    ``MAX_FAMILIES``."""
+    m = len(ei)
+    if m == 0:
+        return None
+    lo = np.minimum(ei, ej).astype(np.int64)
+    o = np.abs(ej.astype(np.int64) - ei)
+    order = np.lexsort((lo, o))
+    lo, o = lo[order], o[order]
+    same = np.r_[False, (o[1:] == o[:-1]) & (lo[1:] == lo[:-1])]
+    run_start = np.maximum.accumulate(np.where(same, 0, np.arange(m)))
+    layer = np.arange(m) - run_start          # 0 for the first spring on a pair, 1, …
+    keys, family = np.unique(np.stack([o, layer], 1), axis=0, return_inverse=True)
+    count = len(keys)
+    if count > MAX_FAMILIES or count * n > 2 * m:
+        return None
+    family = family.ravel()
+    kl_f, ks_f, kd_f = (np.zeros((count, n)) for _ in range(3))
+    ks_f[family, lo] = ks[order]
+    kl_f[family, lo] = (ks * l0)[order]
+    kd_f[family, lo] = kd[order]
+    return np.ascontiguousarray(keys[:, 0]), kl_f, ks_f, kd_f
+
+
 class _SpringGather:
     """The arrays of the compiled velocity-Verlet path (``kernels.verlet_steps``): the springs
     of every spring set (``ei``, ``ej``, rest length, stiffness, damping), a vertex → neighbour
@@ -87,6 +120,7 @@ class _SpringGather:
         self._coef = np.empty(len(edges))
         self._inv_l = np.empty(len(edges))
         self._slots = None
+        self._families = None
 
     def slots(self):
         """The leapfrog kernel's per-vertex spring slots ``(nb, kl, ks, kd)``, each (n, K) with
@@ -107,6 +141,17 @@ class _SpringGather:
             kd[row, col] = self.kd[self.spr]
             self._slots = (nb, kl, ks, kd)
         return self._slots
+
+    def families(self):
+        """The offset-family layout of the springs (``kernels.leapfrog_family_steps``):
+        ``(off, kl, ks, kd)`` with family ``q`` the springs from vertex ``i`` to ``i +
+        off[q]``, (F, n) arrays zero where there is none; None where the springs do not fall
+        into few families (more than twice as many family slots as springs, or over
+        ``MAX_FAMILIES``), as on a mesh that is not a structured grid. Built on first use."""
+        if self._families is None:
+            self._families = offset_families(self.ei, self.ej, self.l0, self.ks, self.kd,
+                                             len(self.inv_m)) or ()
+        return self._families or None
 
     @classmethod
     def of(cls, model):
@@ -209,6 +254,27 @@ class Verlet(Integrator):
         self._last, self._a = (state, a.copy()) if a.size else (None, None)
 
 
+def _family_steps(g, families, state, a, ad, steps, h, est):
+    """``steps`` leapfrog steps through ``kernels.leapfrog_family_steps``: the state to its
+    structure-of-arrays layout and back; returns ``(x, v, a, ad)``, each (n, 3)."""
+    off, kl, ks, kd = families
+    n = len(g.inv_m)
+    pad = int(off.max())
+    X, V = np.zeros((3, n + 2 * pad)), np.zeros((3, n + 2 * pad))
+    X[:, pad:pad + n] = state.x.T
+    V[:, pad:pad + n] = state.v.T
+    A, AD = np.ascontiguousarray(a.T), np.ascontiguousarray(ad.T)
+    E, C = np.zeros((3, len(off) * (n + pad))), np.zeros((2, len(off) * (n + pad)))
+    threads = kernels.numba.get_num_threads()
+    block = -(-n // threads)
+    kernels.leapfrog_family_steps(X, V, A, AD, steps, h, tuple(int(o) for o in off), kl, ks,
+                                  kd, g.with_d, g.inv_m * g.free, g.free.astype(np.float64),
+                                  np.ascontiguousarray(g.base.T), g.drag, E, C, est, pad,
+                                  block)
+    x, v = (np.ascontiguousarray(B[:, pad:pad + n].T) for B in (X, V))
+    return x, v, np.ascontiguousarray(A.T), np.ascontiguousarray(AD.T)
+
+
 class Leapfrog(Integrator):
     """Leapfrog (Störmer–Verlet, kick–drift–kick) with the dampers half a step behind:
     ``v½ = v + ½h a``, ``x' = x + h v½``, ``a' = a(x', v½)``, ``v' = v½ + ½h a'``, and ``a'``
@@ -224,10 +290,13 @@ class Leapfrog(Integrator):
     correction pass, is not).
 
     On a model of spring sets, gravity and air drag with fixed pins, whole frames run in one
-    compiled call (``advance``): one pass over the vertices a step, each vertex summing its
-    own springs (both ends of a spring are computed, no scatter, no atomics), the fastest
-    explicit path here (README, Accuracy). Other models take the numpy steps, which pay a
-    second evaluation a step for the dampers' share of the error estimate.
+    compiled call (``advance``), the fastest explicit path here (README, Accuracy). Where the
+    springs fall into a few index-offset families (``offset_families``: a structured grid,
+    as a procedural garment is), each spring is computed once and every loop runs over
+    consecutive vertices (2.5x faster at 65²: 36 against 89 µs a step on two threads); on
+    other meshes each vertex sums its own springs (both ends of a spring computed, no
+    scatter, no atomics). Other models take the numpy steps, which pay a second evaluation a
+    step for the dampers' share of the error estimate.
 
     ``error_estimate`` after a step: ``h²/6 · rms|a' - a|`` (the leading term of the
     positions' local error) plus ``h²/2 · rms|a'_d - a_d|`` (the lagging dampers' share,
@@ -306,10 +375,15 @@ class Leapfrog(Integrator):
             a = g.acceleration(state.x, state.v)
             ad = (a - g.acceleration(state.x, np.zeros_like(state.v))
                   + g.drag[:, None] * state.v)
-        x, v = state.x.copy(), state.v.copy()
         est = np.zeros(n)
-        kernels.leapfrog_steps(x, v, a, ad, n, float(h), *g.slots(), g.with_d, g.inv_m,
-                               g.base, g.drag, g.free, np.empty_like(x), np.empty_like(x), est)
+        families = g.families()
+        if families is None:
+            x, v = state.x.copy(), state.v.copy()
+            kernels.leapfrog_steps(x, v, a, ad, n, float(h), *g.slots(), g.with_d, g.inv_m,
+                                   g.base, g.drag, g.free, np.empty_like(x), np.empty_like(x),
+                                   est)
+        else:
+            x, v, a, ad = _family_steps(g, families, state, a, ad, n, float(h), est)
         new = _close_advance(self, State(x, v, state.t + n * h), h, n, est)
         self._last, self._carry = new, (a, ad)
         return new
