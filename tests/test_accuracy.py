@@ -158,6 +158,19 @@ def test_auto_picks_leapfrog_for_cloth_and_backward_euler_where_its_limit_is_too
     assert choose_integrator(hanging(9, k=1e14), 1 / FPS, 0.01)[0] == "backward_euler"
 
 
+def test_auto_prices_leapfrog_steps_by_the_kernel_the_mesh_runs_on(monkeypatch):
+    """At 1 m asked backward Euler needs ~10 steps a frame: 4,000 per-vertex leapfrog steps
+    or 10,000 on offset families. A 1e7 N/m grid needs ~7,100: leapfrog on a grid (its
+    kernel), backward Euler where the same springs take the per-vertex kernel."""
+    import solvers.integrators as integrators
+
+    model = hanging(9, k=1e7)
+    assert integrators.leapfrog_kernel(model) == "families"
+    assert choose_integrator(model, 1 / FPS, 1.0)[0] == "leapfrog"
+    monkeypatch.setattr(integrators, "leapfrog_kernel", lambda _model: "vertices")
+    assert choose_integrator(model, 1 / FPS, 1.0)[0] == "backward_euler"
+
+
 def test_a_1e9_sheet_under_substeps_auto_falls_as_the_true_motion():
     """1e9 N/m on a 5² sheet: auto takes leapfrog at its (tiny) stability step and follows the
     truth, where backward Euler at one step a frame falls in slow motion."""

@@ -15,7 +15,7 @@ from solvers.model import ClothModel
 from solvers.monitor import StabilityMonitor
 
 from .base import Integrator
-from .explicit import RK4, ExplicitEuler, Leapfrog, SymplecticEuler, Verlet
+from .explicit import RK4, ExplicitEuler, Leapfrog, SymplecticEuler, Verlet, leapfrog_kernel
 from .implicit import BDF2, BackwardEuler, ImplicitEulerNewton, ImplicitIntegrator
 from .options import Option
 from .projective import Projective
@@ -31,11 +31,13 @@ INTEGRATORS: dict[str, type[Integrator]] = {
 AUTO = "auto"
 
 # Measured on the reference sheet at 65² (README, Accuracy): one implicit step (assembly,
-# PARDISO factorization and solve, 42 ms) costs about as much as this many compiled leapfrog
-# steps (~0.1 ms each on two threads), and backward Euler needs about this many steps a
-# frame, times (1 cm / tolerance), to keep a tolerance. Leapfrog is the cheaper while its
-# stability limit needs fewer steps than the two multiplied.
-IMPLICIT_STEP_COST = 400          # compiled leapfrog steps
+# PARDISO factorization and solve, 24-42 ms) costs about as much as this many compiled
+# leapfrog steps (per-vertex kernel ~0.09 ms each on two threads; the offset-family kernel of
+# a structured grid ~0.035 ms), and backward Euler needs about this many steps a frame, times
+# (1 cm / tolerance), to keep a tolerance. Leapfrog is the cheaper while its stability limit
+# needs fewer steps than the two multiplied.
+IMPLICIT_STEP_COST = 400          # compiled leapfrog steps (per-vertex kernel)
+IMPLICIT_STEP_COST_FAMILIES = 1000    # … on offset families (a structured grid)
 IMPLICIT_STEPS_AT_1CM = 1000      # backward-Euler steps a frame for a 1 cm tolerance
 
 
@@ -63,9 +65,11 @@ def choose_integrator(model: ClothModel, frame_dt: float, tolerance: float) -> t
     steps the tolerance needs, else ``backward_euler`` (unconditionally stable)."""
     explicit = stability_steps(model, frame_dt, "leapfrog")
     implicit_steps = IMPLICIT_STEPS_AT_1CM * (0.01 / tolerance)
-    implicit = IMPLICIT_STEP_COST * implicit_steps
+    per_step = (IMPLICIT_STEP_COST_FAMILIES if leapfrog_kernel(model) == "families"
+                else IMPLICIT_STEP_COST)
+    implicit = per_step * implicit_steps
     cost = (f"about {implicit_steps:.0f} implicit steps a frame for {tolerance:g} m, each "
-            f"costing about {IMPLICIT_STEP_COST} leapfrog steps")
+            f"costing about {per_step} leapfrog steps")
     if explicit <= implicit:
         return "leapfrog", (f"leapfrog: its stability limit needs about {explicit:.0f} steps "
                             f"a frame, cheaper than {cost}")
@@ -109,5 +113,6 @@ def options_for(name: str, options: Mapping[str, Any]) -> dict[str, Any]:
 __all__ = ["AUTO", "BDF2", "INTEGRATORS", "RK4", "BackwardEuler", "ExplicitEuler",
            "ImplicitEulerNewton", "ImplicitIntegrator", "Integrator", "Leapfrog", "Option",
            "Projective",
-           "SymplecticEuler", "Verlet", "choose_integrator", "make_integrator", "options_for",
+           "SymplecticEuler", "Verlet", "choose_integrator", "leapfrog_kernel", "make_integrator",
+           "options_for",
            "stability_steps"]

@@ -254,6 +254,16 @@ class Verlet(Integrator):
         self._last, self._a = (state, a.copy()) if a.size else (None, None)
 
 
+def leapfrog_kernel(model) -> str | None:
+    """The compiled kernel ``leapfrog`` runs ``model`` on: ``"families"`` (its springs fall
+    into offset families: a structured grid), ``"vertices"`` (per-vertex slots) or None (the
+    model takes the numpy steps)."""
+    gather = _SpringGather.of(model)
+    if gather is None:
+        return None
+    return "families" if gather.families() is not None else "vertices"
+
+
 def _family_steps(g, families, state, a, ad, steps, h, est):
     """``steps`` leapfrog steps through ``kernels.leapfrog_family_steps``: the state to its
     structure-of-arrays layout and back; returns ``(x, v, a, ad)``, each (n, 3)."""
