@@ -24,6 +24,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from . import kernels
 from .forces import BlockPattern, ForceTerm
 from .mesh import TriMesh, interior_hinges
 
@@ -503,8 +504,9 @@ def dihedral_angles(x: np.ndarray, hinges: np.ndarray, order: int = 0):
     # (|N|² at 1e-6 |e|⁴), so that the gradient stays bounded and vanishes with N rather
     # than going to inf and NaN (a legal state: an inverted triangle passes through it)
     floor = 1e-6 * ee * ee
-    g[:, 2] = (-le / np.maximum(_dot3(N0, N0), floor))[:, None] * N0
-    g[:, 3] = (-le / np.maximum(_dot3(N1, N1), floor))[:, None] * N1
+    for wing, N in ((2, N0), (3, N1)):
+        den = np.maximum(_dot3(N, N), floor)   # 0 only for a zero-length edge (le = 0)
+        g[:, wing] = (-le / np.where(den > 0, den, 1.0))[:, None] * N
     ee = np.where(ee > 0, ee, 1.0)   # (a zero-length edge: its hinge has g = 0 already)
     g[:, 1] = -((_dot3(d2, e) / ee)[:, None] * g[:, 2] + (_dot3(d3, e) / ee)[:, None] * g[:, 3])
     g[:, 0] = -(g[:, 1] + g[:, 2] + g[:, 3])
@@ -563,12 +565,15 @@ class HingeBending(ForceTerm):
         indexed by ``hinges``.
     rest_area : (h,) the two wings' rest areas summed (m²), for hinges whose wings do not
         meet at rest (across an open seam); default from ``rest``.
+    compiled : None, True or False: forces by the numba kernel (None: where available; the
+        vectorized numpy version is the oracle, equal to round-off).
     """
 
     name = "hinge_bending"
 
     def __init__(self, hinges, rest, stiffness, damping=0.0, rest_angle=None,
-                 yield_angle=None, rate=0.0, offset=0, rest_area=None):
+                 yield_angle=None, rate=0.0, offset=0, rest_area=None, compiled=None):
+        self.compiled = kernels.use_compiled(compiled)
         local = np.ascontiguousarray(hinges, np.int64).reshape(-1, 4)
         self.hinges = local + int(offset)
         rest = np.asarray(rest, np.float64)
@@ -609,6 +614,13 @@ class HingeBending(ForceTerm):
         return 0.5 * self.beta * float(np.sum(self.k * self._rate(g, v) ** 2))
 
     def forces(self, x, v, t=0.0):
+        if self.compiled:
+            out = np.zeros((len(x), 3))
+            with_v = self.beta > 0 and v is not None
+            kernels.hinge_forces(np.ascontiguousarray(x, np.float64),
+                                 np.ascontiguousarray(v, np.float64) if with_v else x,
+                                 self.hinges, self.k, self.rest_angle, self.beta, with_v, out)
+            return out
         theta, g = dihedral_angles(x, self.hinges, order=1)
         s = self.k * (theta - self.rest_angle)
         if self.beta > 0 and v is not None:

@@ -302,6 +302,120 @@ def _spring_forces(x, v, ei, ej, l0, ks, kd, with_d, out):
         out[j, 2] += mag * d2
 
 
+def _hinge_vectors(x0, x1, x2, i0, i1, i2, i3):
+    """One hinge's dihedral angle and its closed-form gradient (``fem.dihedral_angles`` at
+    order 1) from the positions' components ``x0``, ``x1``, ``x2``: ``theta`` then the
+    gradient's twelve entries over ``(x_i0, x_i1, x_i2, x_i3)``, vertex-major (a tuple: no
+    allocation in the hot loop)."""
+    e0 = x0[i1] - x0[i0]
+    e1 = x1[i1] - x1[i0]
+    e2 = x2[i1] - x2[i0]
+    p0 = x0[i2] - x0[i0]
+    p1 = x1[i2] - x1[i0]
+    p2 = x2[i2] - x2[i0]
+    q0 = x0[i3] - x0[i0]
+    q1 = x1[i3] - x1[i0]
+    q2 = x2[i3] - x2[i0]
+    ee = e0 * e0 + e1 * e1 + e2 * e2
+    le = np.sqrt(ee)
+    ep = e0 * p0 + e1 * p1 + e2 * p2
+    eq = e0 * q0 + e1 * q1 + e2 * q2
+    pq = p0 * q0 + p1 * q1 + p2 * q2
+    triple = e0 * (p1 * q2 - p2 * q1) + e1 * (p2 * q0 - p0 * q2) + e2 * (p0 * q1 - p1 * q0)
+    theta = np.arctan2(-le * triple, ep * eq - ee * pq)
+    # wing normals N0 = e x p, N1 = q x e; heights floored at 1e-3 |e| (as dihedral_angles)
+    n00 = e1 * p2 - e2 * p1
+    n01 = e2 * p0 - e0 * p2
+    n02 = e0 * p1 - e1 * p0
+    n10 = q1 * e2 - q2 * e1
+    n11 = q2 * e0 - q0 * e2
+    n12 = q0 * e1 - q1 * e0
+    floor = 1e-6 * ee * ee
+    s0 = max(n00 * n00 + n01 * n01 + n02 * n02, floor)
+    s1 = max(n10 * n10 + n11 * n11 + n12 * n12, floor)
+    s0 = -le / s0 if s0 > 0.0 else 0.0
+    s1 = -le / s1 if s1 > 0.0 else 0.0
+    g20 = s0 * n00
+    g21 = s0 * n01
+    g22 = s0 * n02
+    g30 = s1 * n10
+    g31 = s1 * n11
+    g32 = s1 * n12
+    inv_ee = 1.0 / ee if ee > 0.0 else 1.0
+    a2 = ep * inv_ee
+    a3 = eq * inv_ee
+    g10 = -(a2 * g20 + a3 * g30)
+    g11 = -(a2 * g21 + a3 * g31)
+    g12 = -(a2 * g22 + a3 * g32)
+    return (theta, -(g10 + g20 + g30), -(g11 + g21 + g31), -(g12 + g22 + g32),
+            g10, g11, g12, g20, g21, g22, g30, g31, g32)
+
+
+_hinge = numba.njit(cache=True, fastmath=False, nogil=True, inline="always")(_hinge_vectors) \
+    if HAVE_NUMBA else None
+
+
+def _hinge_forces(x, v, hinges, k, rest, beta, with_v, out):
+    """Discrete-shell bending forces ``-(k (θ - θ̄) + β k θ̇) ∇θ`` of each hinge
+    (``fem.HingeBending.forces``; ``θ̇ = ∇θ·v``, read only if ``with_v``), accumulated into
+    ``out`` (n, 3)."""
+    x0, x1, x2 = x[:, 0], x[:, 1], x[:, 2]
+    for h in range(hinges.shape[0]):
+        r = _hinge(x0, x1, x2, hinges[h, 0], hinges[h, 1], hinges[h, 2], hinges[h, 3])
+        s = k[h] * (r[0] - rest[h])
+        if with_v:
+            rate = 0.0
+            for a in range(4):
+                j = hinges[h, a]
+                rate += r[1 + 3 * a] * v[j, 0] + r[2 + 3 * a] * v[j, 1] + r[3 + 3 * a] * v[j, 2]
+            s += beta * k[h] * rate
+        for a in range(4):
+            j = hinges[h, a]
+            out[j, 0] -= s * r[1 + 3 * a]
+            out[j, 1] -= s * r[2 + 3 * a]
+            out[j, 2] -= s * r[3 + 3 * a]
+
+
+def _hinge_pass(x0, x1, x2, v0, v1, v2, pad, hinges, hk, hrest, hbeta, hpos, HF):
+    """Every hinge's bending force on each of its four vertices, from positions and
+    velocities given by component (vertex ``i`` at ``pad + i``), into row ``hpos[h, a]`` of
+    ``HF`` (6, 4 h): the elastic force, then the fold-rate damper's. ``hpos`` orders the rows
+    by vertex, so that a vertex reads its hinges' rows one after the other (the leapfrog
+    kernel's hinge pass)."""
+    for h in prange(hinges.shape[0]):
+        i0 = pad + hinges[h, 0]
+        i1 = pad + hinges[h, 1]
+        i2 = pad + hinges[h, 2]
+        i3 = pad + hinges[h, 3]
+        (theta, g00, g01, g02, g10, g11, g12, g20, g21, g22,
+         g30, g31, g32) = _hinge(x0, x1, x2, i0, i1, i2, i3)
+        s = hk[h] * (theta - hrest[h])
+        rate = (g00 * v0[i0] + g01 * v1[i0] + g02 * v2[i0]
+                + g10 * v0[i1] + g11 * v1[i1] + g12 * v2[i1]
+                + g20 * v0[i2] + g21 * v1[i2] + g22 * v2[i2]
+                + g30 * v0[i3] + g31 * v1[i3] + g32 * v2[i3])
+        sd = hbeta[h] * hk[h] * rate
+        _corner(HF, hpos[h, 0], s, sd, g00, g01, g02)
+        _corner(HF, hpos[h, 1], s, sd, g10, g11, g12)
+        _corner(HF, hpos[h, 2], s, sd, g20, g21, g22)
+        _corner(HF, hpos[h, 3], s, sd, g30, g31, g32)
+
+
+def _write_corner(HF, row, s, sd, g0, g1, g2):
+    HF[0, row] = -s * g0
+    HF[1, row] = -s * g1
+    HF[2, row] = -s * g2
+    HF[3, row] = -sd * g0
+    HF[4, row] = -sd * g1
+    HF[5, row] = -sd * g2
+
+
+_corner = numba.njit(cache=True, fastmath=False, nogil=True, inline="always")(_write_corner) \
+    if HAVE_NUMBA else None
+hinge_pass = numba.njit(cache=True, fastmath=False, nogil=True, parallel=True)(_hinge_pass) \
+    if HAVE_NUMBA else None
+
+
 def _system_values(mass, D, K, a, b, out):
     """``out = (mass - a D) - b K`` entrywise in one pass (the implicit matrix's CSR data),
     the same operations in the same order as the numpy version; ``D`` or ``K`` of length 0
@@ -322,6 +436,7 @@ spring_jacobians = _jit(_spring_jacobians)
 membrane_projection_rhs = _jit(_membrane_projection_rhs)
 system_values = _jit(_system_values)
 spring_forces = _jit(_spring_forces)
+hinge_forces = _jit(_hinge_forces)
 
 
 def _spring_coefficient(s, x, v, ei, ej, l0, ks, kd, with_d, coef, inv_l):
@@ -459,7 +574,7 @@ _TINY = 1e-300     # added to |e|² so that a padding slot (e = 0, k = 0) gives 
 
 
 def _leapfrog_steps(x, v, a, ad, steps, h, nb, kl, ks, kd, with_d, inv_m, base, drag, free,
-                    x1, v1, est):
+                    x1, v1, est, hinges, hk, hrest, hbeta, hpos, hptr, HF):
     """``steps`` leapfrog steps of ``h`` s on ``(x, v, a, ad)``, one pass over the vertices
     a step; the new state is left in ``x``, ``v``, ``a`` (``x1``, ``v1``: scratch).
 
@@ -474,6 +589,12 @@ def _leapfrog_steps(x, v, a, ad, steps, h, nb, kl, ks, kd, with_d, inv_m, base, 
     ``ad`` carries the springs' dampers' share of ``a``; ``est[k]`` is step k's local error
     estimate of the positions (m, RMS over the vertices): ``h²/6 |Δa|`` (the leading
     ``h³ x⁽³⁾/6``) plus ``h²/2 |Δa_d|`` (the dampers' half-step lag).
+
+    Discrete-shell hinges (``hinges`` (h, 4), rigidity × weight ``hk``, rest angle
+    ``hrest``, fold-rate damping ``hbeta``; none: h = 0): a pass over the hinges a step writes
+    each hinge's force on each of its vertices into the columns of ``HF`` (6, 4 h; elastic,
+    then damper) that ``hpos`` gives, ordered by vertex: vertex ``i`` sums rows ``hptr[i]`` to
+    ``hptr[i + 1]``.
     """
     n, slots = nb.shape
     half = 0.5 * h
@@ -481,12 +602,16 @@ def _leapfrog_steps(x, v, a, ad, steps, h, nb, kl, ks, kd, with_d, inv_m, base, 
         for c in range(3):
             v[i, c] += half * a[i, c]
             x[i, c] += h * v[i, c]
+    nh = hinges.shape[0]
     for k in range(steps):
         last = k == steps - 1
         kick = half if last else h
         drift = 0.0 if last else h
         err_a = 0.0
         err_d = 0.0
+        if nh:
+            hinge_pass(x[:, 0], x[:, 1], x[:, 2], v[:, 0], v[:, 1], v[:, 2], 0, hinges, hk,
+                    hrest, hbeta, hpos, HF)
         for i in prange(n):
             if not free[i]:
                 for c in range(3):
@@ -533,6 +658,13 @@ def _leapfrog_steps(x, v, a, ad, steps, h, nb, kl, ks, kd, with_d, inv_m, base, 
                     f0 -= c * e0
                     f1 -= c * e1
                     f2 -= c * e2
+            for t in range(hptr[i], hptr[i + 1]):
+                f0 += HF[0, t]
+                f1 += HF[1, t]
+                f2 += HF[2, t]
+                g0 += HF[3, t]
+                g1 += HF[4, t]
+                g2 += HF[5, t]
             w = inv_m[i]
             d0 = w * g0
             d1 = w * g1

@@ -308,6 +308,46 @@ def test_family_kernel_takes_the_per_vertex_kernels_and_the_numpy_steps_path():
     assert all(np.array_equal(ends[0], e) for e in ends)
 
 
+def test_compiled_leapfrog_with_discrete_shell_hinges_takes_the_numpy_steps_path():
+    """A mesh garment bends by hinges (``HingeBending``), which kept it on the numpy steps
+    (2.9 ms a step on a 1,536-vertex Blender grid): the per-vertex kernel now takes the
+    hinges (a pass over them a step, each vertex summing its corners) and gives the numpy
+    steps' positions and estimates to round-off, the fold-rate damper included; a plastic
+    hinge set (its rest angles creep between steps) keeps the numpy steps."""
+    from models import perturbed
+
+    from solvers.fem import HingeBending
+    from solvers.integrators import leapfrog_kernel
+    from solvers.mesh import interior_hinges
+
+    base = sheet(9, k=1000.0, kd=0.05, gravity=G, drag=0.5, sets=("structural", "shear"),
+                 pins=[PinGroup(np.array([0, 8]))])
+    hinges = interior_hinges(base.mesh.triangles)
+    bend = HingeBending(hinges, base.mesh.rest, 2e-4, damping=0.02)
+    model = ClothModel(base.mesh, base.mass, base.terms + (bend,), base.pins)
+    assert leapfrog_kernel(model) == "vertices"
+    start = perturbed(model, dx=0.002, dv=0.3)
+    h, n = 1 / (FPS * 300), 300
+    fast = make_integrator("leapfrog", model)
+    end = fast.advance(fast.advance(start, h, n), h, n)
+    slow = make_integrator("leapfrog", model)
+    s, estimated = start, 0.0
+    for k in range(2 * n):
+        s = slow.step(s, h)
+        estimated += slow.error_estimate if k >= n else 0.0
+    assert np.abs(end.x - s.x).max() < 1e-12 and np.abs(end.v - s.v).max() < 1e-9
+    assert fast.frame_error == pytest.approx(estimated, rel=1e-6)
+    moved = np.abs(end.x - start.x).max()
+    assert moved > 1e-3        # (the bending acts: without it the sheet ends elsewhere)
+    plain = ClothModel(base.mesh, base.mass, base.terms, base.pins)
+    other = make_integrator("leapfrog", plain).advance(make_integrator("leapfrog", plain)
+                                                       .advance(start, h, n), h, n)
+    assert np.abs(other.x - end.x).max() > 1e-6
+    plastic = HingeBending(hinges, base.mesh.rest, 2e-4, yield_angle=0.1, rate=1.0)
+    soft = ClothModel(base.mesh, base.mass, base.terms + (plastic,), base.pins)
+    assert leapfrog_kernel(soft) is None
+
+
 def test_leapfrog_is_second_order_without_dampers_and_first_order_with_them():
     """Its declared order is 1: the springs' dampers lag half a step. Undamped, it is
     velocity Verlet (order 2); air drag, taken at the step's end velocity, keeps order 2

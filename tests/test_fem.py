@@ -169,6 +169,34 @@ def test_dihedral_gradient_closed_form_matches_forward_differentiation():
         assert _rel(g1, g2) < 1e-12
 
 
+def test_compiled_hinge_forces_match_numpy():
+    """The numba kernel of ``HingeBending.forces`` (closed-form gradient per hinge, the
+    fold-rate damper) gives the vectorized numpy forces to round-off: rest, random, folded
+    and a wing collapsed onto its edge; and a zero-length edge (its two vertices at one point)
+    has no force in either (numpy gave NaN: 0/0 where the height floor is 0 too)."""
+    from solvers.fem import HingeBending
+
+    pytest.importorskip("numba")
+    mesh = grid((1.0, 0.8), (9, 7))
+    hinges = interior_hinges(mesh.triangles)
+    fast = HingeBending(hinges, mesh.rest, 2e-4, damping=0.02, compiled=True)
+    slow = HingeBending(hinges, mesh.rest, 2e-4, damping=0.02, compiled=False)
+    collapsed = mesh.rest.copy()
+    h = hinges[len(hinges) // 2]
+    collapsed[h[2]] = 0.5 * (collapsed[h[0]] + collapsed[h[1]])
+    v = RNG.standard_normal(mesh.rest.shape)
+    for x in (mesh.rest + 0.01, mesh.rest + 0.15 * RNG.standard_normal(mesh.rest.shape),
+              _folded(mesh.rest), collapsed):
+        for vel in (v, None):
+            ref = slow.forces(x, vel)
+            assert np.abs(fast.forces(x, vel) - ref).max() <= 1e-12 * np.abs(ref).max() + 1e-18
+    x = mesh.rest.copy()
+    x[h[1]] = x[h[0]]
+    for term in (fast, slow):
+        f = term.forces(x, v)
+        assert np.all(np.isfinite(f))
+
+
 def test_positive_part_2x2_matches_eigendecomposition():
     S = RNG.standard_normal((2000, 2, 2))
     S = S + S.transpose(0, 2, 1)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from solvers import kernels
+from solvers.fem import HingeBending
 from solvers.forces import AirDrag, Gravity, SpringSet
 from solvers.model import State
 
@@ -100,11 +101,28 @@ class _SpringGather:
     the free mask.
 
     ``of(model)`` gives None for a model the path does not cover: terms other than spring
-    sets, gravity and air drag, post-step projections, moving pins, or no numba.
+    sets, gravity and air drag, post-step projections, moving pins, or no numba;
+    ``of(model, hinges=True)`` (the leapfrog kernel) also takes elastic discrete-shell
+    hinges (``HingeBending`` without plasticity): ``hinges`` (h, 4), ``hk``, ``hrest``,
+    ``hbeta`` per hinge, ``hpos`` (h, 4) each corner's row in the vertex-ordered list and
+    ``hptr`` each vertex's first row.
     """
 
     def __init__(self, model):
         n = model.n
+        bends = [t for t in model.terms if type(t) is HingeBending]
+        self.hinges = np.ascontiguousarray(
+            np.concatenate([t.hinges for t in bends]) if bends else np.zeros((0, 4), np.int64))
+        self.hk, self.hrest, self.hbeta = (
+            np.ascontiguousarray(np.concatenate(parts) if bends else np.zeros(0))
+            for parts in ([t.k for t in bends], [t.rest_angle for t in bends],
+                          [np.full(len(t.hinges), t.beta) for t in bends]))
+        corner = self.hinges.ravel()
+        order = np.argsort(corner, kind="stable")      # hinge corners by vertex
+        self.hpos = np.empty(len(corner), np.int64)
+        self.hpos[order] = np.arange(len(corner))
+        self.hpos = self.hpos.reshape(-1, 4)
+        self.hptr = np.concatenate([[0], np.cumsum(np.bincount(corner, minlength=n))])
         self.ei, self.ej, self.l0, self.ks, self.kd = spring_arrays(model)
         edges = np.stack([self.ei, self.ej], axis=1)
         ends = np.concatenate([edges, edges[:, ::-1]])
@@ -147,19 +165,27 @@ class _SpringGather:
         ``(off, kl, ks, kd)`` with family ``q`` the springs from vertex ``i`` to ``i +
         off[q]``, (F, n) arrays zero where there is none; None where the springs do not fall
         into few families (more than twice as many family slots as springs, or over
-        ``MAX_FAMILIES``), as on a mesh that is not a structured grid. Built on first use."""
+        ``MAX_FAMILIES``), as on a mesh that is not a structured grid, or with hinges (the
+        family kernel has none). Built on first use."""
         if self._families is None:
-            self._families = offset_families(self.ei, self.ej, self.l0, self.ks, self.kd,
-                                             len(self.inv_m)) or ()
+            self._families = () if len(self.hinges) else (
+                offset_families(self.ei, self.ej, self.l0, self.ks, self.kd,
+                                len(self.inv_m)) or ())
         return self._families or None
 
     @classmethod
-    def of(cls, model):
-        covered = (SpringSet, Gravity, AirDrag)
+    def of(cls, model, hinges=False):
+        covered = (SpringSet, Gravity, AirDrag) + ((HingeBending,) if hinges else ())
         if (not kernels.HAVE_NUMBA or model.projections or model.pins.moving
-                or not all(type(t) in covered for t in model.terms)):
+                or not all(type(t) in covered for t in model.terms)
+                or any(t.plastic for t in model.terms if type(t) is HingeBending)):
             return None
         return cls(model)
+
+    def hinge_arrays(self):
+        """The leapfrog kernel's hinge arguments, ``hinges`` to ``HF`` (scratch)."""
+        return (self.hinges, self.hk, self.hrest, self.hbeta, self.hpos, self.hptr,
+                np.zeros((6, 4 * len(self.hinges))))
 
     def arrays(self):
         """The kernels' model arguments, from ``ei`` to ``free``."""
@@ -258,7 +284,7 @@ def leapfrog_kernel(model) -> str | None:
     """The compiled kernel ``leapfrog`` runs ``model`` on: ``"families"`` (its springs fall
     into offset families: a structured grid), ``"vertices"`` (per-vertex slots) or None (the
     model takes the numpy steps)."""
-    gather = _SpringGather.of(model)
+    gather = _SpringGather.of(model, hinges=True)
     if gather is None:
         return None
     return "families" if gather.families() is not None else "vertices"
@@ -324,7 +350,7 @@ class Leapfrog(Integrator):
 
     def __init__(self, model, monitor=None, **options):
         super().__init__(model, monitor, **options)
-        self._gather = _SpringGather.of(model)
+        self._gather = _SpringGather.of(model, hinges=True)
         self._drag = constant_accelerations(model)[1]   # air drag's rate b A_i / m_i, 1/s
         self._carry = None     # (a, a_d) at the state in self._last
         self._last = None
@@ -380,6 +406,9 @@ class Leapfrog(Integrator):
         g = self._gather
         if self._continues(state):
             a, ad = (c.copy() for c in self._carry)
+        elif len(g.hinges):     # the model's own evaluation (the springs' kernel has no hinges)
+            a = self._acc(state.x, state.v, state.t)
+            ad = self._lagging_share(state.x, state.v, state.t, a)
         else:
             self.n_force_evals += 2
             a = g.acceleration(state.x, state.v)
@@ -391,7 +420,7 @@ class Leapfrog(Integrator):
             x, v = state.x.copy(), state.v.copy()
             kernels.leapfrog_steps(x, v, a, ad, n, float(h), *g.slots(), g.with_d, g.inv_m,
                                    g.base, g.drag, g.free, np.empty_like(x), np.empty_like(x),
-                                   est)
+                                   est, *g.hinge_arrays())
         else:
             x, v, a, ad = _family_steps(g, families, state, a, ad, n, float(h), est)
         new = _close_advance(self, State(x, v, state.t + n * h), h, n, est)
