@@ -325,14 +325,16 @@ class Leapfrog(Integrator):
     the undamped method (a damper at the predicted ``v + h a``, without ``verlet``'s
     correction pass, is not).
 
-    On a model of spring sets, gravity and air drag with fixed pins, whole frames run in one
-    compiled call (``advance``), the fastest explicit path here (README, Accuracy). Where the
+    On a model of spring sets, gravity, air drag and elastic hinges (``HingeBending``, the
+    bending of a mesh garment) with fixed pins, whole frames run in one compiled call
+    (``advance``), the fastest explicit path here (README, Accuracy). Where the
     springs fall into a few index-offset families (``offset_families``: a structured grid,
     as a procedural garment is), each spring is computed once and every loop runs over
     consecutive vertices (2.5x faster at 65²: 36 against 89 µs a step on two threads); on
-    other meshes each vertex sums its own springs (both ends of a spring computed, no
-    scatter, no atomics). Other models take the numpy steps, which pay a second evaluation a
-    step for the dampers' share of the error estimate.
+    other meshes, and with hinges, each vertex sums its own springs (both ends of a spring
+    computed, no scatter, no atomics) and its hinges' forces from a pass over the hinges.
+    Other models take the numpy steps, which pay a second evaluation a step for the dampers'
+    share of the error estimate.
 
     ``error_estimate`` after a step: ``h²/6 · rms|a' - a|`` (the leading term of the
     positions' local error) plus ``h²/2 · rms|a'_d - a_d|`` (the lagging dampers' share,
