@@ -346,13 +346,18 @@ class Wind(ForceTerm):
     negative semi-definite and goes into the implicit matrix. The position Jacobian is exact
     (``exact=True``) but not symmetric, so like Blender's solver the implicit matrix leaves it
     out (``pattern_x`` is None) and wind's position dependence is explicit.
+
+    ``compiled``: None, True or False: forces by the numba kernel (None: where available;
+    the vectorized numpy version is the oracle, equal to round-off).
     """
 
     name = "wind"
     potential_form = False
 
     def __init__(self, triangles: np.ndarray, velocity: Callable[[float], np.ndarray],
-                 coefficient: float, n: int):
+                 coefficient: float, n: int, compiled=None):
+        self.compiled = kernels.use_compiled(compiled)
+        self.n = n
         self.tris = np.ascontiguousarray(triangles, np.int64)
         self.velocity = velocity
         self.c = float(coefficient)
@@ -376,6 +381,12 @@ class Wind(ForceTerm):
         return 0.5 * np.cross(b - a, c - a), b - a, c - a
 
     def forces(self, x, v, t=0.0):
+        if self.compiled:
+            out = np.zeros((self.n, 3))
+            kernels.wind_forces(np.ascontiguousarray(x, np.float64),
+                                np.ascontiguousarray(v, np.float64), self.tris, self.c,
+                                np.asarray(self.velocity(t), np.float64), True, out)
+            return out
         a, _, _ = self._area_vectors(x)
         area = np.linalg.norm(a, axis=1)
         u = np.asarray(self.velocity(t), np.float64) - v[self.tris].mean(axis=1)

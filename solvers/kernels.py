@@ -416,6 +416,80 @@ hinge_pass = numba.njit(cache=True, fastmath=False, nogil=True, parallel=True)(_
     if HAVE_NUMBA else None
 
 
+def _wind_pass(x0, x1, x2, v0, v1, v2, tris, c, w, tpos, HF):
+    """Wind on every triangle through its normal (``forces.Wind``): ``c ((w - v̄)·a)/|a| a``
+    (``a`` the area vector, ``v̄`` the mean vertex velocity, ``w`` the wind velocity), a
+    third to each corner, into rows ``tpos[t, a]`` of ``HF`` (6, ·): the wind's push
+    ``c (w·a)/|a| a / 3``, then the relative-velocity damper's ``-c (v̄·a)/|a| a / 3``."""
+    for t in prange(tris.shape[0]):
+        i = tris[t, 0]
+        j = tris[t, 1]
+        k = tris[t, 2]
+        b0 = x0[j] - x0[i]
+        b1 = x1[j] - x1[i]
+        b2 = x2[j] - x2[i]
+        d0 = x0[k] - x0[i]
+        d1 = x1[k] - x1[i]
+        d2 = x2[k] - x2[i]
+        a0 = 0.5 * (b1 * d2 - b2 * d1)
+        a1 = 0.5 * (b2 * d0 - b0 * d2)
+        a2 = 0.5 * (b0 * d1 - b1 * d0)
+        area = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        push = 0.0
+        damp = 0.0
+        if area > 0.0:
+            scale = c / (3.0 * area)
+            push = scale * (w[0] * a0 + w[1] * a1 + w[2] * a2)
+            damp = -scale * ((v0[i] + v0[j] + v0[k]) * a0 + (v1[i] + v1[j] + v1[k]) * a1
+                             + (v2[i] + v2[j] + v2[k]) * a2) / 3.0
+        for corner in range(3):
+            row = tpos[t, corner]
+            HF[0, row] = push * a0
+            HF[1, row] = push * a1
+            HF[2, row] = push * a2
+            HF[3, row] = damp * a0
+            HF[4, row] = damp * a1
+            HF[5, row] = damp * a2
+
+
+wind_pass = numba.njit(cache=True, fastmath=False, nogil=True, parallel=True)(_wind_pass) \
+    if HAVE_NUMBA else None
+
+
+def _wind_forces(x, v, tris, c, w, with_v, out):
+    """Wind forces ``c ((w - v̄)·a)/|a| a``, a third to each corner of every triangle
+    (``forces.Wind.forces``; ``v̄`` the mean vertex velocity, read only if ``with_v``),
+    accumulated into ``out`` (n, 3)."""
+    for t in range(tris.shape[0]):
+        i = tris[t, 0]
+        j = tris[t, 1]
+        k = tris[t, 2]
+        b0 = x[j, 0] - x[i, 0]
+        b1 = x[j, 1] - x[i, 1]
+        b2 = x[j, 2] - x[i, 2]
+        d0 = x[k, 0] - x[i, 0]
+        d1 = x[k, 1] - x[i, 1]
+        d2 = x[k, 2] - x[i, 2]
+        a0 = 0.5 * (b1 * d2 - b2 * d1)
+        a1 = 0.5 * (b2 * d0 - b0 * d2)
+        a2 = 0.5 * (b0 * d1 - b1 * d0)
+        area = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        if area == 0.0:
+            continue
+        u0 = w[0]
+        u1 = w[1]
+        u2 = w[2]
+        if with_v:
+            u0 -= (v[i, 0] + v[j, 0] + v[k, 0]) / 3.0
+            u1 -= (v[i, 1] + v[j, 1] + v[k, 1]) / 3.0
+            u2 -= (v[i, 2] + v[j, 2] + v[k, 2]) / 3.0
+        coeff = c * (u0 * a0 + u1 * a1 + u2 * a2) / area / 3.0
+        for q in (i, j, k):
+            out[q, 0] += coeff * a0
+            out[q, 1] += coeff * a1
+            out[q, 2] += coeff * a2
+
+
 def _system_values(mass, D, K, a, b, out):
     """``out = (mass - a D) - b K`` entrywise in one pass (the implicit matrix's CSR data),
     the same operations in the same order as the numpy version; ``D`` or ``K`` of length 0
@@ -437,6 +511,7 @@ membrane_projection_rhs = _jit(_membrane_projection_rhs)
 system_values = _jit(_system_values)
 spring_forces = _jit(_spring_forces)
 hinge_forces = _jit(_hinge_forces)
+wind_forces = _jit(_wind_forces)
 
 
 def _spring_coefficient(s, x, v, ei, ej, l0, ks, kd, with_d, coef, inv_l):
@@ -574,7 +649,8 @@ _TINY = 1e-300     # added to |e|² so that a padding slot (e = 0, k = 0) gives 
 
 
 def _leapfrog_steps(x, v, a, ad, steps, h, nb, kl, ks, kd, with_d, inv_m, base, drag, free,
-                    x1, v1, est, hinges, hk, hrest, hbeta, hpos, hptr, HF):
+                    x1, v1, est, hinges, hk, hrest, hbeta, hpos, tris, wind_c, tpos, W,
+                    hptr, HF):
     """``steps`` leapfrog steps of ``h`` s on ``(x, v, a, ad)``, one pass over the vertices
     a step; the new state is left in ``x``, ``v``, ``a`` (``x1``, ``v1``: scratch).
 
@@ -594,7 +670,9 @@ def _leapfrog_steps(x, v, a, ad, steps, h, nb, kl, ks, kd, with_d, inv_m, base, 
     ``hrest``, fold-rate damping ``hbeta``; none: h = 0): a pass over the hinges a step writes
     each hinge's force on each of its vertices into the columns of ``HF`` (6, 4 h; elastic,
     then damper) that ``hpos`` gives, ordered by vertex: vertex ``i`` sums rows ``hptr[i]`` to
-    ``hptr[i + 1]``.
+    ``hptr[i + 1]``. Wind (``tris`` (m, 3), coefficient ``wind_c``, ``W[k]`` the wind
+    velocity at the end of step k; none: m = 0) adds a pass over its triangles into the rows
+    ``tpos`` gives; its relative-velocity term is a damper (half a step behind).
     """
     n, slots = nb.shape
     half = 0.5 * h
@@ -603,6 +681,7 @@ def _leapfrog_steps(x, v, a, ad, steps, h, nb, kl, ks, kd, with_d, inv_m, base, 
             v[i, c] += half * a[i, c]
             x[i, c] += h * v[i, c]
     nh = hinges.shape[0]
+    nt = tris.shape[0]
     for k in range(steps):
         last = k == steps - 1
         kick = half if last else h
@@ -611,7 +690,10 @@ def _leapfrog_steps(x, v, a, ad, steps, h, nb, kl, ks, kd, with_d, inv_m, base, 
         err_d = 0.0
         if nh:
             hinge_pass(x[:, 0], x[:, 1], x[:, 2], v[:, 0], v[:, 1], v[:, 2], 0, hinges, hk,
-                    hrest, hbeta, hpos, HF)
+                       hrest, hbeta, hpos, HF)
+        if nt:
+            wind_pass(x[:, 0], x[:, 1], x[:, 2], v[:, 0], v[:, 1], v[:, 2], tris, wind_c, W[k],
+                      tpos, HF)
         for i in prange(n):
             if not free[i]:
                 for c in range(3):

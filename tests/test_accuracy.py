@@ -348,6 +348,36 @@ def test_compiled_leapfrog_with_discrete_shell_hinges_takes_the_numpy_steps_path
     assert leapfrog_kernel(soft) is None
 
 
+def test_compiled_leapfrog_with_wind_takes_the_numpy_steps_path():
+    """Wind (a keyed, gusting velocity) kept a sheet on the numpy steps; the per-vertex
+    kernel now takes it (the wind at each step's end time, its relative-velocity term with
+    the dampers) and gives the numpy steps' positions and estimates to round-off."""
+    from models import perturbed
+
+    from solvers.integrators import leapfrog_kernel
+
+    def wind(t):
+        return np.array([3.0 + 2.0 * np.sin(7.0 * t), 1.0, 0.5 * np.cos(3.0 * t)])
+
+    model = sheet(9, k=1000.0, kd=0.05, gravity=G, drag=0.5, wind=wind, wind_coefficient=0.8,
+                  pins=[PinGroup(np.array([0, 8]))])
+    assert leapfrog_kernel(model) == "vertices"
+    start = perturbed(model, dx=0.002, dv=0.3)
+    h, n = 1 / (FPS * 300), 300
+    fast = make_integrator("leapfrog", model)
+    end = fast.advance(fast.advance(start, h, n), h, n)
+    slow = make_integrator("leapfrog", model)
+    s, estimated = start, 0.0
+    for k in range(2 * n):
+        s = slow.step(s, h)
+        estimated += slow.error_estimate if k >= n else 0.0
+    assert np.abs(end.x - s.x).max() < 1e-12 and np.abs(end.v - s.v).max() < 1e-9
+    assert fast.frame_error == pytest.approx(estimated, rel=1e-6)
+    calm = sheet(9, k=1000.0, kd=0.05, gravity=G, drag=0.5, pins=[PinGroup(np.array([0, 8]))])
+    still = make_integrator("leapfrog", calm).advance(start, h, 2 * n)
+    assert np.abs(still.x - end.x).max() > 1e-3      # the wind moves it
+
+
 def test_leapfrog_is_second_order_without_dampers_and_first_order_with_them():
     """Its declared order is 1: the springs' dampers lag half a step. Undamped, it is
     velocity Verlet (order 2); air drag, taken at the step's end velocity, keeps order 2

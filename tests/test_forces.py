@@ -138,3 +138,19 @@ def test_compiled_spring_forces_match_numpy(kd):
          for c in (False, True)]
     # the same forces; only the order of the per-vertex sums differs
     np.testing.assert_allclose(f[1], f[0], rtol=0, atol=1e-13 * np.abs(f[0]).max())
+
+
+@pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="numba not available")
+def test_compiled_wind_forces_match_numpy():
+    """The numba kernel of ``Wind.forces`` gives the numpy forces to round-off, a collapsed
+    (zero-area) triangle included: it has no normal, so no force."""
+    mesh = grid((1.0, 1.0), (6, 5))
+    rng = np.random.default_rng(3)
+    x = mesh.rest + 0.05 * rng.standard_normal(mesh.rest.shape)
+    tri = mesh.triangles[4]
+    x[tri[2]] = 0.5 * (x[tri[0]] + x[tri[1]])
+    v = rng.standard_normal(x.shape)
+    f = [Wind(mesh.triangles, wind_velocity, 0.8, mesh.n_vertices, compiled=c).forces(x, v, 0.3)
+         for c in (False, True)]
+    assert np.abs(f[0]).max() > 0
+    np.testing.assert_allclose(f[1], f[0], rtol=0, atol=1e-13 * np.abs(f[0]).max())

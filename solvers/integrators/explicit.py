@@ -7,7 +7,7 @@ import numpy as np
 
 from solvers import kernels
 from solvers.fem import HingeBending
-from solvers.forces import AirDrag, Gravity, SpringSet
+from solvers.forces import AirDrag, Gravity, SpringSet, Wind
 from solvers.model import State
 
 from .base import Integrator
@@ -102,10 +102,11 @@ class _SpringGather:
 
     ``of(model)`` gives None for a model the path does not cover: terms other than spring
     sets, gravity and air drag, post-step projections, moving pins, or no numba;
-    ``of(model, hinges=True)`` (the leapfrog kernel) also takes elastic discrete-shell
-    hinges (``HingeBending`` without plasticity): ``hinges`` (h, 4), ``hk``, ``hrest``,
-    ``hbeta`` per hinge, ``hpos`` (h, 4) each corner's row in the vertex-ordered list and
-    ``hptr`` each vertex's first row.
+    ``of(model, elements=True)`` (the leapfrog kernel) also takes elastic discrete-shell
+    hinges (``HingeBending`` without plasticity: ``hinges`` (h, 4), ``hk``, ``hrest``,
+    ``hbeta`` per hinge) and one ``Wind`` term (``tris`` (m, 3), its coefficient ``wind_c``,
+    its velocity ``wind``); ``hpos`` (h, 4) and ``tpos`` (m, 3) give each element corner's
+    row in the vertex-ordered list of corners and ``hptr`` each vertex's first row.
     """
 
     def __init__(self, model):
@@ -117,12 +118,18 @@ class _SpringGather:
             np.ascontiguousarray(np.concatenate(parts) if bends else np.zeros(0))
             for parts in ([t.k for t in bends], [t.rest_angle for t in bends],
                           [np.full(len(t.hinges), t.beta) for t in bends]))
-        corner = self.hinges.ravel()
-        order = np.argsort(corner, kind="stable")      # hinge corners by vertex
-        self.hpos = np.empty(len(corner), np.int64)
-        self.hpos[order] = np.arange(len(corner))
-        self.hpos = self.hpos.reshape(-1, 4)
+        winds = [t for t in model.terms if type(t) is Wind]
+        self.tris = np.ascontiguousarray(winds[0].tris if winds else np.zeros((0, 3), np.int64))
+        self.wind_c = winds[0].c if winds else 0.0
+        self.wind = winds[0].velocity if winds else None
+        corner = np.concatenate([self.hinges.ravel(), self.tris.ravel()])
+        order = np.argsort(corner, kind="stable")      # element corners by vertex
+        pos = np.empty(len(corner), np.int64)
+        pos[order] = np.arange(len(corner))
+        self.hpos = np.ascontiguousarray(pos[:self.hinges.size].reshape(-1, 4))
+        self.tpos = np.ascontiguousarray(pos[self.hinges.size:].reshape(-1, 3))
         self.hptr = np.concatenate([[0], np.cumsum(np.bincount(corner, minlength=n))])
+        self.elements = bool(len(corner))
         self.ei, self.ej, self.l0, self.ks, self.kd = spring_arrays(model)
         edges = np.stack([self.ei, self.ej], axis=1)
         ends = np.concatenate([edges, edges[:, ::-1]])
@@ -165,27 +172,32 @@ class _SpringGather:
         ``(off, kl, ks, kd)`` with family ``q`` the springs from vertex ``i`` to ``i +
         off[q]``, (F, n) arrays zero where there is none; None where the springs do not fall
         into few families (more than twice as many family slots as springs, or over
-        ``MAX_FAMILIES``), as on a mesh that is not a structured grid, or with hinges (the
-        family kernel has none). Built on first use."""
+        ``MAX_FAMILIES``), as on a mesh that is not a structured grid, or with hinges or wind
+        (the family kernel has neither). Built on first use."""
         if self._families is None:
-            self._families = () if len(self.hinges) else (
+            self._families = () if self.elements else (
                 offset_families(self.ei, self.ej, self.l0, self.ks, self.kd,
                                 len(self.inv_m)) or ())
         return self._families or None
 
     @classmethod
-    def of(cls, model, hinges=False):
-        covered = (SpringSet, Gravity, AirDrag) + ((HingeBending,) if hinges else ())
+    def of(cls, model, elements=False):
+        covered = (SpringSet, Gravity, AirDrag) + ((HingeBending, Wind) if elements else ())
         if (not kernels.HAVE_NUMBA or model.projections or model.pins.moving
                 or not all(type(t) in covered for t in model.terms)
-                or any(t.plastic for t in model.terms if type(t) is HingeBending)):
+                or any(t.plastic for t in model.terms if type(t) is HingeBending)
+                or sum(type(t) is Wind for t in model.terms) > 1):
             return None
         return cls(model)
 
-    def hinge_arrays(self):
-        """The leapfrog kernel's hinge arguments, ``hinges`` to ``HF`` (scratch)."""
-        return (self.hinges, self.hk, self.hrest, self.hbeta, self.hpos, self.hptr,
-                np.zeros((6, 4 * len(self.hinges))))
+    def element_arrays(self, t0, h, steps):
+        """The leapfrog kernel's hinge and wind arguments, ``hinges`` to ``HF`` (scratch),
+        with the wind velocity at the end of each of ``steps`` steps of ``h`` from ``t0``."""
+        times = [t0 + (k + 1) * h for k in range(steps)] if self.wind is not None else []
+        W = np.array([self.wind(t) for t in times], np.float64).reshape(-1, 3)
+        return (self.hinges, self.hk, self.hrest, self.hbeta, self.hpos, self.tris,
+                self.wind_c, self.tpos, W, self.hptr,
+                np.zeros((6, self.hinges.size + self.tris.size)))
 
     def arrays(self):
         """The kernels' model arguments, from ``ei`` to ``free``."""
@@ -284,7 +296,7 @@ def leapfrog_kernel(model) -> str | None:
     """The compiled kernel ``leapfrog`` runs ``model`` on: ``"families"`` (its springs fall
     into offset families: a structured grid), ``"vertices"`` (per-vertex slots) or None (the
     model takes the numpy steps)."""
-    gather = _SpringGather.of(model, hinges=True)
+    gather = _SpringGather.of(model, elements=True)
     if gather is None:
         return None
     return "families" if gather.families() is not None else "vertices"
@@ -325,14 +337,15 @@ class Leapfrog(Integrator):
     the undamped method (a damper at the predicted ``v + h a``, without ``verlet``'s
     correction pass, is not).
 
-    On a model of spring sets, gravity, air drag and elastic hinges (``HingeBending``, the
-    bending of a mesh garment) with fixed pins, whole frames run in one compiled call
+    On a model of spring sets, gravity, air drag, elastic hinges (``HingeBending``, the
+    bending of a mesh garment) and wind with fixed pins, whole frames run in one compiled call
     (``advance``), the fastest explicit path here (README, Accuracy). Where the
     springs fall into a few index-offset families (``offset_families``: a structured grid,
     as a procedural garment is), each spring is computed once and every loop runs over
     consecutive vertices (2.5x faster at 65²: 36 against 89 µs a step on two threads); on
-    other meshes, and with hinges, each vertex sums its own springs (both ends of a spring
-    computed, no scatter, no atomics) and its hinges' forces from a pass over the hinges.
+    other meshes, and with hinges or wind, each vertex sums its own springs (both ends of a
+    spring computed, no scatter, no atomics) and its elements' forces from a pass over the
+    hinges and the wind's triangles.
     Other models take the numpy steps, which pay a second evaluation a step for the dampers'
     share of the error estimate.
 
@@ -352,7 +365,7 @@ class Leapfrog(Integrator):
 
     def __init__(self, model, monitor=None, **options):
         super().__init__(model, monitor, **options)
-        self._gather = _SpringGather.of(model, hinges=True)
+        self._gather = _SpringGather.of(model, elements=True)
         self._drag = constant_accelerations(model)[1]   # air drag's rate b A_i / m_i, 1/s
         self._carry = None     # (a, a_d) at the state in self._last
         self._last = None
@@ -408,7 +421,7 @@ class Leapfrog(Integrator):
         g = self._gather
         if self._continues(state):
             a, ad = (c.copy() for c in self._carry)
-        elif len(g.hinges):     # the model's own evaluation (the springs' kernel has no hinges)
+        elif g.elements:    # the model's own evaluation (the springs' kernel has no elements)
             a = self._acc(state.x, state.v, state.t)
             ad = self._lagging_share(state.x, state.v, state.t, a)
         else:
@@ -422,7 +435,7 @@ class Leapfrog(Integrator):
             x, v = state.x.copy(), state.v.copy()
             kernels.leapfrog_steps(x, v, a, ad, n, float(h), *g.slots(), g.with_d, g.inv_m,
                                    g.base, g.drag, g.free, np.empty_like(x), np.empty_like(x),
-                                   est, *g.hinge_arrays())
+                                   est, *g.element_arrays(state.t, float(h), n))
         else:
             x, v, a, ad = _family_steps(g, families, state, a, ad, n, float(h), est)
         new = _close_advance(self, State(x, v, state.t + n * h), h, n, est)
