@@ -348,15 +348,19 @@ class Wind(ForceTerm):
     out (``pattern_x`` is None) and wind's position dependence is explicit.
 
     ``compiled``: None, True or False: forces by the numba kernel (None: where available;
-    the vectorized numpy version is the oracle, equal to round-off).
+    the vectorized numpy version is the oracle, equal to round-off). ``velocities``
+    (optional): the wind velocity at many times at once, ``(k,) s -> (k, 3) m/s``, for the
+    compiled leapfrog, which takes the wind at every step of a frame in one call.
     """
 
     name = "wind"
     potential_form = False
 
     def __init__(self, triangles: np.ndarray, velocity: Callable[[float], np.ndarray],
-                 coefficient: float, n: int, compiled=None):
+                 coefficient: float, n: int, compiled=None,
+                 velocities: Callable[[np.ndarray], np.ndarray] | None = None):
         self.compiled = kernels.use_compiled(compiled)
+        self.velocities = velocities
         self.n = n
         self.tris = np.ascontiguousarray(triangles, np.int64)
         self.velocity = velocity

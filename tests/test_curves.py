@@ -135,6 +135,20 @@ def test_wind_field_velocity():
     np.testing.assert_allclose(wg.velocity(0.5), np.array([0.0, 0.6, 0.8]) * (6.0 + gusts(0.5)))
 
 
+def test_wind_field_velocities_are_its_velocity_at_each_time():
+    """The vectorized ``velocities`` (the compiled leapfrog takes a frame's steps at once)
+    equals ``velocity`` time by time: keyed direction and speed, gusts, before, inside and
+    after the keys."""
+    direction = curve([[1, [1.0, 0.0, 0.0]], [13, [0.0, 1.0, 1.0]], [25, [0.0, 0.0, 2.0]]])
+    speed = curve([[1, 0.0], [25, 12.0]], interpolation="smooth")
+    gusts = Gusts(amplitude=1.5, period=0.7, seed=4)
+    for g in (None, gusts):
+        w = WindField(direction=direction, speed=speed, gusts=g, fps=24.0, frame_start=1.0)
+        times = np.linspace(-0.2, 1.5, 37)
+        np.testing.assert_allclose(w.velocities(times), [w.velocity(t) for t in times],
+                                   rtol=1e-14, atol=1e-14)
+
+
 def test_translation_and_its_velocity():
     keys = [[1, [0.0, 0.0, 0.0]], [25, [0.0, 0.0, 1.2]]]
     lin = make_translation(curve(keys), frame_start=1, fps=24.0)

@@ -348,6 +348,16 @@ class WindField:
 
     __call__ = velocity
 
+    def velocities(self, t: np.ndarray) -> np.ndarray:
+        """``velocity`` at each of the times ``t`` (k,) in s, vectorized: (k, 3) m/s."""
+        tt = np.asarray(t, dtype=np.float64).reshape(-1)
+        frame = self.frame_start + tt * self.fps
+        d = np.broadcast_to(np.asarray(self.direction(frame), np.float64), (len(tt), 3))
+        s = np.broadcast_to(np.asarray(self.speed(frame), np.float64), (len(tt),))
+        if self.gusts is not None:
+            s = s + self.gusts(tt)
+        return d * (s / np.linalg.norm(d, axis=1))[:, None]
+
 
 @dataclass(frozen=True)
 class Translation:

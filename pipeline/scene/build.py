@@ -697,7 +697,8 @@ def build_scene(cfg: ShotConfig, source: str = "<config>") -> Scene:
         terms.append(Gravity(mass, cfg.gravity))
     wind = make_wind(cfg)
     if wind is not None:
-        terms.append(Wind(merged.triangles, wind.velocity, cfg.wind.drag, n))
+        terms.append(Wind(merged.triangles, wind.velocity, cfg.wind.drag, n,
+                          velocities=wind.velocities))
     if cfg.air_drag > 0:
         terms.append(AirDrag(vertex_areas(merged), cfg.air_drag))
     colliders = None

@@ -105,7 +105,7 @@ class _SpringGather:
     ``of(model, elements=True)`` (the leapfrog kernel) also takes elastic discrete-shell
     hinges (``HingeBending`` without plasticity: ``hinges`` (h, 4), ``hk``, ``hrest``,
     ``hbeta`` per hinge) and one ``Wind`` term (``tris`` (m, 3), its coefficient ``wind_c``,
-    its velocity ``wind``); ``hpos`` (h, 4) and ``tpos`` (m, 3) give each element corner's
+    the term ``wind``); ``hpos`` (h, 4) and ``tpos`` (m, 3) give each element corner's
     row in the vertex-ordered list of corners and ``hptr`` each vertex's first row.
     """
 
@@ -121,7 +121,7 @@ class _SpringGather:
         winds = [t for t in model.terms if type(t) is Wind]
         self.tris = np.ascontiguousarray(winds[0].tris if winds else np.zeros((0, 3), np.int64))
         self.wind_c = winds[0].c if winds else 0.0
-        self.wind = winds[0].velocity if winds else None
+        self.wind = winds[0] if winds else None
         corner = np.concatenate([self.hinges.ravel(), self.tris.ravel()])
         order = np.argsort(corner, kind="stable")      # element corners by vertex
         pos = np.empty(len(corner), np.int64)
@@ -193,8 +193,13 @@ class _SpringGather:
     def element_arrays(self, t0, h, steps):
         """The leapfrog kernel's hinge and wind arguments, ``hinges`` to ``HF`` (scratch),
         with the wind velocity at the end of each of ``steps`` steps of ``h`` from ``t0``."""
-        times = [t0 + (k + 1) * h for k in range(steps)] if self.wind is not None else []
-        W = np.array([self.wind(t) for t in times], np.float64).reshape(-1, 3)
+        W = np.zeros((0, 3))
+        if self.wind is not None:
+            times = t0 + h * np.arange(1, steps + 1)
+            many = self.wind.velocities
+            W = np.ascontiguousarray(
+                many(times) if many is not None else [self.wind.velocity(t) for t in times],
+                np.float64).reshape(-1, 3)
         return (self.hinges, self.hk, self.hrest, self.hbeta, self.hpos, self.tris,
                 self.wind_c, self.tpos, W, self.hptr,
                 np.zeros((6, self.hinges.size + self.tris.size)))
