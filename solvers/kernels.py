@@ -425,16 +425,7 @@ def _wind_pass(x0, x1, x2, v0, v1, v2, tris, c, w, tpos, HF):
         i = tris[t, 0]
         j = tris[t, 1]
         k = tris[t, 2]
-        b0 = x0[j] - x0[i]
-        b1 = x1[j] - x1[i]
-        b2 = x2[j] - x2[i]
-        d0 = x0[k] - x0[i]
-        d1 = x1[k] - x1[i]
-        d2 = x2[k] - x2[i]
-        a0 = 0.5 * (b1 * d2 - b2 * d1)
-        a1 = 0.5 * (b2 * d0 - b0 * d2)
-        a2 = 0.5 * (b0 * d1 - b1 * d0)
-        area = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        a0, a1, a2, area = _area_vector(x0, x1, x2, i, j, k)
         push = 0.0
         damp = 0.0
         if area > 0.0:
@@ -456,24 +447,35 @@ wind_pass = numba.njit(cache=True, fastmath=False, nogil=True, parallel=True)(_w
     if HAVE_NUMBA else None
 
 
+def _area_vector_of(x0, x1, x2, i, j, k):
+    """Triangle ``(i, j, k)``'s area vector ``½ (x_j - x_i) × (x_k - x_i)`` and its length,
+    from the positions' components."""
+    b0 = x0[j] - x0[i]
+    b1 = x1[j] - x1[i]
+    b2 = x2[j] - x2[i]
+    d0 = x0[k] - x0[i]
+    d1 = x1[k] - x1[i]
+    d2 = x2[k] - x2[i]
+    a0 = 0.5 * (b1 * d2 - b2 * d1)
+    a1 = 0.5 * (b2 * d0 - b0 * d2)
+    a2 = 0.5 * (b0 * d1 - b1 * d0)
+    return a0, a1, a2, np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+
+
+_area_vector = numba.njit(cache=True, fastmath=False, nogil=True, inline="always")(
+    _area_vector_of) if HAVE_NUMBA else None
+
+
 def _wind_forces(x, v, tris, c, w, with_v, out):
     """Wind forces ``c ((w - v̄)·a)/|a| a``, a third to each corner of every triangle
     (``forces.Wind.forces``; ``v̄`` the mean vertex velocity, read only if ``with_v``),
     accumulated into ``out`` (n, 3)."""
+    x0, x1, x2 = x[:, 0], x[:, 1], x[:, 2]
     for t in range(tris.shape[0]):
         i = tris[t, 0]
         j = tris[t, 1]
         k = tris[t, 2]
-        b0 = x[j, 0] - x[i, 0]
-        b1 = x[j, 1] - x[i, 1]
-        b2 = x[j, 2] - x[i, 2]
-        d0 = x[k, 0] - x[i, 0]
-        d1 = x[k, 1] - x[i, 1]
-        d2 = x[k, 2] - x[i, 2]
-        a0 = 0.5 * (b1 * d2 - b2 * d1)
-        a1 = 0.5 * (b2 * d0 - b0 * d2)
-        a2 = 0.5 * (b0 * d1 - b1 * d0)
-        area = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        a0, a1, a2, area = _area_vector(x0, x1, x2, i, j, k)
         if area == 0.0:
             continue
         u0 = w[0]

@@ -308,6 +308,22 @@ def test_family_kernel_takes_the_per_vertex_kernels_and_the_numpy_steps_path():
     assert all(np.array_equal(ends[0], e) for e in ends)
 
 
+def _compiled_takes_the_numpy_steps_path(model, start, h=1 / (FPS * 300), n=300):
+    """Two compiled frames of ``n`` leapfrog steps from ``start`` against ``2 n`` numpy steps:
+    positions to 1e-12 m, velocities to 1e-9 m/s, the second frame's estimate to 1e-6;
+    returns the compiled end state."""
+    fast = make_integrator("leapfrog", model)
+    end = fast.advance(fast.advance(start, h, n), h, n)
+    slow = make_integrator("leapfrog", model)
+    s, estimated = start, 0.0
+    for k in range(2 * n):
+        s = slow.step(s, h)
+        estimated += slow.error_estimate if k >= n else 0.0
+    assert np.abs(end.x - s.x).max() < 1e-12 and np.abs(end.v - s.v).max() < 1e-9
+    assert fast.frame_error == pytest.approx(estimated, rel=1e-6)
+    return end
+
+
 def test_compiled_leapfrog_with_discrete_shell_hinges_takes_the_numpy_steps_path():
     """A mesh garment bends by hinges (``HingeBending``), which kept it on the numpy steps
     (2.9 ms a step on a 1,536-vertex Blender grid): the per-vertex kernel now takes the
@@ -328,15 +344,7 @@ def test_compiled_leapfrog_with_discrete_shell_hinges_takes_the_numpy_steps_path
     assert leapfrog_kernel(model) == "vertices"
     start = perturbed(model, dx=0.002, dv=0.3)
     h, n = 1 / (FPS * 300), 300
-    fast = make_integrator("leapfrog", model)
-    end = fast.advance(fast.advance(start, h, n), h, n)
-    slow = make_integrator("leapfrog", model)
-    s, estimated = start, 0.0
-    for k in range(2 * n):
-        s = slow.step(s, h)
-        estimated += slow.error_estimate if k >= n else 0.0
-    assert np.abs(end.x - s.x).max() < 1e-12 and np.abs(end.v - s.v).max() < 1e-9
-    assert fast.frame_error == pytest.approx(estimated, rel=1e-6)
+    end = _compiled_takes_the_numpy_steps_path(model, start, h, n)
     moved = np.abs(end.x - start.x).max()
     assert moved > 1e-3        # (the bending acts: without it the sheet ends elsewhere)
     plain = ClothModel(base.mesh, base.mass, base.terms, base.pins)
@@ -364,15 +372,7 @@ def test_compiled_leapfrog_with_wind_takes_the_numpy_steps_path():
     assert leapfrog_kernel(model) == "vertices"
     start = perturbed(model, dx=0.002, dv=0.3)
     h, n = 1 / (FPS * 300), 300
-    fast = make_integrator("leapfrog", model)
-    end = fast.advance(fast.advance(start, h, n), h, n)
-    slow = make_integrator("leapfrog", model)
-    s, estimated = start, 0.0
-    for k in range(2 * n):
-        s = slow.step(s, h)
-        estimated += slow.error_estimate if k >= n else 0.0
-    assert np.abs(end.x - s.x).max() < 1e-12 and np.abs(end.v - s.v).max() < 1e-9
-    assert fast.frame_error == pytest.approx(estimated, rel=1e-6)
+    end = _compiled_takes_the_numpy_steps_path(model, start, h, n)
     calm = sheet(9, k=1000.0, kd=0.05, gravity=G, drag=0.5, pins=[PinGroup(np.array([0, 8]))])
     still = make_integrator("leapfrog", calm).advance(start, h, 2 * n)
     assert np.abs(still.x - end.x).max() > 1e-3      # the wind moves it
