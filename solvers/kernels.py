@@ -355,25 +355,42 @@ _hinge = numba.njit(cache=True, fastmath=False, nogil=True, inline="always")(_hi
     if HAVE_NUMBA else None
 
 
+def _hinge_force_of(x0, x1, x2, v0, v1, v2, i0, i1, i2, i3, k, rest, beta):
+    """One hinge's elastic coefficient ``s = k (θ - θ̄)``, its fold-rate damper's ``sd = β k
+    θ̇`` (``θ̇ = ∇θ·v``) and the gradient's twelve entries: its force on corner ``a`` is
+    ``-(s + sd) ∇_a θ``."""
+    (theta, g00, g01, g02, g10, g11, g12, g20, g21, g22,
+     g30, g31, g32) = _hinge(x0, x1, x2, i0, i1, i2, i3)
+    rate = 0.0
+    rate += g00 * v0[i0] + g01 * v1[i0] + g02 * v2[i0]
+    rate += g10 * v0[i1] + g11 * v1[i1] + g12 * v2[i1]
+    rate += g20 * v0[i2] + g21 * v1[i2] + g22 * v2[i2]
+    rate += g30 * v0[i3] + g31 * v1[i3] + g32 * v2[i3]
+    return (k * (theta - rest), beta * k * rate, g00, g01, g02, g10, g11, g12,
+            g20, g21, g22, g30, g31, g32)
+
+
+_hinge_force = numba.njit(cache=True, fastmath=False, nogil=True, inline="always")(
+    _hinge_force_of) if HAVE_NUMBA else None
+
+
 def _hinge_forces(x, v, hinges, k, rest, beta, with_v, out):
     """Discrete-shell bending forces ``-(k (θ - θ̄) + β k θ̇) ∇θ`` of each hinge
     (``fem.HingeBending.forces``; ``θ̇ = ∇θ·v``, read only if ``with_v``), accumulated into
     ``out`` (n, 3)."""
     x0, x1, x2 = x[:, 0], x[:, 1], x[:, 2]
+    vel = v if with_v else x            # (without v the damper's coefficient is 0)
+    v0, v1, v2 = vel[:, 0], vel[:, 1], vel[:, 2]
+    b = beta if with_v else 0.0
     for h in range(hinges.shape[0]):
-        r = _hinge(x0, x1, x2, hinges[h, 0], hinges[h, 1], hinges[h, 2], hinges[h, 3])
-        s = k[h] * (r[0] - rest[h])
-        if with_v:
-            rate = 0.0
-            for a in range(4):
-                j = hinges[h, a]
-                rate += r[1 + 3 * a] * v[j, 0] + r[2 + 3 * a] * v[j, 1] + r[3 + 3 * a] * v[j, 2]
-            s += beta * k[h] * rate
+        r = _hinge_force(x0, x1, x2, v0, v1, v2, hinges[h, 0], hinges[h, 1], hinges[h, 2],
+                         hinges[h, 3], k[h], rest[h], b)
+        s = r[0] + r[1]
         for a in range(4):
             j = hinges[h, a]
-            out[j, 0] -= s * r[1 + 3 * a]
-            out[j, 1] -= s * r[2 + 3 * a]
-            out[j, 2] -= s * r[3 + 3 * a]
+            out[j, 0] -= s * r[2 + 3 * a]
+            out[j, 1] -= s * r[3 + 3 * a]
+            out[j, 2] -= s * r[4 + 3 * a]
 
 
 def _hinge_pass(x0, x1, x2, v0, v1, v2, pad, hinges, hk, hrest, hbeta, hpos, HF):
@@ -383,18 +400,9 @@ def _hinge_pass(x0, x1, x2, v0, v1, v2, pad, hinges, hk, hrest, hbeta, hpos, HF)
     by vertex, so that a vertex reads its hinges' rows one after the other (the leapfrog
     kernel's hinge pass)."""
     for h in prange(hinges.shape[0]):
-        i0 = pad + hinges[h, 0]
-        i1 = pad + hinges[h, 1]
-        i2 = pad + hinges[h, 2]
-        i3 = pad + hinges[h, 3]
-        (theta, g00, g01, g02, g10, g11, g12, g20, g21, g22,
-         g30, g31, g32) = _hinge(x0, x1, x2, i0, i1, i2, i3)
-        s = hk[h] * (theta - hrest[h])
-        rate = (g00 * v0[i0] + g01 * v1[i0] + g02 * v2[i0]
-                + g10 * v0[i1] + g11 * v1[i1] + g12 * v2[i1]
-                + g20 * v0[i2] + g21 * v1[i2] + g22 * v2[i2]
-                + g30 * v0[i3] + g31 * v1[i3] + g32 * v2[i3])
-        sd = hbeta[h] * hk[h] * rate
+        (s, sd, g00, g01, g02, g10, g11, g12, g20, g21, g22, g30, g31, g32) = _hinge_force(
+            x0, x1, x2, v0, v1, v2, pad + hinges[h, 0], pad + hinges[h, 1],
+            pad + hinges[h, 2], pad + hinges[h, 3], hk[h], hrest[h], hbeta[h])
         _corner(HF, hpos[h, 0], s, sd, g00, g01, g02)
         _corner(HF, hpos[h, 1], s, sd, g10, g11, g12)
         _corner(HF, hpos[h, 2], s, sd, g20, g21, g22)
